@@ -1,0 +1,5 @@
+"""Errors the CLI reports as one line and exit code 2 (bad input, not a bug)."""
+
+
+class DistillError(ValueError):
+    """Bad input to a distill command or function: the message names the input, the problem and the fix."""

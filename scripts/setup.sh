@@ -1,0 +1,36 @@
+#!/usr/bin/env bash
+# Install what is missing: Debian packages (headless EGL on Mesa, LLVM 19 for Mitsuba's llvm_ad_rgb),
+# the virtual environment .venv and the pinned Python dependencies. Quick when nothing is missing.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+DEB_PACKAGES="libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 libgl1 libllvm19"
+PYTHON=${PYTHON:-python3}
+
+missing=()
+for p in $DEB_PACKAGES; do
+  dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
+done
+if [ ${#missing[@]} -gt 0 ]; then
+  if [ "$(id -u)" = 0 ]; then
+    echo "setup: installing Debian packages: ${missing[*]}"
+    export DEBIAN_FRONTEND=noninteractive
+    apt-get install -y -q "${missing[@]}" >/dev/null 2>&1 || { apt-get update -q >/dev/null && apt-get install -y -q "${missing[@]}" >/dev/null; }
+  else
+    echo "setup: missing Debian packages: ${missing[*]}" >&2
+    echo "setup: as a non-root user, ask an administrator to run:  sudo apt-get install -y ${missing[*]}" >&2
+    echo "setup: then run this command again." >&2
+    exit 1
+  fi
+fi
+
+stamp=.venv/.installed
+want=$(cat pyproject.toml constraints.txt | sha256sum | cut -d' ' -f1)
+if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ]; then
+  exit 0
+fi
+[ -x .venv/bin/python ] || { echo "setup: creating .venv"; "$PYTHON" -m venv .venv; }
+echo "setup: installing pinned Python dependencies (constraints.txt)"
+.venv/bin/pip install -q -c constraints.txt torch==2.13.0
+.venv/bin/pip install -q -c constraints.txt -e ".[dev]"
+echo "$want" > "$stamp"
