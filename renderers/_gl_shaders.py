@@ -1,0 +1,121 @@
+"""GLSL sources for GLRenderer: the camera pass (rgb, z-depth, normal) and the UV-space pass."""
+
+MAX_LIGHTS = 32
+
+_SRGB = """
+vec3 srgb_to_linear(vec3 c) {
+    c = clamp(c, 0.0, 1.0);
+    return mix(pow(max((c + 0.055) / 1.055, vec3(1e-12)), vec3(2.4)), c / 12.92, lessThanEqual(c, vec3(0.04045)));
+}
+vec3 linear_to_srgb(vec3 c) {
+    c = clamp(c, 0.0, 1.0);
+    return mix(1.055 * pow(max(c, vec3(0.0031308)), vec3(1.0 / 2.4)) - 0.055, 12.92 * c, lessThanEqual(c, vec3(0.0031308)));
+}
+"""
+
+CAMERA_VS = """
+#version 330
+uniform mat4 cam_from_world;
+uniform mat4 clip_from_cam;
+in vec3 in_pos;
+in vec3 in_normal;
+in vec2 in_uv;
+in vec3 in_color;
+out vec3 v_world;
+out vec3 v_normal;
+out vec2 v_uv;
+out vec3 v_color;
+out float v_z;
+void main() {
+    vec4 pc = cam_from_world * vec4(in_pos, 1.0);
+    v_world = in_pos;
+    v_normal = in_normal;
+    v_uv = in_uv;
+    v_color = in_color;
+    v_z = pc.z;
+    gl_Position = clip_from_cam * pc;
+}
+"""
+
+CAMERA_FS = """
+#version 330
+#define MAX_LIGHTS %d
+uniform int shading;               // 0 unlit, 1 lambert, 2 emitter
+uniform int albedo_source;         // 0 texture, 1 vertex colours, 2 constant
+uniform vec3 base_color;           // sRGB
+uniform float emit_intensity;
+uniform sampler2D tex;
+uniform int n_lights;
+uniform vec4 light_pos[MAX_LIGHTS];   // xyz position; w: 0 directional, 1 point, 2 area
+uniform vec4 light_dir[MAX_LIGHTS];   // directional: direction of travel; area: emitting normal; w: area
+uniform vec4 light_val[MAX_LIGHTS];   // intensity / irradiance / radiance, linear RGB
+uniform vec3 env_radiance;            // linear RGB, constant environment
+in vec3 v_world;
+in vec3 v_normal;
+in vec2 v_uv;
+in vec3 v_color;
+in float v_z;
+layout(location = 0) out vec4 f_rgb;
+layout(location = 1) out float f_depth;
+layout(location = 2) out vec4 f_normal;
+%s
+void main() {
+    vec3 n = normalize(v_normal);
+    if (!gl_FrontFacing) n = -n;   // front_face is set so that gl_FrontFacing means "counter-clockwise seen from the camera"
+    vec3 albedo = albedo_source == 0 ? texture(tex, v_uv).rgb : (albedo_source == 1 ? v_color : base_color);
+    vec3 rgb;
+    if (shading == 0) {
+        rgb = clamp(albedo, 0.0, 1.0);
+    } else if (shading == 2) {
+        rgb = linear_to_srgb(srgb_to_linear(albedo) * emit_intensity);
+    } else {
+        vec3 E = vec3(0.0);
+        for (int i = 0; i < n_lights; ++i) {
+            vec3 l;
+            vec3 e;
+            if (light_pos[i].w == 0.0) {
+                l = -normalize(light_dir[i].xyz);
+                e = light_val[i].rgb;
+            } else {
+                vec3 d = light_pos[i].xyz - v_world;
+                float d2 = max(dot(d, d), 1e-12);
+                l = d * inversesqrt(d2);
+                e = light_val[i].rgb / d2;
+                if (light_pos[i].w == 2.0) e *= light_dir[i].w * max(0.0, dot(normalize(light_dir[i].xyz), -l));
+            }
+            E += e * max(0.0, dot(n, l));
+        }
+        vec3 a = srgb_to_linear(albedo);
+        rgb = linear_to_srgb(a / 3.14159265358979 * E + a * env_radiance);
+    }
+    f_rgb = vec4(rgb, 1.0);
+    f_depth = v_z;
+    f_normal = vec4(n, 1.0);
+}
+""" % (MAX_LIGHTS, _SRGB)
+
+UV_VS = """
+#version 330
+in vec3 in_pos;
+in vec3 in_normal;
+in vec2 in_uv;
+out vec3 v_world;
+out vec3 v_normal;
+void main() {
+    v_world = in_pos;
+    v_normal = in_normal;
+    gl_Position = vec4(in_uv * 2.0 - 1.0, 0.0, 1.0);
+}
+"""
+
+UV_FS = """
+#version 330
+in vec3 v_world;
+in vec3 v_normal;
+layout(location = 0) out vec4 f_pos;
+layout(location = 1) out vec4 f_normal;
+void main() {
+    f_pos = vec4(v_world, 1.0);
+    f_normal = vec4(normalize(v_normal), 1.0);
+}
+"""

@@ -1,0 +1,302 @@
+"""GLRenderer against the reference rasteriser and analytic answers; conventions, batching, leaks, errors."""
+import math
+
+import pytest
+import torch
+
+from renderers import Camera, GLRenderer, Light, Material, Mesh, RenderInputError, Scene
+from renderers import primitives as P
+from renderers.color import linear_to_srgb, srgb_to_linear
+from renderers.gl import count_live_gl_objects, projection_matrix
+from renderers.reference import rasterize, shade_unlit
+
+
+def _interior(mask: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
+    """Pixels of `mask` [H, W] whose 4-neighbours are in the mask and at a similar depth (no silhouette band)."""
+    m = torch.nn.functional.pad(mask, (1, 1, 1, 1))
+    d = torch.nn.functional.pad(depth, (1, 1, 1, 1))
+    ok = mask.clone()
+    for dy, dx in ((0, 1), (2, 1), (1, 0), (1, 2)):
+        nm = m[dy:dy + mask.shape[0], dx:dx + mask.shape[1]]
+        nd = d[dy:dy + mask.shape[0], dx:dx + mask.shape[1]]
+        ok &= nm & ((nd - depth).abs() < 0.05 * depth)
+    return ok
+
+
+def _psnr(a, b):
+    return -10 * math.log10(float(((a - b) ** 2).mean()) + 1e-20)
+
+
+def _plane(z=0.0, size=4.0, flip=False, **kw):
+    v, f, uv = P.grid_plane(size=(size, size), center=(0.0, 0.0, z))
+    return Mesh(v, f.flip(1) if flip else f, uv=uv, **kw)
+
+
+def test_depth_and_mask_match_reference(odd_camera, box_and_sphere_scene):
+    res = GLRenderer().render(box_and_sphere_scene, odd_camera)
+    verts = torch.cat([m.vertices for m in box_and_sphere_scene.meshes])
+    n0 = box_and_sphere_scene.meshes[0].vertices.shape[0]
+    faces = torch.cat([box_and_sphere_scene.meshes[0].faces, box_and_sphere_scene.meshes[1].faces + n0])
+    ref = rasterize(verts, faces, odd_camera)
+    rm, rd = ref["mask"][0], ref["depth"][0]
+    assert res.depth.dtype == torch.float32 and res.depth.shape == (48, 72) and res.rgb.shape == (48, 72, 3)
+    iou = (res.mask & rm).sum() / (res.mask | rm).sum()
+    assert iou >= 0.99
+    inner = _interior(rm, rd) & _interior(res.mask, res.depth)
+    assert inner.sum() > 200
+    rel = ((res.depth - rd).abs() / rd)[inner]
+    assert rel.max() <= 1e-4
+    assert (res.depth[~res.mask] == 0).all() and (res.normal[~res.mask] == 0).all()
+
+
+def test_unlit_texture_matches_reference(odd_camera, textured_sphere):
+    mesh = Mesh(textured_sphere.vertices, textured_sphere.faces, uv=textured_sphere.uv,
+                texture=textured_sphere.texture, material=Material.unlit())
+    res = GLRenderer().render(Scene([mesh], background=(0.1, 0.2, 0.3)), odd_camera)
+    ref = shade_unlit(mesh, odd_camera, background=(0.1, 0.2, 0.3))[0]
+    fr = rasterize(mesh.vertices, mesh.faces, odd_camera)
+    inner = _interior(fr["mask"][0], fr["depth"][0]) & res.mask
+    assert _psnr(res.rgb[inner], ref[inner]) >= 35
+    assert _psnr(res.rgb, ref) >= 25  # silhouette pixels included
+    bg = res.rgb[~res.mask & ~fr["mask"][0]]
+    torch.testing.assert_close(bg, torch.tensor([0.1, 0.2, 0.3]).expand(bg.shape[0], 3))
+
+
+def test_unlit_vertex_colors_and_constant(odd_camera):
+    v, f, _ = P.uv_sphere(rings=16, segments=32)
+    col = (v * 0.5 + 0.5).clamp(0, 1)
+    mesh = Mesh(v, f, vertex_colors=col, material=Material.unlit())
+    res = GLRenderer().render(Scene([mesh]), odd_camera)
+    fr = rasterize(v, f, odd_camera)
+    ref = shade_unlit(mesh, odd_camera, frags=fr)[0]
+    inner = _interior(fr["mask"][0], fr["depth"][0]) & res.mask
+    assert _psnr(res.rgb[inner], ref[inner]) >= 35
+    res = GLRenderer().render(Scene([Mesh(v, f, material=Material.unlit((0.25, 0.5, 1.0)))]), odd_camera)
+    torch.testing.assert_close(res.rgb[res.mask], torch.tensor([0.25, 0.5, 1.0]).expand(int(res.mask.sum()), 3))
+
+
+def test_vertices_land_where_gl_draws_them(odd_camera):
+    """Tiny camera-facing squares around points that project to known pixel centres light exactly those pixels."""
+    E = odd_camera.world_from_cam[0]
+    K = odd_camera.K[0]
+    targets = [(3, 2), (40, 7), (70, 45), (0, 47), (31, 21), (55, 30)]  # (u, v): corners, near (cx, cy)
+    verts, faces = [], []
+    for k, (u, v) in enumerate(targets):
+        z = 2.0 + 0.3 * k
+        x, y = (u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z
+        hx, hy = 0.3 * z / K[0, 0], 0.3 * z / K[1, 1]  # 0.3 pixel half-size
+        quad = torch.tensor([[x - hx, y - hy, z], [x + hx, y - hy, z], [x + hx, y + hy, z], [x - hx, y + hy, z]])
+        verts.append(quad @ E[:3, :3].T + E[:3, 3])
+        faces.append(torch.tensor([[0, 1, 2], [0, 2, 3]]) + 4 * k)
+        centre_world = torch.tensor([[x, y, z]]) @ E[:3, :3].T + E[:3, 3]
+        pix, pz = odd_camera.project(centre_world)
+        torch.testing.assert_close(pix[0, 0], torch.tensor([float(u), float(v)]), atol=1e-3, rtol=0)
+    res = GLRenderer().render(Scene([Mesh(torch.cat(verts), torch.cat(faces))]), odd_camera)
+    want = torch.zeros(48, 72, dtype=torch.bool)
+    for u, v in targets:
+        want[v, u] = True  # row v (0 = top), column u
+    assert torch.equal(res.mask, want)
+    for k, (u, v) in enumerate(targets):
+        assert abs(float(res.depth[v, u]) - (2.0 + 0.3 * k)) < 1e-5
+
+
+def test_projection_matrix_maps_pixel_centres():
+    K = torch.tensor([[50.0, 0.0, 10.3], [0.0, 40.0, 7.9], [0.0, 0.0, 1.0]])
+    P_ = projection_matrix(K, 24, 16, 0.5, 10.0)
+    X = torch.tensor([[(0 - 10.3) / 50 * 2, (0 - 7.9) / 40 * 2, 2.0, 1.0],        # pixel (0, 0) at z = 2
+                      [(23 - 10.3) / 50 * 0.5, (15 - 7.9) / 40 * 0.5, 0.5, 1.0],  # last pixel at near
+                      [0.0, 0.0, 10.0, 1.0]], dtype=torch.float64)                # far
+    c = X @ P_.T
+    ndc = c[:, :3] / c[:, 3:]
+    win_x, win_y = (ndc[:, 0] + 1) / 2 * 24, (ndc[:, 1] + 1) / 2 * 16
+    torch.testing.assert_close(win_x[:2], torch.tensor([0.5, 23.5], dtype=torch.float64), atol=1e-6, rtol=0)
+    torch.testing.assert_close(win_y[:2], torch.tensor([0.5, 15.5], dtype=torch.float64), atol=1e-6, rtol=0)
+    torch.testing.assert_close(ndc[1:, 2], torch.tensor([-1.0, 1.0], dtype=torch.float64))
+
+
+def _top_camera(W=32, H=24, height=3.0):
+    return Camera.look_at((0.0, 0.0, height), (0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0), fov_x_deg=40, width=W, height=H)
+
+
+def test_lambert_directional_light():
+    albedo = (0.6, 0.5, 0.4)
+    d = torch.tensor([0.3, -0.2, -1.0])
+    scene = Scene([_plane(material=Material.diffuse(albedo))], [Light.directional(d.tolist(), (2.0, 3.0, 4.0))])
+    res = GLRenderer().render(scene, _top_camera())
+    cos = float(-d[2] / d.norm())
+    want = linear_to_srgb(srgb_to_linear(torch.tensor(albedo)) / math.pi * torch.tensor([2.0, 3.0, 4.0]) * cos)
+    assert res.mask.all()
+    torch.testing.assert_close(res.rgb, want.expand(24, 32, 3), atol=2e-5, rtol=0)
+    torch.testing.assert_close(res.normal, torch.tensor([0.0, 0.0, 1.0]).expand(24, 32, 3))
+
+
+def test_lambert_point_light_at_known_distance():
+    albedo = (0.8, 0.8, 0.8)
+    lp = torch.tensor([0.4, -0.3, 1.5])
+    scene = Scene([_plane(material=Material.diffuse(albedo))], [Light.point(lp.tolist(), (5.0, 5.0, 5.0))])
+    cam = _top_camera()
+    res = GLRenderer().render(scene, cam)
+    origin, dirs = cam.pixel_rays()
+    pts = origin[0] + dirs[0] * (-origin[0, 2] / dirs[0, ..., 2])[..., None]  # ray hits on z = 0, [H, W, 3]
+    to_l = lp - pts
+    d2 = (to_l ** 2).sum(-1, keepdim=True)
+    E = 5.0 / d2 * (to_l[..., 2:] / d2.sqrt())
+    want = linear_to_srgb(srgb_to_linear(torch.tensor(albedo)) / math.pi * E)
+    torch.testing.assert_close(res.rgb, want, atol=1e-4, rtol=0)
+
+
+def test_environment_emitter_and_rough_materials_as_diffuse():
+    cam = _top_camera()
+    env = Scene([_plane(material=Material.diffuse((0.5, 0.5, 0.5)))], [Light.environment((0.3, 0.6, 0.9))])
+    want = linear_to_srgb(srgb_to_linear(torch.tensor(0.5)) * torch.tensor([0.3, 0.6, 0.9]))
+    torch.testing.assert_close(GLRenderer().render(env, cam).rgb, want.expand(24, 32, 3), atol=2e-5, rtol=0)
+    emit = Scene([_plane(material=Material.emitter((0.2, 0.4, 0.6), intensity=2.0))])
+    want = linear_to_srgb(srgb_to_linear(torch.tensor([0.2, 0.4, 0.6])) * 2.0)
+    torch.testing.assert_close(GLRenderer().render(emit, cam).rgb, want.expand(24, 32, 3), atol=2e-5, rtol=0)
+    light = [Light.directional((0.0, 0.0, -1.0))]
+    a = GLRenderer().render(Scene([_plane(material=Material.diffuse((1, 1, 1)))], light), cam)
+    b = GLRenderer().render(Scene([_plane(material=Material.rough_conductor())], light), cam)
+    torch.testing.assert_close(a.rgb, b.rgb)
+
+
+def test_both_windings_render_with_normals_toward_the_viewer():
+    cam_below = Camera.look_at((0.0, 0.0, -3.0), (0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0), fov_x_deg=40, width=32, height=24)
+    light = [Light.directional((0.0, 0.0, 1.0), (3.0, 3.0, 3.0))]  # shines up, onto the back side
+    for flip in (False, True):
+        for cam in (_top_camera(), cam_below):
+            res = GLRenderer().render(Scene([_plane(flip=flip)], light), cam)
+            assert res.mask.all()
+            toward = torch.tensor([0.0, 0.0, 1.0 if cam is not cam_below else -1.0])
+            torch.testing.assert_close(res.normal, toward.expand(24, 32, 3))
+            lit = cam is cam_below
+            assert (res.rgb > 0.1).all() == lit and (res.rgb == 0).all() == (not lit)
+
+
+def test_smooth_normals_of_a_sphere(odd_camera):
+    v, f, _ = P.uv_sphere(rings=48, segments=96)
+    res = GLRenderer().render(Scene([Mesh(v, f)]), odd_camera)
+    origin, dirs = odd_camera.pixel_rays()
+    pts = origin[0] + dirs[0] * (res.depth / (dirs[0] @ odd_camera.cam_from_world[0, 2, :3]))[..., None]
+    analytic = pts / pts.norm(dim=-1, keepdim=True)
+    cos = (res.normal * analytic).sum(-1)[res.mask]
+    assert cos.min() > 0.999
+    torch.testing.assert_close(res.normal.norm(dim=-1)[res.mask], torch.ones(int(res.mask.sum())))
+
+
+def test_batched_cameras_match_single_renders(textured_sphere):
+    cams = Camera.orbit(3, 3.5, width=24, height=20)
+    mesh = Mesh(textured_sphere.vertices, textured_sphere.faces, uv=textured_sphere.uv,
+                texture=textured_sphere.texture, material=Material.unlit())
+    scene = Scene([mesh], [Light.point((2.0, 0.0, 2.0))])
+    res = GLRenderer().render(scene, cams)
+    assert res.rgb.shape == (3, 20, 24, 3) and res.depth.shape == (3, 20, 24)
+    assert res.mask.shape == (3, 20, 24) and res.normal.shape == (3, 20, 24, 3)
+    for i in range(3):
+        one = GLRenderer().render(scene, cams[i])
+        assert torch.equal(one.rgb, res.rgb[i]) and torch.equal(one.depth, res.depth[i])
+
+
+def test_empty_scene_and_mesh_without_faces(odd_camera):
+    for scene in (Scene(background=(0.3, 0.2, 0.1)),
+                  Scene([Mesh(torch.rand(5, 3), torch.zeros(0, 3, dtype=torch.int64))], background=(0.3, 0.2, 0.1)),
+                  Scene([_plane(z=10.0)], background=(0.3, 0.2, 0.1))):  # plane behind the camera... above it
+        res = GLRenderer().render(scene, _top_camera())
+        assert not res.mask.any() and (res.depth == 0).all() and (res.normal == 0).all()
+        torch.testing.assert_close(res.rgb, torch.tensor([0.3, 0.2, 0.1]).expand(24, 32, 3))
+
+
+def test_one_texel_and_large_textures():
+    cam = _top_camera()
+    one = _plane(texture=torch.tensor([[[0.2, 0.7, 0.9]]]), material=Material.unlit())
+    torch.testing.assert_close(GLRenderer().render(Scene([one]), cam).rgb, torch.tensor([0.2, 0.7, 0.9]).expand(24, 32, 3))
+    h, w = 2048, 1536
+    yy, xx = torch.meshgrid(torch.linspace(0, 1, h), torch.linspace(0, 1, w), indexing="ij")
+    tex = torch.stack([xx, yy, 0.5 * (xx + yy)], -1)
+    big = _plane(size=2.0, texture=tex, material=Material.unlit())
+    res = GLRenderer().render(Scene([big]), cam)
+    ref = shade_unlit(big, cam)[0]
+    m = res.mask & _interior(res.mask, res.depth)
+    assert _psnr(res.rgb[m], ref[m]) >= 35
+    # orientation: v = 0 (texture row 0, green 0) is the plane's +y edge, which is the image top for this camera
+    assert res.rgb[m][:, 1].mean() > 0.3 and float(res.rgb[2, 16, 1]) < float(res.rgb[21, 16, 1])
+
+
+def test_no_gl_object_leak_over_1000_renders(textured_sphere):
+    renderer = GLRenderer()
+    v, f, uv = P.box()
+    scene = Scene([Mesh(v, f, uv=uv, texture=torch.rand(4, 4, 3), material=Material.unlit()),
+                   Mesh(v + 2.0, f, vertex_colors=torch.rand(v.shape[0], 3))], [Light.point((3.0, 3.0, 3.0))])
+    cams = [Camera.look_at((4.0, 1.0, 2.0), (0.0, 0.0, 0.0), width=4 + k, height=4) for k in range(6)]
+    for k in range(12):  # warm up: programs, every framebuffer size (more sizes than the cache keeps)
+        renderer.render(scene, cams[k % 6])
+    GLRenderer.rasterize_uv(scene.meshes[0], 8)
+    before = count_live_gl_objects()
+    for k in range(1000):
+        GLRenderer().render(scene, cams[k % 6])
+    GLRenderer.rasterize_uv(scene.meshes[0], 8)
+    assert count_live_gl_objects() == before
+    assert before["buffer"] < 10 and before["texture"] < 30
+
+
+def test_rasterize_uv_gives_surface_points_at_texel_centres():
+    mesh = _plane(size=4.0)  # uv = (x / 4 + 0.5, 0.5 - y / 4)
+    pos, nrm, mask = GLRenderer.rasterize_uv(mesh, (6, 8))
+    assert pos.shape == (6, 8, 3) and nrm.shape == (6, 8, 3) and mask.shape == (6, 8) and mask.all()
+    r, c = torch.meshgrid(torch.arange(6.0), torch.arange(8.0), indexing="ij")
+    u, v = (c + 0.5) / 8, (r + 0.5) / 6
+    want = torch.stack([(u - 0.5) * 4, (0.5 - v) * 4, torch.zeros_like(u)], -1)
+    torch.testing.assert_close(pos, want, atol=1e-5, rtol=0)
+    torch.testing.assert_close(nrm, torch.tensor([0.0, 0.0, 1.0]).expand(6, 8, 3))
+    half = Mesh(mesh.vertices, mesh.faces[:1], uv=mesh.uv)  # one triangle covers half the square
+    _, _, m = GLRenderer().rasterize_uv(half, 16)
+    assert 0.4 < m.float().mean() < 0.6
+
+
+def test_outputs_are_detached_float32(odd_camera):
+    v, f, _ = P.box()
+    res = GLRenderer().render(Scene([Mesh(v.clone().requires_grad_(True), f)]), odd_camera)
+    assert res.mask.dtype == torch.bool
+    for t in (res.rgb, res.depth, res.normal):
+        assert t.dtype == torch.float32 and not t.requires_grad
+
+
+def test_bad_input_raises():
+    cam = _top_camera()
+    with pytest.raises(RenderInputError):
+        GLRenderer().render("scene", cam)
+    with pytest.raises(RenderInputError):
+        GLRenderer().render(Scene(), "camera")
+    with pytest.raises(RenderInputError):
+        GLRenderer().render(Scene([_plane()], [Light.point((0, 0, 1))] * 40), cam)
+    with pytest.raises(RenderInputError):
+        GLRenderer(near=-1.0)
+    with pytest.raises(RenderInputError):
+        GLRenderer(near=2.0, far=1.0)
+    with pytest.raises(RenderInputError):
+        GLRenderer.rasterize_uv(Mesh(*P.box()[:2]), 8)  # no uv
+    with pytest.raises(RenderInputError):
+        GLRenderer.rasterize_uv(_plane(), (0, 4))
+    with pytest.raises(RenderInputError):
+        GLRenderer.rasterize_uv(_plane(), 4.5)
+    with pytest.raises(RenderInputError):
+        Mesh(torch.zeros(4, 2), torch.zeros(1, 3, dtype=torch.int64))
+    with pytest.raises(RenderInputError):
+        _plane(texture=torch.zeros(4, 4, 4))
+    with pytest.raises(RenderInputError):
+        Camera(torch.eye(3), torch.eye(4), 8, 8)  # cam_from_world must be [3, 4]
+
+
+def test_one_context_shared_and_robust_to_another_current_context():
+    import moderngl
+
+    from renderers.gl import gl_state
+    cam = _top_camera()
+    a = GLRenderer().render(Scene([_plane()], [Light.directional((0, 0, -1))]), cam)
+    st = gl_state()
+    other = moderngl.create_context(standalone=True, backend="egl", libgl="libGL.so.1", libegl="libEGL.so.1")
+    try:
+        b = GLRenderer().render(Scene([_plane()], [Light.directional((0, 0, -1))]), cam)
+    finally:
+        other.release()
+    assert gl_state() is st
+    assert torch.equal(a.rgb, b.rgb)
