@@ -1,0 +1,156 @@
+"""Camera utilities: VGGT's pose encoding <-> (cam_from_world, K), depth -> world points, Plücker rays.
+
+Conventions (OpenCV axes, `cam_from_world`, K in pixels with pixel centres at integer coordinates) are in
+../shared/CONVENTIONS.md. Quaternions stay inside this module; the public API passes rotation matrices.
+"""
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+
+def _check(name: str, t: Tensor, tail: tuple[int, ...]) -> None:
+    if not isinstance(t, Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
+    if t.dim() < len(tail) or tuple(t.shape[t.dim() - len(tail):]) != tail:
+        want = "[..., " + ", ".join(map(str, tail)) + "]"
+        raise ValueError(f"{name} must have shape {want}, got {list(t.shape)}")
+
+
+def _eps(dtype: torch.dtype) -> float:
+    return float(torch.finfo(dtype).tiny) if dtype.is_floating_point else 1e-12
+
+
+def _quat_to_rotation(q: Tensor) -> Tensor:
+    """XYZW quaternions [..., 4] (any norm) -> rotation matrices [..., 3, 3]."""
+    i, j, k, r = q.unbind(-1)
+    two_s = 2.0 / (q * q).sum(-1).clamp_min(_eps(q.dtype))
+    m = torch.stack((
+        1 - two_s * (j * j + k * k), two_s * (i * j - k * r), two_s * (i * k + j * r),
+        two_s * (i * j + k * r), 1 - two_s * (i * i + k * k), two_s * (j * k - i * r),
+        two_s * (i * k - j * r), two_s * (j * k + i * r), 1 - two_s * (i * i + j * j),
+    ), dim=-1)
+    return m.reshape(q.shape[:-1] + (3, 3))
+
+
+def _rotation_to_quat(m: Tensor) -> Tensor:
+    """Rotation matrices [..., 3, 3] -> XYZW quaternions [..., 4] with w >= 0 (the best-conditioned of the
+    four closed-form candidates, as pytorch3d and the VGGT release compute it)."""
+    m00, m01, m02, m10, m11, m12, m20, m21, m22 = m.reshape(m.shape[:-2] + (9,)).unbind(-1)
+    diag = torch.stack((1.0 + m00 + m11 + m22, 1.0 + m00 - m11 - m22,
+                        1.0 - m00 + m11 - m22, 1.0 - m00 - m11 + m22), dim=-1)
+    positive = diag > 0
+    q_abs = torch.where(positive, torch.sqrt(torch.where(positive, diag, torch.ones_like(diag))),
+                        torch.zeros_like(diag))
+    # candidate c is the quaternion (r, i, j, k) scaled by 2 * q_abs[c]
+    cand = torch.stack((
+        torch.stack((q_abs[..., 0] ** 2, m21 - m12, m02 - m20, m10 - m01), dim=-1),
+        torch.stack((m21 - m12, q_abs[..., 1] ** 2, m10 + m01, m02 + m20), dim=-1),
+        torch.stack((m02 - m20, m10 + m01, q_abs[..., 2] ** 2, m12 + m21), dim=-1),
+        torch.stack((m10 - m01, m20 + m02, m21 + m12, q_abs[..., 3] ** 2), dim=-1),
+    ), dim=-2)
+    cand = cand / (2.0 * q_abs[..., None].clamp_min(0.1))
+    best = q_abs.argmax(dim=-1)
+    rijk = torch.gather(cand, -2, best[..., None, None].expand(best.shape + (1, 4))).squeeze(-2)
+    xyzw = rijk[..., [1, 2, 3, 0]]
+    return torch.where(xyzw[..., 3:4] < 0, -xyzw, xyzw)
+
+
+def encode_pose(cam_from_world: Tensor, K: Tensor, image_hw: tuple[int, int]) -> Tensor:
+    """(cam_from_world [..., 3, 4], K [..., 3, 3]) -> VGGT pose encoding [..., 9]:
+    translation t (3), rotation quaternion XYZW (4), fov_h = 2 atan(H / 2 fy), fov_w = 2 atan(W / 2 fx).
+
+    The principal point is not encoded (decoding puts it at (W/2, H/2)). Keeps the input dtype.
+    Differentiable almost everywhere (the quaternion branch switches where two candidates tie).
+    """
+    _check("cam_from_world", cam_from_world, (3, 4))
+    _check("K", K, (3, 3))
+    height, width = image_hw
+    quat = _rotation_to_quat(cam_from_world[..., :3, :3])
+    fov_h = 2 * torch.atan((height / 2) / K[..., 1, 1])
+    fov_w = 2 * torch.atan((width / 2) / K[..., 0, 0])
+    lead = torch.broadcast_shapes(cam_from_world.shape[:-2], K.shape[:-2])
+    parts = (cam_from_world[..., :3, 3], quat, fov_h[..., None], fov_w[..., None])
+    return torch.cat([p.expand(lead + p.shape[-1:]) for p in parts], dim=-1)
+
+
+def decode_pose(pose_enc: Tensor, image_hw: tuple[int, int]) -> tuple[Tensor, Tensor]:
+    """VGGT pose encoding [..., 9] -> (cam_from_world [..., 3, 4], K [..., 3, 3]).
+
+    K = [[fx, 0, W/2], [0, fy, H/2], [0, 0, 1]] with fx = (W/2) / tan(fov_w/2), fy likewise, exactly as the
+    release. The quaternion need not be unit (it is normalised). Differentiable; keeps the input dtype.
+    """
+    _check("pose_enc", pose_enc, (9,))
+    height, width = image_hw
+    t, quat, fov_h, fov_w = pose_enc[..., :3], pose_enc[..., 3:7], pose_enc[..., 7], pose_enc[..., 8]
+    cam_from_world = torch.cat((_quat_to_rotation(quat), t[..., None]), dim=-1)
+    tiny = _eps(pose_enc.dtype)
+    fy = (height / 2.0) / torch.tan(fov_h / 2.0).clamp_min(tiny)
+    fx = (width / 2.0) / torch.tan(fov_w / 2.0).clamp_min(tiny)
+    zero, one = torch.zeros_like(fx), torch.ones_like(fx)
+    K = torch.stack((fx, zero, zero + width / 2, zero, fy, zero + height / 2, zero, zero, one), dim=-1)
+    return cam_from_world, K.reshape(fx.shape + (3, 3))
+
+
+def world_from_cam(cam_from_world: Tensor) -> Tensor:
+    """Inverse of a rigid transform: [..., 3, 4] -> [..., 3, 4]. Differentiable."""
+    _check("cam_from_world", cam_from_world, (3, 4))
+    r_t = cam_from_world[..., :3, :3].transpose(-1, -2)
+    return torch.cat((r_t, -(r_t @ cam_from_world[..., :3, 3:])), dim=-1)
+
+
+def pixel_grid(height: int, width: int, dtype=torch.float32, device=None) -> Tensor:
+    """Pixel centres (u, v), u = column, v = row, integers: [H, W, 2]."""
+    v, u = torch.meshgrid(torch.arange(height, dtype=dtype, device=device),
+                          torch.arange(width, dtype=dtype, device=device), indexing="ij")
+    return torch.stack((u, v), dim=-1)
+
+
+def _unit_rays_cam(K: Tensor, height: int, width: int) -> Tensor:
+    """K [..., 3, 3] -> K^-1 [u, v, 1] per pixel: [..., H, W, 3] (z = 1)."""
+    uv = pixel_grid(height, width, K.dtype, K.device)
+    fx, fy = K[..., 0, 0, None, None], K[..., 1, 1, None, None]
+    cx, cy = K[..., 0, 2, None, None], K[..., 1, 2, None, None]
+    skew = K[..., 0, 1, None, None]
+    y = (uv[..., 1] - cy) / fy
+    x = (uv[..., 0] - cx - skew * y) / fx
+    return torch.stack((x, y, torch.ones_like(x)), dim=-1)
+
+
+def depth_to_world_points(depth: Tensor, K: Tensor, cam_from_world: Tensor) -> Tensor:
+    """Unproject z-depth to world points: X_world = R^T (z K^-1 [u, v, 1] - t), pixel centres at integers.
+
+    depth: [..., H, W] or [..., H, W, 1] (the model's output), where `...` are K's leading dims;
+    K: [..., 3, 3]; cam_from_world: [..., 3, 4] -> [..., H, W, 3]. Differentiable in all inputs.
+    """
+    _check("K", K, (3, 3))
+    _check("cam_from_world", cam_from_world, (3, 4))
+    lead = K.dim() - 2
+    if depth.dim() == lead + 3 and depth.shape[-1] == 1:
+        depth = depth[..., 0]
+    if depth.dim() != lead + 2:
+        raise ValueError(f"depth must have shape [..., H, W] or [..., H, W, 1] with the leading dims of K "
+                         f"{list(K.shape[:-2])}, got {list(depth.shape)}")
+    height, width = depth.shape[-2:]
+    cam = _unit_rays_cam(K, height, width) * depth[..., None]
+    pose = world_from_cam(cam_from_world)
+    rot, origin = pose[..., None, None, :3, :3], pose[..., None, None, :3, 3]
+    return (rot @ cam[..., None])[..., 0] + origin
+
+
+def plucker_rays(K: Tensor, cam_from_world: Tensor, height: int, width: int) -> Tensor:
+    """Plücker coordinates of every pixel's ray in the world frame: [..., 6, H, W].
+
+    Channels 0-2: the unit direction d through the pixel centre (u, v integers, OpenCV K);
+    channels 3-5: the moment o x d with o the camera centre. K [..., 3, 3], cam_from_world [..., 3, 4]
+    (leading dims broadcast). Differentiable in K and cam_from_world.
+    """
+    _check("K", K, (3, 3))
+    _check("cam_from_world", cam_from_world, (3, 4))
+    dirs_cam = _unit_rays_cam(K, height, width)  # [..., H, W, 3]
+    pose = world_from_cam(cam_from_world)
+    rot, origin = pose[..., None, None, :3, :3], pose[..., None, None, :3, 3]
+    d = (rot @ dirs_cam[..., None])[..., 0]
+    d = d / d.norm(dim=-1, keepdim=True).clamp_min(_eps(d.dtype) ** 0.5)
+    moment = torch.linalg.cross(origin.expand_as(d), d, dim=-1)
+    return torch.cat((d, moment), dim=-1).movedim(-1, -3)

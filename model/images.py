@@ -1,0 +1,150 @@
+"""Image preprocessing identical to the VGGT release's `load_and_preprocess_images` ("crop" and "pad" modes),
+on decoded images (tensors or PIL-like images); the bicubic resize reproduces PIL's 8-bit arithmetic exactly."""
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+TARGET_SIZE = 518
+_PRECISION_BITS = 22  # PIL's fixed-point precision for 8-bit resampling (32 - 8 - 2)
+
+
+def _bicubic(x: Tensor) -> Tensor:
+    """PIL's bicubic kernel (a = -0.5)."""
+    a = -0.5
+    x = x.abs()
+    near = ((a + 2.0) * x - (a + 3.0)) * x * x + 1
+    far = (((x - 5) * x + 8) * x - 4) * a
+    return torch.where(x < 1.0, near, torch.where(x < 2.0, far, torch.zeros_like(x)))
+
+
+def _resample_weights(in_size: int, out_size: int) -> Tensor:
+    """PIL's fixed-point bicubic weights mapping in_size samples to out_size: int64 [out_size, in_size]."""
+    scale = in_size / out_size
+    filterscale = max(scale, 1.0)
+    support = 2.0 * filterscale
+    weights = torch.zeros(out_size, in_size, dtype=torch.float64)
+    for i in range(out_size):
+        center = (i + 0.5) * scale
+        lo = max(int(center - support + 0.5), 0)
+        hi = min(int(center + support + 0.5), in_size)
+        taps = torch.arange(lo, hi, dtype=torch.float64)
+        w = _bicubic((taps - center + 0.5) * (1.0 / filterscale))
+        total = float(w.sum())
+        weights[i, lo:hi] = w / total if total != 0.0 else w
+    one = float(1 << _PRECISION_BITS)
+    # C's (int) truncates toward zero after adding +-0.5: rounding half away from zero
+    return torch.where(weights < 0, torch.trunc(weights * one - 0.5), torch.trunc(weights * one + 0.5)).long()
+
+
+def _resample_axis(img: Tensor, weights: Tensor, dim: int) -> Tensor:
+    """One 8-bit separable pass along `dim` of a uint8 image, clipped and shifted as PIL does."""
+    x = img.long().movedim(dim, -1)
+    acc = x @ weights.t() + (1 << (_PRECISION_BITS - 1))
+    out = torch.clamp(acc >> _PRECISION_BITS, 0, 255).to(torch.uint8)
+    return out.movedim(-1, dim)
+
+
+def resize_bicubic_uint8(img: Tensor, height: int, width: int) -> Tensor:
+    """PIL `Image.resize((width, height), BICUBIC)` of a uint8 image [H, W, C], bit for bit -> [height, width, C]."""
+    h, w = img.shape[:2]
+    if (h, w) == (height, width):
+        return img.clone()
+    if w != width:
+        img = _resample_axis(img, _resample_weights(w, width), 1)
+    if h != height:
+        img = _resample_axis(img, _resample_weights(h, height), 0)
+    return img
+
+
+def _composite_on_white(rgba: Tensor) -> Tensor:
+    """PIL `alpha_composite(white, img)` for uint8 [H, W, 4] -> [H, W, 3], PIL's integer rounding."""
+    c = rgba[..., :3].long()
+    a = rgba[..., 3:].long()
+    tmp = 128 * (c * a + 255 * (255 - a)) + (0x80 << 7)
+    out = (((tmp >> 8) + tmp) >> 8) >> 7
+    return torch.where(a == 0, torch.full_like(c, 255), out).to(torch.uint8)
+
+
+def to_rgb_uint8(image) -> Tensor:
+    """A decoded image as uint8 RGB [H, W, 3], as the release converts it with PIL.
+
+    Accepts a PIL-like image (an RGBA one is composited on white, any other mode converted to RGB), or a
+    tensor [H, W] / [H, W, C] (C = 1 grey, 2 grey+alpha (alpha dropped, as PIL's LA -> RGB), 3 RGB,
+    4 RGBA on white), uint8 or float in [0, 1] (rounded to 8 bits, as a PNG would store it).
+    """
+    if hasattr(image, "mode") and hasattr(image, "tobytes") and hasattr(image, "convert"):
+        if image.mode != "RGBA":
+            image = image.convert("RGB")
+        w, h = image.size
+        data = torch.frombuffer(bytearray(image.tobytes()), dtype=torch.uint8)
+        t = data.reshape(h, w, len(image.mode))
+    else:
+        t = torch.as_tensor(image)
+    if t.dim() == 2:
+        t = t[..., None]
+    if t.dim() != 3 or t.shape[-1] not in (1, 2, 3, 4) or t.shape[0] < 1 or t.shape[1] < 1:
+        raise ValueError(f"image must have shape [H, W] or [H, W, C] with C in 1..4 (channels last), "
+                         f"got {list(t.shape)}")
+    if t.is_floating_point():
+        t = (t.clamp(0, 1) * 255).round().to(torch.uint8)
+    elif t.dtype != torch.uint8:
+        raise ValueError(f"integer images must be uint8, got {t.dtype}")
+    channels = t.shape[-1]
+    if channels == 4:
+        return _composite_on_white(t)
+    if channels == 3:
+        return t
+    return t[..., :1].expand(-1, -1, 3).contiguous()
+
+
+def _pad_white(img: Tensor, height: int, width: int) -> Tensor:
+    dh, dw = height - img.shape[1], width - img.shape[2]
+    if dh <= 0 and dw <= 0:
+        return img
+    top, left = dh // 2, dw // 2
+    return F.pad(img, (left, dw - left, top, dh - top), value=1.0)
+
+
+def preprocess_image(image, mode: str = "crop") -> Tensor:
+    """One decoded image -> [3, H, W] float32 in [0, 1], as the release's loader.
+
+    "crop": width 518, height round(h * 518 / w / 14) * 14, centre-cropped to 518 if taller.
+    "pad": the longer side 518, the other rounded to a multiple of 14, padded with white to 518 x 518.
+    Not differentiable (8-bit arithmetic).
+    """
+    if mode not in ("crop", "pad"):
+        raise ValueError(f"mode must be 'crop' or 'pad', got {mode!r}")
+    rgb = to_rgb_uint8(image)
+    h, w = rgb.shape[:2]
+    if mode == "pad" and h > w:
+        new_h, new_w = TARGET_SIZE, round(w * (TARGET_SIZE / h) / 14) * 14
+    else:
+        new_w, new_h = TARGET_SIZE, round(h * (TARGET_SIZE / w) / 14) * 14
+    if new_h < 1 or new_w < 1:
+        raise ValueError(f"image of {w}x{h} pixels is too elongated: it would resize to {new_w}x{new_h}")
+    out = resize_bicubic_uint8(rgb, new_h, new_w).permute(2, 0, 1).float() / 255.0
+    if mode == "crop" and new_h > TARGET_SIZE:
+        top = (new_h - TARGET_SIZE) // 2
+        out = out[:, top:top + TARGET_SIZE]
+    if mode == "pad":
+        out = _pad_white(out, TARGET_SIZE, TARGET_SIZE)
+    return out
+
+
+def preprocess_images(images, mode: str = "crop") -> Tensor:
+    """A sequence of decoded images (see `to_rgb_uint8`) -> [S, 3, H, W] float32 in [0, 1], ready for VGGT.
+
+    Frames of different sizes are padded with white (centred) to the largest height and width, as the
+    release does. File decoding is the caller's (e.g. `PIL.Image.open`); this package reads no image files.
+    """
+    images = list(images)
+    if not images:
+        raise ValueError("preprocess_images needs at least one image")
+    frames = [preprocess_image(im, mode) for im in images]
+    height = max(f.shape[1] for f in frames)
+    width = max(f.shape[2] for f in frames)
+    return torch.stack([_pad_white(f, height, width) for f in frames])

@@ -1,0 +1,119 @@
+"""Transformer building blocks shared by the backbone and the heads: attention, MLP, LayerScale, 2D RoPE."""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+
+class Mlp(nn.Module):
+    """Linear -> GELU -> Linear."""
+
+    def __init__(self, in_features: int, hidden_features: int | None = None, out_features: int | None = None,
+                 bias: bool = True) -> None:
+        super().__init__()
+        self.fc1 = nn.Linear(in_features, hidden_features or in_features, bias=bias)
+        self.act = nn.GELU()
+        self.fc2 = nn.Linear(hidden_features or in_features, out_features or in_features, bias=bias)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.fc2(self.act(self.fc1(x)))
+
+
+class LayerScale(nn.Module):
+    """Per-channel learned scale of a residual branch."""
+
+    def __init__(self, dim: int, init_values: float) -> None:
+        super().__init__()
+        self.gamma = nn.Parameter(torch.full((dim,), float(init_values)))
+
+    def forward(self, x: Tensor) -> Tensor:
+        return x * self.gamma
+
+
+class Rope2D:
+    """2D rotary embedding: the first half of each head's channels rotates with the patch row, the second
+    half with the patch column, each with frequencies `base ** (-2i / (head_dim / 2))`.
+
+    `tables(positions, head_dim)` turns integer positions [P, 2] (row, col) into (cos, sin) [P, head_dim];
+    `apply(x, cos, sin)` rotates x [..., N, head_dim] where N is a multiple of P (frames repeat).
+    """
+
+    def __init__(self, base: float = 100.0) -> None:
+        self.base = float(base)
+
+    def tables(self, positions: Tensor, head_dim: int, dtype: torch.dtype = torch.float32) -> tuple[Tensor, Tensor]:
+        half = head_dim // 2
+        exponents = torch.arange(0, half, 2, device=positions.device).float() / half
+        inv_freq = 1.0 / (self.base ** exponents)
+        # angles per integer position, computed in fp32 then cast (as the release does)
+        n = int(positions.max()) + 1
+        angles = torch.outer(torch.arange(n, device=positions.device, dtype=torch.float32), inv_freq).to(dtype)
+        angles = torch.cat((angles, angles), dim=-1)
+        cos_table, sin_table = angles.cos().to(dtype), angles.sin().to(dtype)
+        rows, cols = positions[:, 0], positions[:, 1]
+        cos = torch.cat((cos_table[rows], cos_table[cols]), dim=-1)
+        sin = torch.cat((sin_table[rows], sin_table[cols]), dim=-1)
+        return cos, sin
+
+    @staticmethod
+    def apply(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
+        *lead, n, d = x.shape
+        p = cos.shape[0]
+        x = x.reshape(*lead, n // p, p, d)
+        q = d // 4  # rotate-half within each of the two (row, col) halves
+        a, b, c, e = x.split(q, dim=-1)
+        rotated = torch.cat((-b, a, -e, c), dim=-1)
+        return (x * cos.to(x.dtype) + rotated * sin.to(x.dtype)).reshape(*lead, n, d)
+
+
+class Attention(nn.Module):
+    """Multi-head self-attention through `F.scaled_dot_product_attention`, optional qk-norm and 2D RoPE."""
+
+    def __init__(self, dim: int, num_heads: int, qkv_bias: bool = True, proj_bias: bool = True,
+                 qk_norm: bool = False, norm_eps: float = 1e-5) -> None:
+        super().__init__()
+        self.num_heads = num_heads
+        self.head_dim = dim // num_heads
+        self.qkv = nn.Linear(dim, dim * 3, bias=qkv_bias)
+        self.q_norm = nn.LayerNorm(self.head_dim, eps=norm_eps) if qk_norm else nn.Identity()
+        self.k_norm = nn.LayerNorm(self.head_dim, eps=norm_eps) if qk_norm else nn.Identity()
+        self.proj = nn.Linear(dim, dim, bias=proj_bias)
+
+    def forward(self, x: Tensor, rope: tuple[Tensor, Tensor] | None = None) -> Tensor:
+        b, n, c = x.shape
+        q, k, v = self.qkv(x).reshape(b, n, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4).unbind(0)
+        q, k = self.q_norm(q), self.k_norm(k)
+        if rope is not None:
+            q, k = Rope2D.apply(q, *rope), Rope2D.apply(k, *rope)
+        x = F.scaled_dot_product_attention(q, k, v)
+        return self.proj(x.transpose(1, 2).reshape(b, n, c))
+
+
+class Block(nn.Module):
+    """Pre-norm transformer block: x + ls1(attn(norm1(x))), then x + ls2(mlp(norm2(x)))."""
+
+    def __init__(self, dim: int, num_heads: int, mlp_ratio: float = 4.0, init_values: float | None = None,
+                 qk_norm: bool = False, norm_eps: float = 1e-5) -> None:
+        super().__init__()
+        self.norm1 = nn.LayerNorm(dim, eps=norm_eps)
+        self.attn = Attention(dim, num_heads, qk_norm=qk_norm)
+        self.ls1 = LayerScale(dim, init_values) if init_values else nn.Identity()
+        self.norm2 = nn.LayerNorm(dim, eps=norm_eps)
+        self.mlp = Mlp(dim, int(dim * mlp_ratio))
+        self.ls2 = LayerScale(dim, init_values) if init_values else nn.Identity()
+
+    def forward(self, x: Tensor, rope: tuple[Tensor, Tensor] | None = None) -> Tensor:
+        x = x + self.ls1(self.attn(self.norm1(x), rope=rope))
+        return x + self.ls2(self.mlp(self.norm2(x)))
+
+
+class ConvPatchEmbed(nn.Module):
+    """Patches as one strided convolution: [N, 3, H, W] -> [N, (H/p)*(W/p), dim]."""
+
+    def __init__(self, patch_size: int, dim: int, in_chans: int = 3) -> None:
+        super().__init__()
+        self.proj = nn.Conv2d(in_chans, dim, kernel_size=patch_size, stride=patch_size)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.proj(x).flatten(2).transpose(1, 2)

@@ -1,0 +1,208 @@
+"""`VGGTNVS`: VGGT plus a generative head; target cameras enter as Plücker-ray frames of the same transformer."""
+from __future__ import annotations
+
+import os
+
+import torch
+from torch import Tensor, nn
+
+from .aggregator import IMAGE_MEAN, IMAGE_STD
+from .cameras import plucker_rays
+from .config import VGGTConfig
+from .dpt_head import DPTHead
+from .vggt import VGGT
+from .weights import WeightsError, compare_state_dict, find_weights, read_state_dict
+
+NEW_PREFIX = "nvs."  # every parameter VGGT lacks lives under this prefix
+
+
+def target_rays(K: Tensor, cam_from_world: Tensor, height: int, width: int) -> Tensor:
+    """Ray maps of target cameras for `VGGTNVS`: K [B, T, 3, 3], cam_from_world [B, T, 3, 4] relative to the
+    first source camera at VGGT's scale (CONVENTIONS.md) -> [B, T, 6, H, W] (unit direction, moment)."""
+    return plucker_rays(K, cam_from_world, height, width)
+
+
+class VGGTNVS(VGGT):
+    """VGGT with novel-view synthesis (the VGGT paper's NVS design).
+
+    Each target camera is a Plücker ray map [6, H, W] embedded by a patch convolution (`nvs.ray_embed`, the
+    aggregator's patch size) into patch tokens; with the camera and register tokens of the aggregator's
+    "other frames" plus a learned offset (`nvs.camera_token`, `nvs.register_token`) it joins the source frames
+    as an extra frame of the same alternating frame / global attention. Global attention is joint: sources
+    attend to targets too, so with targets the source outputs are not those of VGGT alone; with T = 0 they
+    are exactly VGGT's. An RGB head (`nvs.rgb_head`: a DPT feature head, then `nvs.rgb_out`: conv, ReLU, conv,
+    sigmoid) reads the target frames; the shared depth head gives their depth and confidence.
+
+    Weights: `load_state_dict` takes a VGGT state dict of the same config (every VGGT key strictly into the
+    shared part; the `nvs.*` parameters keep their initialisation and are reported as missing keys) or a full
+    VGGTNVS state dict (strict). New parameters are initialised as: ray_embed and the RGB head with PyTorch's
+    default (Kaiming-uniform) init, the token offsets with zeros.
+    """
+
+    def __init__(self, config: VGGTConfig | str | None = None, **overrides) -> None:
+        super().__init__(config, **overrides)
+        c = self.config
+        self.nvs = nn.Module()
+        self.nvs.ray_embed = nn.Conv2d(6, c.embed_dim, kernel_size=c.patch_size, stride=c.patch_size)
+        self.nvs.camera_token = nn.Parameter(torch.zeros(1, 1, 1, c.embed_dim))
+        self.nvs.register_token = nn.Parameter(torch.zeros(1, 1, c.num_register_tokens, c.embed_dim))
+        self.nvs.rgb_head = DPTHead(2 * c.embed_dim, patch_size=c.patch_size, features=c.dpt_features,
+                                    out_channels=c.dpt_out_channels, layers=c.dpt_layers,
+                                    chunk_frames=c.dpt_chunk_frames, feature_only=True)
+        f = c.dpt_features
+        self.nvs.rgb_out = nn.Sequential(nn.Conv2d(f, f // 2, 3, padding=1), nn.ReLU(), nn.Conv2d(f // 2, 3, 1))
+
+    # ------------------------------------------------------------------ weights
+
+    @classmethod
+    def from_vggt(cls, vggt: VGGT) -> "VGGTNVS":
+        """A VGGTNVS of `vggt`'s config holding its weights (copied); new parameters initialised."""
+        model = cls(vggt.config)
+        model.load_state_dict(vggt.state_dict())
+        return model
+
+    @classmethod
+    def from_pretrained(cls, path: str | os.PathLike, config: VGGTConfig | str | None = None,
+                        device: str | torch.device = "cpu") -> "VGGTNVS":
+        """Load a local VGGT or VGGTNVS checkpoint (formats as `VGGT.from_pretrained`); eval mode, fp32."""
+        weights_file, file_config = find_weights(path)
+        if config is None:
+            known = set(VGGTConfig.__dataclass_fields__)
+            config = VGGTConfig().replace(**{k: v for k, v in file_config.items() if k in known})
+        state_dict = {k: v.float() if v.is_floating_point() else v for k, v in read_state_dict(weights_file).items()}
+        model = cls(config)
+        try:
+            model.load_state_dict(state_dict)
+        except WeightsError as exc:
+            raise WeightsError(f"{weights_file}: {exc}") from None
+        return model.to(device).eval()
+
+    def shared_keys(self) -> list[str]:
+        """The state-dict keys VGGT of this config has (everything not under `nvs.`)."""
+        return [k for k in self.state_dict() if not k.startswith(NEW_PREFIX)]
+
+    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        """A VGGT state dict (strictly into the shared part) or a VGGTNVS one (strictly into all). Returns
+        nn.Module's (missing_keys, unexpected_keys): with a VGGT state dict, missing_keys are the `nvs.*` keys,
+        which keep their current values. Raises WeightsError naming the first bad key otherwise."""
+        expected = self._expected_shapes()
+        if strict:
+            if not any(str(k).startswith(NEW_PREFIX) for k in state_dict):
+                expected = {k: v for k, v in expected.items() if not k.startswith(NEW_PREFIX)}
+            problem = compare_state_dict(state_dict, expected)
+            if problem:
+                raise WeightsError(f"state dict fits neither VGGT nor VGGTNVS of this config: {problem}")
+        return nn.Module.load_state_dict(self, state_dict, strict=False, assign=assign)
+
+    def freeze_aggregator(self, frozen: bool = True) -> None:
+        """Stop (or restart) gradients to the shared aggregator; the `nvs.*` token parameters stay trainable."""
+        for p in self.aggregator.parameters():
+            p.requires_grad_(not frozen)
+
+    # ------------------------------------------------------------------ forward
+
+    def _aggregate(self, images: Tensor, rays: Tensor | None, keep: set[int],
+                   store_dtype: torch.dtype | None) -> list[Tensor | None]:
+        """The aggregator's forward with T ray frames after the S image frames: per layer [B, S+T, P, 2C]."""
+        agg = self.aggregator
+        b, s, _, h, w = images.shape
+        t = 0 if rays is None else rays.shape[1]
+        mean = torch.tensor(IMAGE_MEAN, device=images.device, dtype=images.dtype).view(1, 1, 3, 1, 1)
+        std = torch.tensor(IMAGE_STD, device=images.device, dtype=images.dtype).view(1, 1, 3, 1, 1)
+        patches = agg.patch_embed(((images - mean) / std).reshape(b * s, 3, h, w))  # [B*S, N, C]
+        c = patches.shape[-1]
+        patches = patches.reshape(b, s, -1, c)
+
+        def special(token: Tensor, offset: Tensor) -> Tensor:  # [1, 2, X, C] -> [B, S+T, X, C]
+            parts = [token[:, :1].expand(b, 1, -1, -1), token[:, 1:].expand(b, s - 1, -1, -1)]
+            if t:
+                parts.append((token[:, 1:] + offset).expand(b, t, -1, -1))
+            return torch.cat(parts, dim=1)
+
+        if t:
+            ray_patches = self.nvs.ray_embed(rays.to(patches.dtype).reshape(b * t, 6, h, w))
+            patches = torch.cat((patches, ray_patches.flatten(2).transpose(1, 2).reshape(b, t, -1, c)), dim=1)
+        n = s + t
+        tokens = torch.cat((special(agg.camera_token, self.nvs.camera_token).to(patches.dtype),
+                            special(agg.register_token, self.nvs.register_token).to(patches.dtype),
+                            patches), dim=2)
+        p = tokens.shape[2]
+        rope = agg._rope_tables(h // agg.patch_size, w // agg.patch_size, images.device)
+        outputs: list[Tensor | None] = []
+        for layer in range(agg.depth):
+            tokens = agg._run(agg.frame_blocks[layer], tokens.reshape(b * n, p, c), rope)
+            frame_out = tokens.reshape(b, n, p, c)
+            tokens = agg._run(agg.global_blocks[layer], tokens.reshape(b, n * p, c), rope)
+            global_out = tokens.reshape(b, n, p, c)
+            if layer in keep:
+                dtype = store_dtype or tokens.dtype
+                outputs.append(torch.cat((frame_out.to(dtype), global_out.to(dtype)), dim=-1))
+            else:
+                outputs.append(None)
+        return outputs
+
+    def _check_rays(self, images: Tensor, rays: Tensor | None) -> Tensor | None:
+        if rays is None:
+            return None
+        if rays.dim() == 4:
+            rays = rays[None]
+        b, _, _, h, w = images.shape
+        if rays.dim() != 5 or rays.shape[0] != b or rays.shape[2] != 6 or rays.shape[3:] != (h, w):
+            raise ValueError(f"target_rays must have shape [B={b}, T, 6, H={h}, W={w}] (see model.nvs.target_rays), "
+                             f"got {list(rays.shape)}")
+        return rays if rays.shape[1] else None
+
+    def forward(self, images: Tensor, target_rays: Tensor | None = None, query_points: Tensor | None = None) -> dict:
+        """images [S, 3, H, W] or [B, S, 3, H, W] in [0, 1]; target_rays [B, T, 6, H, W] (see `target_rays`).
+
+        Returns VGGT's outputs for the source frames (pose_enc [B, S, 9], pose_enc_list, depth [B, S, H, W, 1],
+        depth_conf, world_points, world_points_conf, tracks with query_points) and, with targets,
+        - rgb [B, T, 3, H, W] in (0, 1) (channels-first, as model tensors are),
+        - target_depth [B, T, H, W, 1] and target_depth_conf [B, T, H, W] in the target cameras' frames.
+        Differentiable with respect to images, target_rays and all trainable parameters. Heads run in fp32;
+        on CUDA the aggregator runs in bf16 autocast, as VGGT.
+        """
+        images, query_points = self._check_inputs(images, query_points)
+        rays = self._check_rays(images, target_rays)
+        c = self.config
+        s = images.shape[1]
+        keep = {c.depth - 1} | set(c.dpt_layers)
+        if images.device.type == "cuda" and self.cuda_autocast:
+            amp = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+            with torch.autocast("cuda", dtype=amp):
+                layers = self._aggregate(images, rays, keep, amp)
+        else:
+            layers = self._aggregate(images, rays, keep, None)
+        start = self.aggregator.patch_start_idx
+        src = [None if x is None else x[:, :s] for x in layers]
+        out: dict = {}
+        with torch.autocast(images.device.type, enabled=False):
+            images32 = images.float()
+            if self.camera_head is not None:
+                out["pose_enc_list"] = self.camera_head(src[-1].float(), c.camera_iterations)
+                out["pose_enc"] = out["pose_enc_list"][-1]
+            if self.point_head is not None:
+                out["world_points"], out["world_points_conf"] = self.point_head(src, images32, start)
+            if self.track_head is not None and query_points is not None:
+                tracks, out["vis"], out["conf"] = self.track_head(src, images32, start, query_points)
+                out["track"] = tracks[-1]
+            if rays is None:
+                if self.depth_head is not None:
+                    out["depth"], out["depth_conf"] = self.depth_head(src, images32, start)
+            else:
+                tgt = [None if x is None else x[:, s:] for x in layers]
+                # the dense heads read only the frames' shape from `images`
+                frames = torch.cat((images32, images32.new_zeros(rays.shape[0], rays.shape[1], 3, *rays.shape[3:])),
+                                   dim=1)
+                if self.depth_head is not None:
+                    depth, conf = self.depth_head(layers, frames, start)
+                    out["depth"], out["depth_conf"] = depth[:, :s], conf[:, :s]
+                    out["target_depth"], out["target_depth_conf"] = depth[:, s:], conf[:, s:]
+                feats = self.nvs.rgb_head(tgt, frames[:, s:], start)  # [B, T, F, H, W]
+                b, t = feats.shape[:2]
+                logits = self.nvs.rgb_out(feats.flatten(0, 1))
+                out["rgb"] = torch.sigmoid(logits).reshape(b, t, 3, *logits.shape[-2:])
+        if not self.training:
+            out["images"] = images
+        return out
+
