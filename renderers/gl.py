@@ -12,20 +12,17 @@ Conventions (../shared/CONVENTIONS.md), as implemented here:
   near = max(0.99 * min z, 1e-4 * far) (geometry closer than that is clipped). Pass `near` / `far` to fix them.
   The 24-bit depth buffer only resolves visibility; `depth` is the fragment's camera-space z in an R32F target.
 - Textures: rows uploaded in image order, so texture row 0 is v = 0 (v down, glTF); bilinear, no mipmaps,
-  wrap = repeat, values filtered as stored (sRGB).
+  wrap = clamp to edge (as the Mitsuba backend), values filtered as stored (sRGB).
 """
 from __future__ import annotations
 
 import ctypes
 import os
 from collections import OrderedDict
-from typing import Sequence
-
 import moderngl
 import numpy as np
 import torch
 
-from ._checks import as_tensor, check_shape
 from ._gl_shaders import CAMERA_FS, CAMERA_VS, MAX_LIGHTS, UV_FS, UV_VS
 from .camera import Camera
 from .errors import RenderInputError
@@ -83,7 +80,7 @@ def gl_state() -> _GL:
 
 
 def count_live_gl_objects() -> dict[str, int]:
-    """Live GL names per kind in the current context, asked of the driver (glIs*), for leak tests.
+    """Live GL names per kind in the renderers' context, asked of the driver (glIs*), for leak tests.
 
     Scans names up to the highest one handed out so far, found by creating and releasing one object of each kind.
     """
@@ -133,6 +130,10 @@ class _MeshOnGL:
     """One mesh's GL buffers and texture for one render call; released by `release`."""
 
     def __init__(self, st: _GL, mesh: Mesh, prog: moderngl.Program, with_texture: bool = True):
+        if with_texture and mesh.texture is not None and max(mesh.texture.shape[:2]) > st.max_size:
+            h, w = mesh.texture.shape[:2]
+            raise RenderInputError(f"{mesh.name}.texture: {h}x{w} exceeds this GL's limit of {st.max_size} "
+                                   f"texels a side; downsample the texture")
         V = mesh.vertices.shape[0]
         verts = mesh.vertices.detach().cpu().float()                          # [V, 3]
         normals = mesh.vertex_normals().detach().cpu().float()                 # [V, 3]
@@ -145,21 +146,18 @@ class _MeshOnGL:
         self.objects.append(self.vbo)
         self.ibo = st.ctx.buffer(mesh.faces.detach().cpu().numpy().astype(np.int32).tobytes())
         self.objects.append(self.ibo)
-        names = [n for n in ("in_pos", "in_normal", "in_uv", "in_color") if n in prog]
-        fmt = " ".join(f if n in names else f.rstrip("f") + "x4"
-                       for f, n in zip(("3f", "3f", "2f", "3f"), ("in_pos", "in_normal", "in_uv", "in_color")))
+        layout = (("in_pos", 3), ("in_normal", 3), ("in_uv", 2), ("in_color", 3))  # attributes a program lacks are skipped
+        fmt = " ".join(f"{n}f" if name in prog else f"{4 * n}x" for name, n in layout)
+        names = [name for name, _ in layout if name in prog]
         self.vao = st.ctx.vertex_array(prog, [(self.vbo, fmt, *names)], index_buffer=self.ibo, index_element_size=4)
         self.objects.insert(0, self.vao)
         self.texture = None
         if mesh.texture is not None and with_texture:
             tex = mesh.texture.detach().cpu().float().clamp(0, 1).contiguous()  # [h, w, 3], row 0 = v 0
             h, w = tex.shape[:2]
-            if max(h, w) > st.max_size:
-                raise RenderInputError(f"{mesh.name}.texture: {h}x{w} exceeds this GL's limit of {st.max_size} "
-                                       f"texels a side; downsample the texture")
             self.texture = st.ctx.texture((w, h), 3, tex.numpy().tobytes(), dtype="f4", alignment=1)
             self.texture.filter = (moderngl.LINEAR, moderngl.LINEAR)
-            self.texture.repeat_x = self.texture.repeat_y = True
+            self.texture.repeat_x = self.texture.repeat_y = False  # clamp to edge, as the Mitsuba backend
             self.objects.append(self.texture)
 
     def release(self):
@@ -216,7 +214,8 @@ class GLRenderer:
             fbo = st.framebuffer("camera", W, H)
             uploaded = []
             try:
-                uploaded = [_MeshOnGL(st, m, prog) for m in meshes]
+                for m in meshes:
+                    uploaded.append(_MeshOnGL(st, m, prog))
                 outs = [self._render_one(st, fbo, scene, meshes, uploaded, camera, i) for i in range(len(camera))]
             finally:
                 for u in uploaded:

@@ -122,7 +122,7 @@ def _rasterize_one(verts, faces, K, E, W, H, near):
 
 
 def bilinear_sample(texture: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
-    """texture [h, w, C], uv [..., 2] -> [..., C]: GL_LINEAR with wrap = repeat, texel (r, c) centred at
+    """texture [h, w, C], uv [..., 2] -> [..., C]: GL_LINEAR with wrap = clamp to edge, texel (r, c) centred at
     ((c + 0.5) / w, (r + 0.5) / h), v down from the first row (CONVENTIONS.md). Differentiable in both inputs."""
     h, w = texture.shape[:2]
     x = uv[..., 0] * w - 0.5
@@ -130,8 +130,8 @@ def bilinear_sample(texture: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
     x0, y0 = torch.floor(x), torch.floor(y)
     fx, fy = (x - x0)[..., None], (y - y0)[..., None]
     x0, y0 = x0.long(), y0.long()
-    x1, y1 = (x0 + 1) % w, (y0 + 1) % h
-    x0, y0 = x0 % w, y0 % h
+    x1, y1 = (x0 + 1).clamp(0, w - 1), (y0 + 1).clamp(0, h - 1)
+    x0, y0 = x0.clamp(0, w - 1), y0.clamp(0, h - 1)
     t = texture
     return ((1 - fy) * ((1 - fx) * t[y0, x0] + fx * t[y0, x1]) + fy * ((1 - fx) * t[y1, x0] + fx * t[y1, x1]))
 

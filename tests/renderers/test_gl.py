@@ -209,6 +209,10 @@ def test_one_texel_and_large_textures():
     cam = _top_camera()
     one = _plane(texture=torch.tensor([[[0.2, 0.7, 0.9]]]), material=Material.unlit())
     torch.testing.assert_close(GLRenderer().render(Scene([one]), cam).rgb, torch.tensor([0.2, 0.7, 0.9]).expand(24, 32, 3))
+    two = _plane(size=2.0, texture=torch.tensor([[[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]]]), material=Material.unlit())
+    res = GLRenderer().render(Scene([two]), cam)
+    ref = shade_unlit(two, cam)[0]
+    assert (res.rgb - ref)[res.mask].abs().max() < 2 / 255  # bilinear between texel centres, clamped at the edges
     h, w = 2048, 1536
     yy, xx = torch.meshgrid(torch.linspace(0, 1, h), torch.linspace(0, 1, w), indexing="ij")
     tex = torch.stack([xx, yy, 0.5 * (xx + yy)], -1)
@@ -300,3 +304,14 @@ def test_one_context_shared_and_robust_to_another_current_context():
         other.release()
     assert gl_state() is st
     assert torch.equal(a.rgb, b.rgb)
+
+
+def test_oversized_texture_raises_without_leaking():
+    from renderers.gl import gl_state
+    cam = _top_camera()
+    GLRenderer().render(Scene([_plane(), _plane(z=0.5)]), cam)
+    before = count_live_gl_objects()
+    too_wide = torch.zeros(1, gl_state().max_size + 1, 3)
+    with pytest.raises(RenderInputError, match="texture"):
+        GLRenderer().render(Scene([_plane(), _plane(z=0.5, texture=too_wide)]), cam)
+    assert count_live_gl_objects() == before

@@ -81,8 +81,8 @@ def test_bilinear_sample_conventions():
     torch.testing.assert_close(bilinear_sample(tex, uv), tex)
     mid = bilinear_sample(tex, torch.tensor([[1.0 / 3, 0.25]]))  # halfway between cols 0 and 1 of row 0
     torch.testing.assert_close(mid[0], 0.5 * (tex[0, 0] + tex[0, 1]))
-    wrap = bilinear_sample(tex, torch.tensor([[0.0, 0.25]]))  # repeat: halfway between col 2 and col 0
-    torch.testing.assert_close(wrap[0], 0.5 * (tex[0, 2] + tex[0, 0]))
+    edge = bilinear_sample(tex, torch.tensor([[0.0, 0.0], [1.0, 1.0]]))  # clamp to edge
+    torch.testing.assert_close(edge, torch.stack([tex[0, 0], tex[1, 2]]))
 
 
 def test_shade_unlit_sources():
