@@ -1,0 +1,456 @@
+"""Geometry sources (VGGT predictions or a rendered dataset's truth) and depth → mesh: per-view grids, fused meshes."""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from renderers import Camera, Material, Mesh
+
+from .errors import DistillError
+
+
+class GeometryError(DistillError):
+    """Depth, confidence or cameras that cannot make a mesh (empty, all filtered away, wrong shapes)."""
+
+
+# ----------------------------------------------------------------------------- checks
+
+def _tensor(x, name: str, dtype=torch.float32) -> torch.Tensor:
+    if x is None:
+        raise GeometryError(f"{name}: got None; pass an array")
+    t = x.detach() if isinstance(x, torch.Tensor) else torch.as_tensor(np.asarray(x))
+    return t.to(dtype).cpu()
+
+
+def _check(t: torch.Tensor, name: str, shape: Sequence[int | None], hint: str) -> None:
+    if t.dim() != len(shape) or any(s is not None and s != d for s, d in zip(shape, t.shape)):
+        want = "[" + ", ".join("*" if s is None else str(s) for s in shape) + "]"
+        raise GeometryError(f"{name}: expected shape {want}, got {list(t.shape)}; {hint}")
+
+
+def _check_cameras(cameras: Camera, S: int, H: int, W: int, name: str = "cameras") -> None:
+    if not isinstance(cameras, Camera):
+        raise GeometryError(f"{name}: expected renderers.Camera, got {type(cameras).__name__}")
+    if len(cameras) != S or cameras.width != W or cameras.height != H:
+        raise GeometryError(f"{name}: {len(cameras)} cameras of {cameras.width}x{cameras.height} for {S} depth "
+                            f"maps of {W}x{H}; pass one camera per view with the depth maps' size")
+
+
+def unproject(depth: torch.Tensor, cameras: Camera) -> torch.Tensor:
+    """depth [S, H, W] z-depth → world points [S, H, W, 3] (pixel centres at integer coordinates)."""
+    S, H, W = depth.shape
+    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
+    pix = torch.stack([u, v, torch.ones_like(u)], -1).reshape(1, -1, 3)           # [1, HW, 3]
+    K = cameras.K.detach().float()
+    rays = pix @ torch.linalg.inv(K).transpose(1, 2)                                 # [S, HW, 3]
+    pc = rays * depth.reshape(S, -1, 1)
+    R, t = cameras.cam_from_world.detach()[:, :, :3].float(), cameras.cam_from_world.detach()[:, :, 3].float()
+    pw = (pc - t[:, None, :]) @ R                                                    # R^T (x - t)
+    return pw.reshape(S, H, W, 3)
+
+
+# ----------------------------------------------------------------------------- pose decoding
+
+def _quat_xyzw_to_matrix(q: torch.Tensor) -> torch.Tensor:
+    """q [..., 4] XYZW (VGGT's pose encoding) → R [..., 3, 3]."""
+    i, j, k, r = torch.unbind(q, -1)
+    two_s = 2.0 / (q * q).sum(-1).clamp_min(1e-12)
+    o = torch.stack([1 - two_s * (j * j + k * k), two_s * (i * j - k * r), two_s * (i * k + j * r),
+                     two_s * (i * j + k * r), 1 - two_s * (i * i + k * k), two_s * (j * k - i * r),
+                     two_s * (i * k - j * r), two_s * (j * k + i * r), 1 - two_s * (i * i + j * j)], -1)
+    return o.reshape(q.shape[:-1] + (3, 3))
+
+
+def decode_pose_encoding(pose_enc: torch.Tensor, height: int, width: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """pose_enc [S, 9] (t, quaternion XYZW, fov_h, fov_w) → (cam_from_world [S, 3, 4], K [S, 3, 3]).
+
+    Uses the model package's decoder when it has one (so both agree exactly); otherwise the same formula:
+    f = (size / 2) / tan(fov / 2), principal point (W/2, H/2) as VGGT places it.
+    """
+    try:  # the model package owns the reference implementation
+        from model import decode_pose
+    except ImportError:
+        decode_pose = None
+    if decode_pose is not None:
+        cam_from_world, K = decode_pose(pose_enc.float(), (height, width))
+        return cam_from_world.float(), K.float()
+    t = pose_enc[:, :3]
+    R = _quat_xyzw_to_matrix(pose_enc[:, 3:7])
+    fov_h, fov_w = pose_enc[:, 7], pose_enc[:, 8]
+    fy = (height / 2.0) / torch.tan(fov_h / 2.0).clamp_min(1e-6)
+    fx = (width / 2.0) / torch.tan(fov_w / 2.0).clamp_min(1e-6)
+    K = torch.zeros(pose_enc.shape[0], 3, 3)
+    K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2], K[:, 2, 2] = fx, fy, width / 2.0, height / 2.0, 1.0
+    return torch.cat([R, t[:, :, None]], -1).float(), K
+
+
+def _orthonormalise(R: torch.Tensor) -> torch.Tensor:
+    U, _, Vh = torch.linalg.svd(R.double())
+    d = torch.sign(torch.linalg.det(U @ Vh))
+    U = U.clone()
+    U[..., :, -1] *= d[..., None]
+    return (U @ Vh).float()
+
+
+# ----------------------------------------------------------------------------- sources
+
+@dataclass(frozen=True)
+class GeometrySource:
+    """Cameras, depth and confidence of S views in one frame: world = the first camera, VGGT's scale.
+
+    images: [S, H, W, 3] sRGB in [0, 1] (channels-last, like renderer outputs).
+    cameras: Camera with S cameras of W x H, OpenCV.
+    depth: [S, H, W] z-depth, 0 where invalid.  confidence: [S, H, W] >= 0 (VGGT's depth_conf; 1 for the oracle).
+    points: [S, H, W, 3] world points (VGGT's point head, or depth unprojected).
+    canonical_from_world: [4, 4] similarity taking the input's world frame into this one (identity for VGGT).
+    """
+
+    images: torch.Tensor
+    cameras: Camera
+    depth: torch.Tensor
+    confidence: torch.Tensor
+    points: torch.Tensor
+    canonical_from_world: torch.Tensor
+    kind: str = "oracle"
+
+    @property
+    def valid(self) -> torch.Tensor:  # [S, H, W] bool
+        return self.depth > 0
+
+    @property
+    def scale(self) -> float:
+        """Length of one input world unit in this frame."""
+        return float(torch.linalg.det(self.canonical_from_world[:3, :3].double()).abs() ** (1 / 3))
+
+    @classmethod
+    def oracle(cls, images, cameras: Camera, depths, masks=None, *, normalize: bool = True) -> "GeometrySource":
+        """Ground truth of a rendered dataset: images [S, H, W, 3], depths [S, H, W] z (0 = no hit), masks [S, H, W].
+
+        normalize: move the world to the first camera and scale it so that the mean distance of valid points
+        to the origin is 1 (VGGT's canonical frame); `to_canonical` maps other cameras of the input world.
+        """
+        depth = _tensor(depths, "depths")
+        _check(depth, "depths", (None, None, None), "pass z-depth maps [S, H, W]")
+        S, H, W = depth.shape
+        imgs = _tensor(images, "images")
+        _check(imgs, "images", (S, H, W, 3), "pass sRGB images [S, H, W, 3] in [0, 1], one per depth map")
+        _check_cameras(cameras, S, H, W)
+        valid = torch.isfinite(depth) & (depth > 0)
+        if masks is not None:
+            m = _tensor(masks, "masks", torch.bool)
+            _check(m, "masks", (S, H, W), "pass one bool mask per depth map")
+            valid &= m
+        depth = torch.where(valid, depth, torch.zeros_like(depth))
+        if not valid.any():
+            raise GeometryError("depths: no valid pixel (all 0, negative, non-finite or masked out); "
+                                "render the dataset with depth and check the masks")
+        T = torch.eye(4)
+        if normalize:
+            c0 = torch.cat([cameras.cam_from_world[0].detach().float(), torch.tensor([[0.0, 0, 0, 1]])])  # [4, 4]
+            pts0 = unproject(depth, cameras)[valid] @ c0[:3, :3].T + c0[:3, 3]
+            s = 1.0 / float(pts0.norm(dim=-1).mean().clamp_min(1e-12))
+            T = torch.diag(torch.tensor([s, s, s, 1.0])) @ c0
+        src = cls(imgs, cameras, depth, valid.float(), torch.zeros(0), T, "oracle")
+        cams = src.to_canonical(cameras)
+        depth = depth * src.scale
+        return cls(imgs, cams, depth, valid.float(), unproject(depth, cams), T, "oracle")
+
+    @classmethod
+    def from_vggt(cls, outputs: dict, images, batch_index: int = 0) -> "GeometrySource":
+        """VGGT outputs (pose_enc [B, S, 9], depth [B, S, H, W, 1], depth_conf [B, S, H, W], optional world_points
+        [B, S, H, W, 3]) and the input images [B, S, 3, H, W] or [S, 3, H, W] in [0, 1]."""
+        for key in ("pose_enc", "depth", "depth_conf"):
+            if key not in outputs:
+                raise GeometryError(f"outputs: missing {key!r}; run VGGT with its camera and depth heads enabled")
+        pose = _tensor(outputs["pose_enc"], "outputs['pose_enc']")
+        _check(pose, "outputs['pose_enc']", (None, None, 9), "pass the model's [B, S, 9] pose encoding")
+        B, S = pose.shape[:2]
+        if not 0 <= batch_index < B:
+            raise GeometryError(f"batch_index: {batch_index} outside the batch of {B}; pick 0..{B - 1}")
+        depth = _tensor(outputs["depth"], "outputs['depth']")
+        _check(depth, "outputs['depth']", (B, S, None, None, 1), "pass the model's [B, S, H, W, 1] depth")
+        depth = depth[batch_index, ..., 0]
+        H, W = depth.shape[1:]
+        conf = _tensor(outputs["depth_conf"], "outputs['depth_conf']")
+        _check(conf, "outputs['depth_conf']", (B, S, H, W), "pass the model's [B, S, H, W] depth_conf")
+        imgs = _tensor(images, "images")
+        if imgs.dim() == 4:
+            imgs = imgs[None]
+        _check(imgs, "images", (B, S, 3, H, W), "pass the images given to the model, [B, S, 3, H, W] in [0, 1]")
+        extri, K = decode_pose_encoding(pose[batch_index], H, W)
+        cam_from_world = torch.cat([_orthonormalise(extri[:, :, :3]), extri[:, :, 3:]], -1)
+        cams = Camera(K, cam_from_world, W, H)
+        valid = torch.isfinite(depth) & (depth > 0)
+        depth = torch.where(valid, depth, torch.zeros_like(depth))
+        if "world_points" in outputs and outputs["world_points"] is not None:
+            pts = _tensor(outputs["world_points"], "outputs['world_points']")
+            _check(pts, "outputs['world_points']", (B, S, H, W, 3), "pass the model's [B, S, H, W, 3] points")
+            pts = pts[batch_index]
+        else:
+            pts = unproject(depth, cams)
+        c = torch.where(valid, torch.nan_to_num(conf[batch_index]), torch.zeros_like(depth))
+        return cls(imgs[batch_index].permute(0, 2, 3, 1).contiguous(), cams, depth, c, pts, torch.eye(4), "vggt")
+
+    def to_canonical(self, cameras: Camera) -> Camera:
+        """Cameras of the input world frame → the same cameras in this source's frame."""
+        T = self.canonical_from_world.double()
+        s = self.scale
+        R, t = cameras.cam_from_world.detach().double()[:, :, :3], cameras.cam_from_world.detach().double()[:, :, 3:]
+        # x_c = s Q x_w + b, so s x_cam = s (R x_w + t) = R Q^T x_c + (s t - R Q^T b)
+        Q, b = T[:3, :3] / s, T[:3, 3:]
+        R2 = R @ Q.T
+        t2 = s * t - R2 @ b
+        E = torch.cat([R2, t2], -1).float()
+        return Camera(cameras.K.detach(), E if cameras.batched else E[0], cameras.width, cameras.height)
+
+    def __len__(self) -> int:
+        return self.depth.shape[0]
+
+
+# ----------------------------------------------------------------------------- depth → mesh
+
+@dataclass(frozen=True)
+class GridSettings:
+    """When a pixel-grid triangle is kept. A triangle bridging a depth discontinuity fails at least one test.
+
+    max_depth_ratio: zmax / zmin - 1 over its three vertices.
+    max_edge_px: longest edge divided by the pixel footprint zmin / f (about 1.4 for a fronto-parallel quad).
+    max_angle_deg: angle between the viewing ray and the triangle's normal.
+    conf_quantile: drop pixels below this quantile of the view's valid confidences (0 keeps all).
+    min_confidence: and below this absolute confidence (VGGT's depth_conf is >= 1).
+    """
+
+    max_depth_ratio: float = 0.05
+    max_edge_px: float = 12.0
+    max_angle_deg: float = 86.0
+    conf_quantile: float = 0.1
+    min_confidence: float = 0.0
+
+
+def keep_mask(depth: torch.Tensor, confidence: torch.Tensor | None, settings: GridSettings) -> torch.Tensor:
+    """depth [S, H, W], confidence [S, H, W] → bool [S, H, W]: valid pixels that pass the confidence filter."""
+    keep = torch.isfinite(depth) & (depth > 0)
+    if confidence is None:
+        return keep
+    conf = torch.nan_to_num(confidence, nan=0.0)
+    for s in range(depth.shape[0]):
+        c = conf[s][keep[s]]
+        if c.numel() == 0:
+            continue
+        thr = settings.min_confidence
+        if settings.conf_quantile > 0:
+            thr = max(thr, float(torch.quantile(c.float()[:: max(1, c.numel() // 200_000)], settings.conf_quantile)))
+        keep[s] &= conf[s] >= thr
+    return keep
+
+
+def _view_triangles(P: torch.Tensor, z: torch.Tensor, keep: torch.Tensor, center: torch.Tensor, f: float,
+                    st: GridSettings) -> torch.Tensor:
+    """One view: world points P [H, W, 3], z [H, W], keep [H, W] → kept faces [F, 3] into the flattened grid."""
+    H, W = z.shape
+    idx = torch.arange(H * W).reshape(H, W)
+    i00, i01, i10, i11 = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
+    zf = z.reshape(-1)
+    diag_a = (zf[i00] - zf[i11]).abs() <= (zf[i01] - zf[i10]).abs()  # split along the flatter diagonal
+    t1 = torch.where(diag_a[..., None], torch.stack([i00, i10, i11], -1), torch.stack([i00, i10, i01], -1))
+    t2 = torch.where(diag_a[..., None], torch.stack([i00, i11, i01], -1), torch.stack([i01, i10, i11], -1))
+    tri = torch.cat([t1.reshape(-1, 3), t2.reshape(-1, 3)])
+    kf = keep.reshape(-1)
+    tri = tri[kf[tri].all(1)]
+    if tri.numel() == 0:
+        return tri
+    zt = zf[tri]
+    zmin, zmax = zt.amin(1), zt.amax(1)
+    ok = zmax <= zmin * (1 + st.max_depth_ratio)
+    Pf = P.reshape(-1, 3)
+    v0, v1, v2 = Pf[tri[:, 0]], Pf[tri[:, 1]], Pf[tri[:, 2]]
+    edge = torch.stack([(v1 - v0).norm(dim=1), (v2 - v1).norm(dim=1), (v0 - v2).norm(dim=1)], 1).amax(1)
+    ok &= edge * f <= st.max_edge_px * zmin
+    n = torch.cross(v1 - v0, v2 - v0, dim=1)
+    ray = (v0 + v1 + v2) / 3 - center
+    cos = -(n * ray).sum(1) / (n.norm(dim=1) * ray.norm(dim=1)).clamp_min(1e-20)
+    ok &= cos >= math.cos(math.radians(st.max_angle_deg))
+    return tri[ok]
+
+
+def mesh_from_depth(depth, cameras: Camera, confidence=None, images=None, *, settings: GridSettings | None = None,
+                    name: str = "depth_mesh") -> Mesh:
+    """Grid-triangulate each view's depth and join the views into one mesh (views are not stitched).
+
+    depth: [S, H, W] z-depth, 0 = invalid; cameras: S cameras of W x H; confidence: [S, H, W] or None;
+    images: [S, H, W, 3] sRGB in [0, 1] or None (vertex colours). Returns a Mesh with unlit material, faces
+    facing their camera, and vertex_colors when images are given. Raises GeometryError when nothing survives.
+    """
+    st = settings or GridSettings()
+    d = _tensor(depth, "depth")
+    if d.dim() == 2:
+        d = d[None]
+    _check(d, "depth", (None, None, None), "pass z-depth maps [S, H, W]")
+    S, H, W = d.shape
+    _check_cameras(cameras, S, H, W)
+    conf = None
+    if confidence is not None:
+        conf = _tensor(confidence, "confidence")
+        conf = conf[None] if conf.dim() == 2 else conf
+        _check(conf, "confidence", (S, H, W), "pass one confidence map per depth map")
+    imgs = None
+    if images is not None:
+        imgs = _tensor(images, "images")
+        imgs = imgs[None] if imgs.dim() == 3 else imgs
+        _check(imgs, "images", (S, H, W, 3), "pass sRGB images [S, H, W, 3] in [0, 1]")
+    if H < 2 or W < 2:
+        raise GeometryError(f"depth: {W}x{H} maps are too small to triangulate; pass maps of at least 2x2 pixels")
+    n_valid = int((torch.isfinite(d) & (d > 0)).sum())
+    if n_valid == 0:
+        raise GeometryError(f"depth: all {S}x{H}x{W} pixels are 0 or invalid; nothing to triangulate — "
+                            "check that the depth maps come from the views and are z-depth, not disparity")
+    d = torch.nan_to_num(d, nan=0.0, posinf=0.0, neginf=0.0)
+    keep = keep_mask(d, conf, st)
+    if not keep.any():
+        raise GeometryError(f"confidence: none of the {n_valid} valid depth pixels reaches the confidence threshold "
+                            f"(min_confidence={st.min_confidence}, conf_quantile={st.conf_quantile}); "
+                            "lower min_confidence or check the confidence maps")
+    P = unproject(d, cameras)
+    centers = cameras.centers.detach().float()
+    f = ((cameras.K[:, 0, 0] + cameras.K[:, 1, 1]) / 2).detach().float()
+    verts, faces, cols = [], [], []
+    base = 0
+    for s in range(S):
+        tri = _view_triangles(P[s], d[s], keep[s], centers[s], float(f[s]), st)
+        if tri.numel() == 0:
+            continue
+        used, inv = torch.unique(tri.reshape(-1), return_inverse=True)
+        verts.append(P[s].reshape(-1, 3)[used])
+        faces.append(inv.reshape(-1, 3) + base)
+        if imgs is not None:
+            cols.append(imgs[s].reshape(-1, 3)[used].clamp(0, 1))
+        base += used.numel()
+    if not faces:
+        raise GeometryError(f"depth: {int(keep.sum())} pixels pass the filters but no triangle passes the "
+                            f"discontinuity tests ({st}); the depth is too noisy or sparse — raise max_depth_ratio")
+    return Mesh(torch.cat(verts), torch.cat(faces), vertex_colors=torch.cat(cols) if cols else None,
+                material=Material.unlit(), name=name)
+
+
+# ----------------------------------------------------------------------------- fusion
+
+@dataclass(frozen=True)
+class FuseSettings:
+    """Screened Poisson fusion through pymeshlab, then cleaning and quadric decimation.
+
+    poisson_depth: octree depth (8 ≈ 256³ cells over the bounding box). threads: pymeshlab's Poisson threads;
+    1 is the measured-fast setting on shared CPUs (more threads ran slower here, see `distill bench bake`).
+    trim: drop output faces farther than `trim` x the median point spacing from every input point (Poisson
+    closes holes with surfaces nobody saw). min_component_faces: drop smaller connected components.
+    face_budget: decimate to at most this many faces. max_points: random subset of points fed to Poisson.
+    """
+
+    poisson_depth: int = 8
+    threads: int = 1
+    trim: float = 4.0
+    min_component_faces: int = 50
+    face_budget: int = 50_000
+    max_points: int = 300_000
+    seed: int = 0
+
+
+def fuse_depth(depth, cameras: Camera, confidence=None, images=None, *, grid: GridSettings | None = None,
+               settings: FuseSettings | None = None, name: str = "fused_mesh") -> Mesh:
+    """Fuse S depth maps into one watertight-where-seen mesh (screened Poisson), cleaned and decimated.
+
+    depth [S, H, W], cameras S x (W x H), confidence [S, H, W] or None, images [S, H, W, 3] or None.
+    Oriented points come from the per-view grid meshes (so discontinuities never give points normals).
+    Returns a Mesh with vertex colours from the nearest input point when images are given.
+    """
+    import pymeshlab as ml
+    from scipy.spatial import cKDTree
+
+    st = settings or FuseSettings()
+    views = mesh_from_depth(depth, cameras, confidence, images, settings=grid, name=name)
+    pts = views.vertices.numpy().astype(np.float64)
+    nrm = views.vertex_normals().numpy().astype(np.float64)
+    cols = views.vertex_colors.numpy() if views.vertex_colors is not None else None
+    if pts.shape[0] > st.max_points:
+        sel = np.random.default_rng(st.seed).choice(pts.shape[0], st.max_points, replace=False)
+        pts, nrm = pts[sel], nrm[sel]
+        cols = cols[sel] if cols is not None else None
+    if pts.shape[0] < 100:
+        raise GeometryError(f"depth: only {pts.shape[0]} oriented points survive the filters; Poisson needs "
+                            "hundreds — pass denser depth or loosen the GridSettings")
+    ms = ml.MeshSet()
+    ms.add_mesh(ml.Mesh(vertex_matrix=pts, v_normals_matrix=nrm))
+    ms.generate_surface_reconstruction_screened_poisson(depth=st.poisson_depth, threads=st.threads,
+                                                        preclean=False)
+    m = ms.current_mesh()
+    V, F = m.vertex_matrix(), m.face_matrix()
+    tree = cKDTree(pts)
+    spacing = float(np.median(tree.query(pts[:: max(1, len(pts) // 5000)], k=2)[0][:, 1]))
+    dist = tree.query(V, k=1)[0]
+    far = dist > st.trim * max(spacing, 1e-12) + 2.0 * _cell(pts, st.poisson_depth)
+    F = F[~far[F].any(1)]
+    if F.shape[0] == 0:
+        raise GeometryError("depth: Poisson produced no surface near the input points; "
+                            "raise FuseSettings.poisson_depth or check the normals' orientation")
+    ms = ml.MeshSet()
+    ms.add_mesh(ml.Mesh(vertex_matrix=V, face_matrix=F.astype(np.int32)))
+    V, F = _clean_and_decimate(ms, st.min_component_faces, st.face_budget)
+    vc = None
+    if cols is not None:
+        vc = torch.from_numpy(cols[tree.query(V, k=1)[1]]).float()
+    return Mesh(torch.from_numpy(V).float(), torch.from_numpy(F).long(), vertex_colors=vc,
+                material=Material.unlit(), name=name)
+
+
+def _cell(pts: np.ndarray, depth: int) -> float:
+    return float((pts.max(0) - pts.min(0)).max()) * 1.1 / (2 ** depth)
+
+
+def _clean_and_decimate(ms, min_component_faces: int, face_budget: int) -> tuple[np.ndarray, np.ndarray]:
+    ms.meshing_remove_duplicate_vertices()
+    ms.meshing_remove_duplicate_faces()
+    ms.meshing_remove_null_faces()
+    ms.meshing_repair_non_manifold_edges()
+    ms.meshing_remove_connected_component_by_face_number(mincomponentsize=min_component_faces)
+    if ms.current_mesh().face_number() > face_budget:
+        ms.meshing_decimation_quadric_edge_collapse(targetfacenum=int(face_budget), preservenormal=True,
+                                                    qualitythr=0.3, optimalplacement=True, autoclean=True)
+    ms.meshing_remove_unreferenced_vertices()
+    m = ms.current_mesh()
+    return m.vertex_matrix().astype(np.float32), m.face_matrix().astype(np.int64)
+
+
+def decimate(mesh: Mesh, face_budget: int, *, min_component_faces: int = 0) -> Mesh:
+    """Clean (duplicates, non-manifold edges, small components) and quadric-decimate to <= face_budget faces.
+
+    Vertex colours, if any, are carried by nearest original vertex; uv and texture are dropped (bake after this).
+    """
+    import pymeshlab as ml
+    from scipy.spatial import cKDTree
+
+    if face_budget < 4:
+        raise GeometryError(f"face_budget: {face_budget} is too small; pass at least 4 faces")
+    if mesh.num_faces == 0:
+        raise GeometryError(f"{mesh.name}: the mesh has no faces; nothing to decimate")
+    V0 = mesh.vertices.detach().numpy().astype(np.float64)
+    ms = ml.MeshSet()
+    ms.add_mesh(ml.Mesh(vertex_matrix=V0, face_matrix=mesh.faces.numpy().astype(np.int32)))
+    V, F = _clean_and_decimate(ms, min_component_faces, face_budget)
+    vc = None
+    if mesh.vertex_colors is not None:
+        vc = mesh.vertex_colors.detach()[torch.from_numpy(cKDTree(V0).query(V, k=1)[1])]
+    return Mesh(torch.from_numpy(V), torch.from_numpy(F), vertex_colors=vc, material=mesh.material, name=mesh.name)
+
+
+def time_poisson_threads(depth, cameras: Camera, threads: Sequence[int] = (1, 2), **kw) -> dict[int, float]:
+    """Seconds of `fuse_depth` per pymeshlab thread count (the setting that ran 130x slower with 2 threads)."""
+    out = {}
+    for n in threads:
+        t0 = time.perf_counter()
+        fuse_depth(depth, cameras, settings=FuseSettings(threads=n, **kw))
+        out[n] = time.perf_counter() - t0
+    return out
