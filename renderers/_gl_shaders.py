@@ -3,10 +3,6 @@
 MAX_LIGHTS = 32
 
 _SRGB = """
-vec3 srgb_to_linear(vec3 c) {
-    c = clamp(c, 0.0, 1.0);
-    return mix(pow(max((c + 0.055) / 1.055, vec3(1e-12)), vec3(2.4)), c / 12.92, lessThanEqual(c, vec3(0.04045)));
-}
 vec3 linear_to_srgb(vec3 c) {
     c = clamp(c, 0.0, 1.0);
     return mix(1.055 * pow(max(c, vec3(0.0031308)), vec3(1.0 / 2.4)) - 0.055, 12.92 * c, lessThanEqual(c, vec3(0.0031308)));
@@ -42,7 +38,7 @@ CAMERA_FS = """
 #define MAX_LIGHTS %d
 uniform int shading;               // 0 unlit, 1 lambert, 2 emitter
 uniform int albedo_source;         // 0 texture, 1 vertex colours, 2 constant
-uniform vec3 base_color;           // sRGB
+uniform vec3 base_color;           // linear (textures and vertex colours are uploaded linear too)
 uniform float emit_intensity;
 uniform sampler2D tex;
 uniform int n_lights;
@@ -62,12 +58,12 @@ layout(location = 2) out vec4 f_normal;
 void main() {
     vec3 n = normalize(v_normal);
     if (!gl_FrontFacing) n = -n;   // front_face is set so that gl_FrontFacing means "counter-clockwise seen from the camera"
-    vec3 albedo = albedo_source == 0 ? texture(tex, v_uv).rgb : (albedo_source == 1 ? v_color : base_color);
+    vec3 albedo = albedo_source == 0 ? texture(tex, v_uv).rgb  /* linear */ : (albedo_source == 1 ? v_color : base_color);
     vec3 rgb;
     if (shading == 0) {
-        rgb = clamp(albedo, 0.0, 1.0);
+        rgb = linear_to_srgb(albedo);
     } else if (shading == 2) {
-        rgb = linear_to_srgb(srgb_to_linear(albedo) * emit_intensity);
+        rgb = linear_to_srgb(albedo * emit_intensity);
     } else {
         vec3 E = vec3(0.0);
         for (int i = 0; i < n_lights; ++i) {
@@ -85,8 +81,7 @@ void main() {
             }
             E += e * max(0.0, dot(n, l));
         }
-        vec3 a = srgb_to_linear(albedo);
-        rgb = linear_to_srgb(a / 3.14159265358979 * E + a * env_radiance);
+        rgb = linear_to_srgb(albedo / 3.14159265358979 * E + albedo * env_radiance);
     }
     f_rgb = vec4(rgb, 1.0);
     f_depth = v_z;

@@ -12,7 +12,9 @@ Conventions (../shared/CONVENTIONS.md), as implemented here:
   near = max(0.99 * min z, 1e-4 * far) (geometry closer than that is clipped). Pass `near` / `far` to fix them.
   The 24-bit depth buffer only resolves visibility; `depth` is the fragment's camera-space z in an R32F target.
 - Textures: rows uploaded in image order, so texture row 0 is v = 0 (v down, glTF); bilinear, no mipmaps,
-  wrap = clamp to edge (as the Mitsuba backend), values filtered as stored (sRGB).
+  wrap = clamp to edge. Textures, vertex colours and Material.color are decoded sRGB -> linear before filtering
+  and interpolation and the result encoded back to sRGB (as Mitsuba, glTF and GL's sRGB textures do), so at texel
+  centres and for constant colours "unlit" shows the stored values; between them the blend is in linear light.
 """
 from __future__ import annotations
 
@@ -25,6 +27,7 @@ import torch
 
 from ._gl_shaders import CAMERA_FS, CAMERA_VS, MAX_LIGHTS, UV_FS, UV_VS
 from .camera import Camera
+from .color import linear_to_srgb, srgb_to_linear
 from .errors import RenderInputError
 from .result import RenderResult
 from .scene import Mesh, Scene
@@ -138,8 +141,8 @@ class _MeshOnGL:
         verts = mesh.vertices.detach().cpu().float()                          # [V, 3]
         normals = mesh.vertex_normals().detach().cpu().float()                 # [V, 3]
         uv = mesh.uv.detach().cpu().float() if mesh.uv is not None else torch.zeros(V, 2)
-        colors = (mesh.vertex_colors.detach().cpu().float() if mesh.vertex_colors is not None
-                  else torch.zeros(V, 3))
+        colors = (srgb_to_linear(mesh.vertex_colors.detach().cpu().float()) if mesh.vertex_colors is not None
+                  else torch.zeros(V, 3))                                       # [V, 3] linear
         data = torch.cat([verts, normals, uv, colors], dim=1).numpy().astype(np.float32)  # [V, 11]
         self.objects = []
         self.vbo = st.ctx.buffer(np.ascontiguousarray(data).tobytes())
@@ -153,7 +156,7 @@ class _MeshOnGL:
         self.objects.insert(0, self.vao)
         self.texture = None
         if mesh.texture is not None and with_texture:
-            tex = mesh.texture.detach().cpu().float().clamp(0, 1).contiguous()  # [h, w, 3], row 0 = v 0
+            tex = srgb_to_linear(mesh.texture.detach().cpu().float()).contiguous()  # [h, w, 3] linear, row 0 = v 0
             h, w = tex.shape[:2]
             self.texture = st.ctx.texture((w, h), 3, tex.numpy().tobytes(), dtype="f4", alignment=1)
             self.texture.filter = (moderngl.LINEAR, moderngl.LINEAR)
@@ -170,7 +173,7 @@ class GLRenderer:
     """Rasterises a Scene with ModernGL. Not differentiable: outputs are detached float32 tensors.
 
     Shading (linear light, no shadows, no inter-reflection): `Material.unlit()` shows the texture (bilinear),
-    else vertex colours, else `Material.color`, as stored. `emitter` shows color * intensity (linear). Every other
+    else vertex colours, else `Material.color` (blended in linear light, see the module docstring). `emitter` shows color * intensity (linear). Every other
     material (rough_conductor and rough_dielectric included: GL serves teacher reprojection and AOVs, Mitsuba is
     the physics) is Lambert: L = albedo / pi * sum_i E_i max(0, n . l_i) + albedo * L_env, with point lights
     E = intensity / d^2, directional lights E = irradiance, area lights approximated as a one-sided point light
@@ -179,15 +182,20 @@ class GLRenderer:
     get flat normals), flipped toward the camera on back faces (no face is culled); `normal` holds the flipped one.
 
     near, far: clipping distances along z; None picks them per camera from the scene (see the module docstring).
+    supersample: odd s >= 1. rgb becomes the mean, in linear light, of s x s samples spread evenly over each pixel
+    (a box filter, as Mitsuba's film with rfilter=box); depth, mask and normal stay those of the centre sample,
+    which is the pixel centre itself.
     One GL context per process, shared by all instances; not thread-safe.
     """
 
-    def __init__(self, near: float | None = None, far: float | None = None):
+    def __init__(self, near: float | None = None, far: float | None = None, supersample: int = 1):
+        if not (isinstance(supersample, int) and supersample >= 1 and supersample % 2 == 1):
+            raise RenderInputError(f"supersample: expected an odd positive int (1, 3, 5, ...), got {supersample!r}")
         if near is not None and near <= 0:
             raise RenderInputError(f"near: expected a positive distance, got {near}")
         if near is not None and far is not None and far <= near:
             raise RenderInputError(f"far: expected far > near, got near={near}, far={far}")
-        self.near, self.far = near, far
+        self.near, self.far, self.supersample = near, far, supersample
 
     # ------------------------------------------------------------------ camera pass
     def render(self, scene: Scene, camera: Camera) -> RenderResult:
@@ -203,10 +211,19 @@ class GLRenderer:
         if len(lights) > MAX_LIGHTS:
             raise RenderInputError(f"scene.lights: GLRenderer shades at most {MAX_LIGHTS} point, directional or "
                                    f"area lights, got {len(lights)}; merge or drop some")
-        W, H = camera.width, camera.height
+        ss = self.supersample
+        W, H = camera.width * ss, camera.height * ss
         st = gl_state()
         if max(W, H) > st.max_size:
-            raise RenderInputError(f"camera: {W}x{H} exceeds this GL's limit of {st.max_size} pixels a side")
+            raise RenderInputError(f"camera: {W}x{H} (x{ss} supersampling) exceeds this GL's limit of "
+                                   f"{st.max_size} pixels a side")
+        if ss > 1:  # sub-pixel (k, l) of pixel (u, v) is OpenCV pixel (s u + k, s v + l) of a camera s times finer
+            K = camera.K.detach().cpu().clone()
+            K[:, :2] *= ss
+            K[:, :2, 2] += (ss - 1) / 2
+            camera_hi = Camera(K, camera.cam_from_world.detach().cpu(), W, H)
+        else:
+            camera_hi = camera
         with torch.no_grad(), st.ctx:  # make our context current, whatever else the process has made current
             meshes = [m for m in scene.meshes if m.num_faces > 0]
             prog = st.camera_prog
@@ -216,12 +233,17 @@ class GLRenderer:
             try:
                 for m in meshes:
                     uploaded.append(_MeshOnGL(st, m, prog))
-                outs = [self._render_one(st, fbo, scene, meshes, uploaded, camera, i) for i in range(len(camera))]
+                outs = [self._render_one(st, fbo, scene, meshes, uploaded, camera_hi, i) for i in range(len(camera))]
             finally:
                 for u in uploaded:
                     u.release()
         rgb, depth, mask, normal = (torch.stack(t) for t in zip(*outs))
-        res = RenderResult(rgb, depth, mask, normal)
+        if ss > 1:
+            n, c = len(camera), ss // 2
+            lin = srgb_to_linear(rgb).reshape(n, camera.height, ss, camera.width, ss, 3).mean((2, 4))
+            rgb = linear_to_srgb(lin)
+            depth, mask, normal = depth[:, c::ss, c::ss], mask[:, c::ss, c::ss], normal[:, c::ss, c::ss]
+        res = RenderResult(rgb.contiguous(), depth.contiguous(), mask.contiguous(), normal.contiguous())
         if not camera.batched:
             res = res[0]
         dev = camera.K.device
@@ -263,7 +285,7 @@ class GLRenderer:
                 mat = mesh.material
                 prog["shading"].value = _SHADING[mat.kind]
                 prog["albedo_source"].value = _ALBEDO[mesh.albedo_source()]
-                prog["base_color"].value = mat.color
+                prog["base_color"].value = tuple(srgb_to_linear(torch.tensor(mat.color)).tolist())
                 prog["emit_intensity"].value = float(mat.intensity)
                 if up.texture is not None:
                     up.texture.use(0)

@@ -15,6 +15,7 @@ import torch
 
 from ._checks import as_tensor, check_shape
 from .camera import Camera
+from .color import linear_to_srgb, srgb_to_linear
 from .errors import RenderInputError
 from .scene import Mesh
 
@@ -138,7 +139,8 @@ def bilinear_sample(texture: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
 
 def shade_unlit(mesh: Mesh, camera: Camera, background=(0.0, 0.0, 0.0), frags: dict | None = None) -> torch.Tensor:
     """rgb [N, H, W, 3] of `mesh` as Material.unlit() shows it: bilinear texture, else vertex colours, else
-    Material.color, interpolated with perspective-correct barycentrics; `background` off the mask.
+    Material.color, interpolated with perspective-correct barycentrics in linear light (sRGB decoded first,
+    encoded after, as GLRenderer and Mitsuba); `background` off the mask.
     `frags`: rasterize()'s output for this mesh and camera, to reuse. Differentiable: nothing."""
     if frags is None:
         frags = rasterize(mesh.vertices, mesh.faces, camera)
@@ -152,12 +154,12 @@ def shade_unlit(mesh: Mesh, camera: Camera, background=(0.0, 0.0, 0.0), frags: d
         src = mesh.albedo_source()
         if src == "texture":
             uv = (mesh.uv.double()[tri] * b.double()).sum(1)
-            col = bilinear_sample(mesh.texture.double(), uv).float()
+            col = bilinear_sample(srgb_to_linear(mesh.texture.double()), uv).float()
         elif src == "vertex_colors":
-            col = (mesh.vertex_colors[tri] * b).sum(1)
+            col = (srgb_to_linear(mesh.vertex_colors)[tri] * b).sum(1)
         else:
-            col = torch.tensor(mesh.material.color).expand(tri.shape[0], 3)
-        out[mask] = col.clamp(0, 1)
+            col = srgb_to_linear(torch.tensor(mesh.material.color)).expand(tri.shape[0], 3)
+        out[mask] = linear_to_srgb(col)
     return out
 
 

@@ -315,3 +315,23 @@ def test_oversized_texture_raises_without_leaking():
     with pytest.raises(RenderInputError, match="texture"):
         GLRenderer().render(Scene([_plane(), _plane(z=0.5, texture=too_wide)]), cam)
     assert count_live_gl_objects() == before
+
+
+def test_supersampling_is_a_box_filter_with_centre_aovs():
+    """A white plane whose right edge falls a sixth of a pixel left of column 10's centre: with 3 x 3 samples at
+    offsets (-1/3, 0, 1/3), a third of that pixel is white (in linear light); its centre (mask, depth) is not."""
+    K = torch.tensor([[20.0, 0.0, 9.7], [0.0, 20.0, 5.5], [0.0, 0.0, 1.0]])
+    cam = Camera(K, torch.eye(4)[:3], 16, 12)  # at the origin, looking along +z
+    z = 2.0
+    x_edge = (10.0 - 1.0 / 6.0 - 9.7) / 20.0 * z
+    v = torch.tensor([[-5.0, -5, z], [x_edge, -5, z], [x_edge, 5, z], [-5.0, 5, z]])
+    scene = Scene([Mesh(v, torch.tensor([[0, 1, 2], [0, 2, 3]]), material=Material.unlit((1.0, 1.0, 1.0)))])
+    one = GLRenderer().render(scene, cam)
+    res = GLRenderer(supersample=3).render(scene, cam)
+    assert torch.equal(res.mask, one.mask) and torch.equal(res.depth, one.depth)
+    assert res.mask[:, :10].all() and not res.mask[:, 10:].any()
+    torch.testing.assert_close(res.rgb[:, :10], torch.ones(12, 10, 3))
+    torch.testing.assert_close(res.rgb[:, 10], linear_to_srgb(torch.tensor(1.0 / 3.0)).expand(12, 3))
+    assert (res.rgb[:, 11:] == 0).all()
+    with pytest.raises(RenderInputError):
+        GLRenderer(supersample=2)
