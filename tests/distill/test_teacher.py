@@ -1,0 +1,70 @@
+"""distill.teacher: renders of the baked mesh at target cameras and their validity masks."""
+import pytest
+import torch
+
+from renderers import GLRenderer, Mesh
+
+from distill._synthetic import box_over_ground, orbit_cameras
+from distill.bake import bake
+from distill.geometry import mesh_from_depth
+from distill.teacher import TeacherError, TeacherSettings, depth_edges, teacher_render
+
+
+def _merged(scene) -> Mesh:
+    off = scene.meshes[0].vertices.shape[0]
+    return Mesh(torch.cat([m.vertices for m in scene.meshes]),
+                torch.cat([scene.meshes[0].faces, scene.meshes[1].faces + off]), name="truth")
+
+
+@pytest.fixture(scope="module")
+def baked():
+    scene = box_over_ground(texture_size=128)
+    # source views all on one side (azimuth 0 to 67.5 degrees): the far side of the box is never seen
+    cams = orbit_cameras(16, size=128)[:4]
+    res = GLRenderer().render(scene, cams)
+    return scene, bake(_merged(scene), res.rgb, cams, size=256)
+
+
+def test_valid_is_hit_minus_silhouettes_and_depth_edges(baked):
+    scene, out = baked
+    target = orbit_cameras(2, size=128, start_deg=10.0)
+    t = teacher_render(out, target, TeacherSettings(erode_px=2, min_confidence=0.0))
+    assert t.rgb.shape == (2, 128, 128, 3) and t.valid.shape == (2, 128, 128)
+    assert not (t.valid & ~t.hit).any()
+    edges = depth_edges(t.depth, 0.03)
+    assert edges.any() and not (t.valid & edges).any()
+    # pixels within 2 px of a miss are invalid
+    miss = ~t.hit
+    near = torch.nn.functional.max_pool2d(miss.float()[:, None], 5, stride=1, padding=2)[:, 0] > 0
+    assert not (t.valid & near).any()
+    assert t.valid.float().mean() > 0.5 * t.hit.float().mean()
+    gt = GLRenderer().render(scene, target)
+    confident = teacher_render(out, target)  # default: unseen texels (confidence 0) are invalid too
+    assert not (confident.valid & ~t.valid).any()
+    def psnr(m):
+        return float(-10 * torch.log10(((confident.rgb - gt.rgb) ** 2)[m].mean()))
+    # 128² images of a sharp checker: the error left is resampling at checker edges (the bake test measures 256²)
+    assert psnr(confident.valid) > 22.0 and psnr(confident.valid) > psnr(t.hit) + 3.0
+
+
+def test_unseen_surfaces_are_invalid(baked):
+    _, out = baked
+    # seen from the opposite side (azimuth 225 degrees) much of what is visible was never in a source view
+    back = orbit_cameras(16, size=128)[10]
+    t = teacher_render(out, back)
+    front = teacher_render(out, orbit_cameras(16, size=128)[1])
+    assert t.rgb.shape == (128, 128, 3)  # unbatched camera, unbatched result
+    assert t.confidence[t.hit].min() < 1e-3
+    assert t.valid.float().sum() < 0.9 * t.hit.float().sum()
+    assert front.valid.float().sum() > 0.7 * front.hit.float().sum()
+
+
+def test_per_view_meshes_and_errors():
+    scene = box_over_ground(texture_size=64)
+    cams = orbit_cameras(2, size=64)
+    res = GLRenderer().render(scene, cams)
+    views = [mesh_from_depth(res.depth[i:i + 1], cams[i], images=res.rgb[i:i + 1]) for i in range(2)]
+    t = teacher_render(views, cams)
+    assert t.hit.float().mean() > 0.3 and torch.equal(t.confidence[t.hit], torch.ones(int(t.hit.sum())))
+    with pytest.raises(TeacherError, match="meshes"):
+        teacher_render([], cams)
