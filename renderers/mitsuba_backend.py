@@ -98,9 +98,11 @@ class MitsubaRenderer:
         sensors = [_mi_scene.make_sensor(mi, camera, i, self.spp) for i in range(len(camera))]
         grad_bindings = [b for b in built.bindings if b.value.requires_grad]
 
+        spp = 1 if integrator_name == "unlit" else self.spp  # 'unlit' point-samples pixel centres
+
         def render_all():
             return tuple(mi.render(built.scene, built.params, sensor=s, integrator=integrator,
-                                   seed=self.seed, spp=self.spp) for s in sensors)
+                                   seed=self.seed, spp=spp) for s in sensors)
 
         if not grad_bindings:
             imgs = [torch.from_numpy(np.array(img, dtype=np.float32)) for img in render_all()]

@@ -95,8 +95,12 @@ def test_sensor_rays_are_camera_pixel_rays():
     assert angle.max() < 1e-6, f"max angle between Mitsuba and Camera pixel rays {angle.max():.2e} rad"
 
 
-def test_small_object_lands_on_projected_pixel():
-    """A quad 0.6 px wide around a point that Camera.project sends to pixel (i, j): mask and rgb there only."""
+@pytest.mark.parametrize("material", [Material.unlit((1.0, 1.0, 1.0)), Material.emitter((1.0, 1.0, 1.0))])
+def test_small_object_lands_on_projected_pixel(material):
+    """A quad 0.6 px wide around a point that Camera.project sends to pixel (i, j): mask and rgb there only.
+
+    unlit point-samples the pixel centre (full colour); the emitter is path traced with a box filter
+    (the pixel shows the 0.36 of its area that the quad covers)."""
     cam = _camera(48, 40, cx=17.3, cy=24.6)
     i, j, z = 31, 9, 4.0
     K = cam.K[0]
@@ -105,14 +109,17 @@ def test_small_object_lands_on_projected_pixel():
     assert torch.allclose(uvp[0, 0], torch.tensor([float(i), float(j)]), atol=1e-4)
     half = 0.3 * z / float(K[0, 0])
     v, f, _ = _quad(p[0] - half, p[0] + half, p[1] - half, p[1] + half, z)
-    res = MitsubaRenderer(spp=64).render(Scene([Mesh(v, f, material=Material.unlit((1.0, 1.0, 1.0)))]), cam)
+    res = MitsubaRenderer(spp=64).render(Scene([Mesh(v, f, material=material)]), cam)
     assert res.mask[j, i] and res.mask.sum() == 1
     lum = res.rgb[..., 0]
     assert lum.argmax() == j * cam.width + i
     lum2 = lum.clone()
     lum2[j, i] = 0
     assert lum2.max() == 0, "the quad's light spilled into a neighbouring pixel"
-    assert 0.3 < lum[j, i] < 0.9  # 0.36 of the pixel covered -> sRGB(0.36) ~ 0.63
+    if material.kind == "unlit":
+        assert abs(float(lum[j, i]) - 1.0) < 1e-6
+    else:
+        assert 0.55 < lum[j, i] < 0.72  # sRGB(0.36) = 0.63
 
 
 def test_rejects_non_square_pixels():
@@ -226,6 +233,7 @@ def test_unlit_texture_matches_bilinear_lookup():
     px = 1.0 / (x1 - x0) * z / K[0, 0]  # one pixel in u
     interior = (u > px) & (u < 1 - px) & (vv > px) & (vv < 1 - px)
     p = _psnr(res.rgb[interior], ref[interior])
+    print(f"unlit texture vs bilinear lookup: PSNR {p:.1f} dB")
     assert p >= 35.0, f"unlit PSNR {p:.2f} dB"
     # background shown where nothing is hit (away from the quad's edges)
     far = ~F.max_pool2d(inside.float()[None, None], 3, 1, 1)[0, 0].bool()
@@ -359,6 +367,7 @@ def test_vertex_translation_gradient_projective_matches_finite_differences():
     t0 = torch.zeros(2)
     assert r.integrator_for(scene_fn(t0.clone().requires_grad_())) == "direct_projective"
     ad = _ad(r, scene_fn, t0, cam, w)
-    fd = _fd(MitsubaRenderer(spp=2048, seed=1), scene_fn, t0, cam, w, h=0.15 * z / float(K[0, 0]))
+    fd = _fd(MitsubaRenderer(spp=2048, seed=1, integrator="direct_projective"), scene_fn, t0, cam, w,
+             h=0.15 * z / float(K[0, 0]))  # the function AD differentiates (auto would point-sample)
     rel, cos = _check_grad(ad, fd, 0.10)
     print(f"translation gradient: ad {ad.tolist()}, fd {fd.tolist()}, rel err {rel:.4f}, cosine {cos:.5f}")
