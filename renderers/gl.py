@@ -149,7 +149,8 @@ class _MeshOnGL:
         self.objects.append(self.vbo)
         self.ibo = st.ctx.buffer(mesh.faces.detach().cpu().numpy().astype(np.int32).tobytes())
         self.objects.append(self.ibo)
-        layout = (("in_pos", 3), ("in_normal", 3), ("in_uv", 2), ("in_color", 3))  # attributes a program lacks are skipped
+        # attributes a program lacks (the UV pass has no colour) become padding
+        layout = (("in_pos", 3), ("in_normal", 3), ("in_uv", 2), ("in_color", 3))
         fmt = " ".join(f"{n}f" if name in prog else f"{4 * n}x" for name, n in layout)
         names = [name for name, _ in layout if name in prog]
         self.vao = st.ctx.vertex_array(prog, [(self.vbo, fmt, *names)], index_buffer=self.ibo, index_element_size=4)
@@ -173,11 +174,13 @@ class GLRenderer:
     """Rasterises a Scene with ModernGL. Not differentiable: outputs are detached float32 tensors.
 
     Shading (linear light, no shadows, no inter-reflection): `Material.unlit()` shows the texture (bilinear),
-    else vertex colours, else `Material.color` (blended in linear light, see the module docstring). `emitter` shows color * intensity (linear). Every other
-    material (rough_conductor and rough_dielectric included: GL serves teacher reprojection and AOVs, Mitsuba is
-    the physics) is Lambert: L = albedo / pi * sum_i E_i max(0, n . l_i) + albedo * L_env, with point lights
-    E = intensity / d^2, directional lights E = irradiance, area lights approximated as a one-sided point light
-    at their centre (E = radiance * area * max(0, cos at the light) / d^2), the environment unoccluded.
+    else vertex colours, else `Material.color` (blended in linear light, see the module docstring); `emitter`
+    shows color * intensity (linear). Every other material (rough_conductor and rough_dielectric included: GL
+    serves teacher reprojection and AOVs, Mitsuba is the physics) is Lambert:
+    L = albedo / pi * sum_i E_i max(0, n . l_i) + albedo * L_env, with point lights E = intensity / d^2,
+    directional lights E = irradiance, area lights approximated as a one-sided point light at their centre (E = radiance * area * max(0, cos at the light) / d^2), the environment unoccluded.
+    Where nothing is hit rgb is Scene.background, or the environment's radiance when the scene has one.
+    Area lights themselves are not drawn (nor in depth / mask), as in the Mitsuba backend's AOVs.
     Normals are interpolated area-weighted vertex normals (Mesh.vertex_normals(): faces with their own vertices
     get flat normals), flipped toward the camera on back faces (no face is culled); `normal` holds the flipped one.
 
@@ -295,7 +298,7 @@ class GLRenderer:
         depth = _read(fbo, 1, 1, H, W)[..., 0]                                  # [H, W]
         normal = _read(fbo, 2, 4, H, W)[..., :3]                                # [H, W, 3]
         mask = rgba[..., 3] > 0.5
-        bg = torch.tensor(scene.background, dtype=torch.float32).clamp(0, 1)
+        bg = _background(scene)
         rgb = torch.where(mask[..., None], rgba[..., :3], bg)
         depth = torch.where(mask, depth, torch.zeros(()))
         normal = torch.where(mask[..., None], normal, torch.zeros(()))
@@ -357,6 +360,15 @@ class GLRenderer:
             normal = _read(fbo, 1, 4, h, w)[..., :3]                            # [h, w, 3]
         mask = pos[..., 3] > 0.5
         return pos[..., :3].contiguous(), normal.contiguous(), mask
+
+
+def _background(scene: Scene) -> torch.Tensor:
+    """sRGB [3] where nothing is hit: the environment's radiance when there is one (as Mitsuba shows it),
+    else Scene.background."""
+    env = [lt.value for lt in scene.lights if lt.kind == "environment"]
+    if env:
+        return linear_to_srgb(torch.tensor(env, dtype=torch.float32).sum(0))
+    return torch.tensor(scene.background, dtype=torch.float32).clamp(0, 1)
 
 
 def _texel_size(size) -> tuple[int, int]:

@@ -150,6 +150,9 @@ def test_environment_emitter_and_rough_materials_as_diffuse():
     env = Scene([_plane(material=Material.diffuse((0.5, 0.5, 0.5)))], [Light.environment((0.3, 0.6, 0.9))])
     want = linear_to_srgb(srgb_to_linear(torch.tensor(0.5)) * torch.tensor([0.3, 0.6, 0.9]))
     torch.testing.assert_close(GLRenderer().render(env, cam).rgb, want.expand(24, 32, 3), atol=2e-5, rtol=0)
+    sky = GLRenderer().render(Scene([_plane(z=10.0)], [Light.environment((0.3, 0.6, 0.9))], background=(1, 0, 0)), cam)
+    assert not sky.mask.any()  # nothing hit: the environment shows, not the background colour
+    torch.testing.assert_close(sky.rgb, linear_to_srgb(torch.tensor([0.3, 0.6, 0.9])).expand(24, 32, 3))
     emit = Scene([_plane(material=Material.emitter((0.2, 0.4, 0.6), intensity=2.0))])
     want = linear_to_srgb(srgb_to_linear(torch.tensor([0.2, 0.4, 0.6])) * 2.0)
     torch.testing.assert_close(GLRenderer().render(emit, cam).rgb, want.expand(24, 32, 3), atol=2e-5, rtol=0)
@@ -157,6 +160,15 @@ def test_environment_emitter_and_rough_materials_as_diffuse():
     a = GLRenderer().render(Scene([_plane(material=Material.diffuse((1, 1, 1)))], light), cam)
     b = GLRenderer().render(Scene([_plane(material=Material.rough_conductor())], light), cam)
     torch.testing.assert_close(a.rgb, b.rgb)
+
+
+def test_area_light_is_a_one_sided_point_light_at_its_centre():
+    cam = _top_camera(W=33, H=25, height=4.0)  # the centre pixel sees the origin
+    for normal, lit in (((0.0, 0.0, -1.0), True), ((0.0, 0.0, 1.0), False)):
+        light = Light.area((0.0, 0.0, 2.0), normal, (0.1, 0.2), (100.0, 100.0, 100.0))
+        res = GLRenderer().render(Scene([_plane(material=Material.diffuse((1, 1, 1)))], [light]), cam)
+        want = linear_to_srgb(torch.tensor(1.0 / math.pi * 100.0 * 0.02 / 4.0)) if lit else torch.tensor(0.0)
+        torch.testing.assert_close(res.rgb[12, 16], want.expand(3), atol=1e-4, rtol=0)
 
 
 def test_both_windings_render_with_normals_toward_the_viewer():
@@ -199,7 +211,7 @@ def test_batched_cameras_match_single_renders(textured_sphere):
 def test_empty_scene_and_mesh_without_faces(odd_camera):
     for scene in (Scene(background=(0.3, 0.2, 0.1)),
                   Scene([Mesh(torch.rand(5, 3), torch.zeros(0, 3, dtype=torch.int64))], background=(0.3, 0.2, 0.1)),
-                  Scene([_plane(z=10.0)], background=(0.3, 0.2, 0.1))):  # plane behind the camera... above it
+                  Scene([_plane(z=10.0)], background=(0.3, 0.2, 0.1))):  # a plane behind the camera
         res = GLRenderer().render(scene, _top_camera())
         assert not res.mask.any() and (res.depth == 0).all() and (res.normal == 0).all()
         torch.testing.assert_close(res.rgb, torch.tensor([0.3, 0.2, 0.1]).expand(24, 32, 3))
