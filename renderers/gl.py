@@ -178,7 +178,8 @@ class GLRenderer:
     shows color * intensity (linear). Every other material (rough_conductor and rough_dielectric included: GL
     serves teacher reprojection and AOVs, Mitsuba is the physics) is Lambert:
     L = albedo / pi * sum_i E_i max(0, n . l_i) + albedo * L_env, with point lights E = intensity / d^2,
-    directional lights E = irradiance, area lights approximated as a one-sided point light at their centre (E = radiance * area * max(0, cos at the light) / d^2), the environment unoccluded.
+    directional lights E = irradiance, area lights approximated as a one-sided point light at their centre
+    (E = radiance * area * max(0, cos at the light) / d^2), the environment unoccluded.
     Where nothing is hit rgb is Scene.background, or the environment's radiance when the scene has one.
     Area lights themselves are not drawn (nor in depth / mask), as in the Mitsuba backend's AOVs.
     Normals are interpolated area-weighted vertex normals (Mesh.vertex_normals(): faces with their own vertices
