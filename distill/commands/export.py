@@ -1,0 +1,103 @@
+"""Reconstruct a textured mesh from a dataset's depth and export it: GLB, OBJ+MTL+PNG, PLY points, COLMAP text,
+nerfstudio transforms.json (formats and their conventions: distill/export.py).
+
+Examples:
+  distill export data/train/scene_0000 --out out/export                       # every format
+  distill export data/train/scene_0000 --out out/export --formats glb,colmap --faces 20000 --texture 2048
+Input: a folder with transforms.json and depth (`distill render-dataset`); outputs stay in the dataset's world
+frame unless --canonical (first camera, VGGT scale). An existing output file is refused without --overwrite.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from ..errors import DistillError
+
+FORMATS = ("glb", "obj", "ply", "colmap", "transforms")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("dataset", type=Path, help="dataset folder with transforms.json and depth maps")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--formats", default=",".join(FORMATS), help=f"comma-separated subset of {','.join(FORMATS)}")
+    p.add_argument("--mesh", choices=("fused", "views"), default="fused",
+                   help="fused: screened Poisson over all views; views: per-view depth grids, decimated")
+    p.add_argument("--faces", type=int, default=50_000, help="face budget of the exported mesh")
+    p.add_argument("--texture", type=int, default=1024, help="texture size in texels (512..4096)")
+    p.add_argument("--points", type=int, default=200_000, help="points in the PLY and points3D.txt")
+    p.add_argument("--max-frames", type=int, default=None, help="use only the first N frames")
+    p.add_argument("--canonical", action="store_true", help="export in the first camera's frame at VGGT scale")
+    p.add_argument("--seed", type=int, default=0, help="seed of the point subsets")
+    p.add_argument("--overwrite", action="store_true", help="replace existing output files")
+
+
+def _formats(text: str) -> list[str]:
+    fmts = [f.strip().lower() for f in text.split(",") if f.strip()]
+    bad = [f for f in fmts if f not in FORMATS]
+    if bad or not fmts:
+        raise DistillError(f"--formats: unknown {bad or text!r}; choose from {','.join(FORMATS)}")
+    return fmts
+
+
+def run(args: argparse.Namespace) -> int:
+    fmts = _formats(args.formats)
+    if not 16 <= args.texture <= 8192:
+        raise DistillError(f"--texture: {args.texture} is outside 16..8192 texels; use 512..4096")
+    if args.faces < 100:
+        raise DistillError(f"--faces: {args.faces} is too few; pass at least 100")
+    from .. import export as ex
+    from ..bake import AtlasSettings, BakeSettings, bake
+    from ..data import load_dataset
+    from ..geometry import FuseSettings, GeometrySource, decimate, fuse_depth, mesh_from_depth
+
+    ds = load_dataset(args.dataset, max_frames=args.max_frames)
+    if ds.depths is None:
+        raise DistillError(f"{args.dataset}: the dataset has no depth maps (depth_file_path); render it with "
+                           "`distill render-dataset`, which writes them")
+    src = GeometrySource.oracle(ds.images, ds.cameras, ds.depths, ds.masks, normalize=args.canonical)
+    out = args.out
+    names = [Path(n).name for n in (ds.names or [])] or None
+    planned = {"glb": [out / "mesh.glb"], "obj": [out / "mesh.obj", out / "mesh.mtl", out / "mesh.png"],
+               "ply": [out / "points.ply"], "colmap": [out / "colmap" / f for f in
+                                                      ("cameras.txt", "images.txt", "points3D.txt")],
+               "transforms": [out / "transforms.json"]}
+    ex._check_targets([p for f in fmts for p in planned[f]], args.overwrite)  # fail before any work
+    t0 = time.perf_counter()
+    written = []
+    if "glb" in fmts or "obj" in fmts:
+        if args.mesh == "fused":
+            mesh = fuse_depth(src.depth, src.cameras, src.confidence, src.images,
+                              settings=FuseSettings(face_budget=args.faces, seed=args.seed))
+        else:
+            mesh = decimate(mesh_from_depth(src.depth, src.cameras, src.confidence, src.images), args.faces)
+        res = bake(mesh, src.images, src.cameras, src.confidence, args.texture,
+                   BakeSettings(atlas=AtlasSettings(face_budget=args.faces)))
+        print(f"export: mesh {res.mesh.vertices.shape[0]} vertices, {res.mesh.num_faces} faces; "
+              f"atlas {res.atlas_s:.1f} s, bake {res.bake_s:.1f} s")
+        if "glb" in fmts:
+            written.append(ex.write_glb(out / "mesh.glb", res.mesh, overwrite=args.overwrite))
+        if "obj" in fmts:
+            written += ex.write_obj(out / "mesh.obj", res.mesh, overwrite=args.overwrite)
+    if "ply" in fmts or "colmap" in fmts:
+        pts, cols, conf = ex.points_from_source(src, args.points, args.seed)
+        if "ply" in fmts:
+            written.append(ex.write_ply_points(out / "points.ply", pts, cols, conf, overwrite=args.overwrite))
+        if "colmap" in fmts:
+            written += ex.write_colmap_text(out / "colmap", src.cameras, names, pts, cols, overwrite=args.overwrite)
+    if "transforms" in fmts:
+        written.append(ex.write_transforms_json(out / "transforms.json", src.cameras, names,
+                                                image_dir=_relative_images(ds, out), overwrite=args.overwrite))
+    for p in written:
+        print(f"  {p}")
+    print(f"export: {len(written)} files in {out} ({time.perf_counter() - t0:.1f} s)")
+    return 0
+
+
+def _relative_images(ds, out: Path) -> str:
+    """Folder of the dataset's images relative to the output, so transforms.json points at the real files."""
+    import os
+
+    root = Path(ds.root).resolve() / "images"
+    return os.path.relpath(root, Path(out).resolve())
