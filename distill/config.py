@@ -1,0 +1,218 @@
+"""Training settings as dataclasses, read from YAML with `key.sub=value` command-line overrides (no eval)."""
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from .errors import DistillError
+
+
+class ConfigError(DistillError):
+    """A training config (file or override) that does not fit `TrainConfig`."""
+
+
+@dataclass
+class DataConfig:
+    """path: a scene folder with transforms.json (`distill render-dataset` output or nerfstudio / Blender), or a
+    folder of such scene folders. Each sample is one scene and S + T distinct views of it."""
+
+    path: str = ""
+    source_views: int = 2
+    target_views: int = 1
+    max_scenes: int = 0  # 0 = every scene found
+
+
+@dataclass
+class ModelConfig:
+    """kind: "nvs" (model.nvs.VGGTNVS, trained to generate the target views) or "vggt" (model.VGGT, geometry
+    losses on the source views only). init: a VGGT or VGGTNVS checkpoint to start from ("" = random init)."""
+
+    kind: str = "nvs"
+    config: str = "tiny"
+    init: str = ""
+    freeze_aggregator: bool = False
+    enable_track: bool = False
+
+
+@dataclass
+class LossConfig:
+    """Weights of the terms in distill.losses (0 switches a term off)."""
+
+    photometric: float = 1.0      # L1 + SSIM of generated target views against the true target images
+    ssim_weight: float = 1.0
+    ssim_window: int = 7
+    target_depth: float = 0.1     # depth_agreement of the generated views' depth against true target depth
+    camera: float = 0.0           # VGGT losses on the source views (joint fine-tuning)
+    depth: float = 0.0
+    points: float = 0.0
+    camera_gamma: float = 0.6
+    conf_alpha: float = 0.2
+    conf_max: float = 1e4         # bound on conf inside -alpha * log(conf) (see losses.confidence_regression)
+    gradient_weight: float = 1.0
+
+
+@dataclass
+class OptimConfig:
+    """AdamW with linear warmup then cosine decay to min_lr_ratio * lr; gradients clipped to grad_clip (0 = off).
+    Weight decay applies to matrices and convolution kernels only (not to norms, biases or tokens)."""
+
+    lr: float = 2e-4
+    weight_decay: float = 0.05
+    beta1: float = 0.9
+    beta2: float = 0.95
+    warmup_steps: int = 100
+    min_lr_ratio: float = 0.1
+    grad_clip: float = 1.0
+
+
+@dataclass
+class TrainConfig:
+    """One training run. batch_size is the global batch: samples per step over all processes (it must divide
+    by the number of processes). amp: bf16 autocast on CUDA; on the CPU everything runs in fp32."""
+
+    out: str = "runs/train"
+    steps: int = 1000
+    batch_size: int = 1
+    seed: int = 0
+    checkpoint_every: int = 100
+    log_every: int = 1
+    device: str = "auto"              # auto | cpu | cuda
+    amp: bool = True
+    gradient_checkpointing: bool = False
+    threads: int = 0                  # torch CPU threads per process; 0 leaves torch's default
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+
+    def validate(self) -> "TrainConfig":
+        problems = []
+        if self.steps < 1 or self.batch_size < 1 or self.checkpoint_every < 1 or self.log_every < 1:
+            problems.append("steps, batch_size, checkpoint_every and log_every must be >= 1")
+        if self.device not in ("auto", "cpu", "cuda"):
+            problems.append(f"device={self.device!r}: use auto, cpu or cuda")
+        if self.model.kind not in ("nvs", "vggt"):
+            problems.append(f"model.kind={self.model.kind!r}: use nvs or vggt")
+        if self.data.source_views < 1 or self.data.target_views < 0:
+            problems.append("data.source_views must be >= 1 and data.target_views >= 0")
+        if self.model.kind == "nvs" and self.data.target_views < 1:
+            problems.append("model.kind=nvs needs data.target_views >= 1")
+        if not 0 <= self.optim.min_lr_ratio <= 1 or self.optim.lr <= 0 or self.optim.warmup_steps < 0:
+            problems.append("optim: lr > 0, warmup_steps >= 0 and 0 <= min_lr_ratio <= 1")
+        if not self.data.path:
+            problems.append("data.path is empty: set it in the YAML file or as data.path=FOLDER")
+        if problems:
+            raise ConfigError("config: " + "; ".join(problems))
+        return self
+
+
+def to_dict(cfg) -> dict:
+    """A config as plain YAML-able data."""
+    return dataclasses.asdict(cfg)
+
+
+def _type_name(tp) -> str:
+    return getattr(tp, "__name__", str(tp))
+
+
+def _coerce(value, tp, key: str, from_text: bool):
+    """`value` as type `tp` (int, float, bool, str or a dataclass); text from the command line is parsed by type."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if value is None or (from_text and str(value).lower() in ("none", "null")):
+            return None
+        return _coerce(value, args[0], key, from_text)
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        if from_text and str(value).lower() in ("true", "yes", "on", "1", "false", "no", "off", "0"):
+            return str(value).lower() in ("true", "yes", "on", "1")
+    elif tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        if from_text:
+            try:
+                return int(str(value).replace("_", ""))
+            except ValueError:
+                pass
+    elif tp is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        if isinstance(value, str):  # YAML 1.1 reads 1e-4 (no dot) as a string
+            try:
+                return float(value)
+            except ValueError:
+                pass
+    elif tp is str:
+        if isinstance(value, str):
+            return value
+        if from_text:
+            return str(value)
+    else:
+        raise ConfigError(f"{key}: unsupported field type {tp!r}")
+    raise ConfigError(f"{key}: expected {_type_name(tp)}, got {value!r}; fix the value in the YAML file or override")
+
+
+def _build(cls, data: dict, prefix: str = ""):
+    if not isinstance(data, dict):
+        raise ConfigError(f"{prefix or 'config'}: expected a mapping of settings, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(f"{prefix}{unknown[0]}: unknown setting; known ones here: {', '.join(sorted(names))}")
+    kwargs = {}
+    for name, value in data.items():
+        tp = hints[name]
+        if dataclasses.is_dataclass(tp):
+            kwargs[name] = _build(tp, value or {}, f"{prefix}{name}.")
+        else:
+            kwargs[name] = _coerce(value, tp, prefix + name, from_text=False)
+    return cls(**kwargs)
+
+
+def apply_override(cfg, text: str) -> None:
+    """Set `key.sub=value` on a config in place; the value is parsed by the field's declared type."""
+    if "=" not in text:
+        raise ConfigError(f"override {text!r}: expected key=value, e.g. optim.lr=1e-4 or data.path=data/train")
+    key, value = text.split("=", 1)
+    parts = key.strip().split(".")
+    target = cfg
+    for i, part in enumerate(parts):
+        if not dataclasses.is_dataclass(target) or part not in {f.name for f in dataclasses.fields(target)}:
+            known = ", ".join(f.name for f in dataclasses.fields(target)) if dataclasses.is_dataclass(target) else ""
+            raise ConfigError(f"override {key!r}: no setting {'.'.join(parts[:i + 1])!r}; known: {known}")
+        if i < len(parts) - 1:
+            target = getattr(target, part)
+    tp = typing.get_type_hints(type(target))[parts[-1]]
+    if dataclasses.is_dataclass(tp):
+        raise ConfigError(f"override {key!r}: is a group of settings; set one of its fields, e.g. {key}.<name>=...")
+    setattr(target, parts[-1], _coerce(value.strip(), tp, key, from_text=True))
+
+
+def load_config(path: str | Path | None, overrides: list[str] = ()) -> TrainConfig:
+    """TrainConfig from a YAML file (None: the defaults) with overrides applied, validated."""
+    data: dict = {}
+    if path is not None:
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError(f"{p}: config file not found; pass a YAML file such as configs/tiny_nvs.yaml")
+        try:
+            data = yaml.safe_load(p.read_text()) or {}
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"{p}: not valid YAML ({str(exc).splitlines()[0]})") from None
+    cfg = _build(TrainConfig, data)
+    for text in overrides:
+        apply_override(cfg, text)
+    return cfg.validate()
+
+
+def config_from_dict(data: dict) -> TrainConfig:
+    """The inverse of `to_dict` (used to read the config stored in a checkpoint)."""
+    return _build(TrainConfig, data)

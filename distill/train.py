@@ -1,0 +1,542 @@
+"""Training loop: view sampling from rendered datasets, AdamW + warmup/cosine, AMP, DDP, atomic checkpoints
+with exact resume, JSONL metrics. `python -m distill.train CONFIG [key=value ...] [--resume]` (or under torchrun).
+
+Exact resume: a checkpoint after step k holds the model, optimiser, scheduler, the torch / numpy / python RNG
+states, the view sampler's generator and position, and the config; metrics.jsonl is cut back to step k on
+resume, so on the CPU (same thread count) the resumed loss sequence equals an uninterrupted run's bit for bit.
+DDP: every process draws the same global batch from the same sampler and keeps its slice, and losses are
+per-sample means, so N processes at global batch B follow one process at batch B (up to float rounding).
+"""
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import random
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import Tensor, nn
+
+from . import losses
+from .config import ConfigError, LossConfig, TrainConfig, config_from_dict, to_dict
+from .errors import DistillError
+
+CHECKPOINT = "checkpoint.pt"
+METRICS = "metrics.jsonl"
+
+# objective(model, batch, amp) -> (loss [] to minimise, metrics {name: [] tensor}); `amp` is a context factory
+Objective = Callable[[nn.Module, dict, Callable], tuple[Tensor, dict]]
+
+
+# ------------------------------------------------------------------------------------------ data
+@dataclass
+class Scene:
+    """One scene in memory: images [N, 3, H, W], K [N, 3, 3], cam_from_world [N, 4, 4] (float64),
+    depth [N, H, W] (0 = no hit) or None."""
+
+    name: str
+    images: Tensor
+    K: Tensor
+    cam_from_world: Tensor
+    depth: Tensor | None
+
+
+def _scene_dirs(path: Path, max_scenes: int) -> list[Path]:
+    if (path / "transforms.json").is_file():
+        return [path]
+    if not path.is_dir():
+        raise DistillError(f"data.path={path}: no such folder; render one with `distill render-dataset --out {path}`")
+    dirs = sorted(p for p in path.iterdir() if (p / "transforms.json").is_file())
+    if not dirs:
+        raise DistillError(f"data.path={path}: holds no transforms.json nor scene folders with one; "
+                           "point it at `distill render-dataset` output")
+    return dirs[:max_scenes] if max_scenes else dirs
+
+
+def load_scenes(path: str | Path, patch_size: int, max_scenes: int = 0) -> list[Scene]:
+    """Read every scene under `path`, centre-cropped to multiples of `patch_size` (K's principal point moves
+    with the crop, so the cameras stay exact)."""
+    from .data import load_dataset
+
+    scenes = []
+    for d in _scene_dirs(Path(path), max_scenes):
+        ds = load_dataset(d)
+        n, h, w, _ = ds.images.shape
+        hc, wc = h // patch_size * patch_size, w // patch_size * patch_size
+        if hc == 0 or wc == 0:
+            raise DistillError(f"{d}: images of {h}x{w} px are smaller than the patch size {patch_size}; render "
+                               f"them at least {patch_size}x{patch_size} (distill render-dataset --size)")
+        top, left = (h - hc) // 2, (w - wc) // 2
+        K = ds.cameras.K.clone().double()
+        K[:, 0, 2] -= left
+        K[:, 1, 2] -= top
+        c2w = torch.eye(4, dtype=torch.float64).repeat(n, 1, 1)
+        c2w[:, :3] = ds.cameras.cam_from_world.double()
+        images = ds.images[:, top:top + hc, left:left + wc].permute(0, 3, 1, 2).contiguous()
+        depth = None if ds.depths is None else ds.depths[:, top:top + hc, left:left + wc].contiguous()
+        scenes.append(Scene(d.name, images, K, c2w, depth))
+    sizes = {tuple(s.images.shape[2:]) for s in scenes}
+    if len(sizes) > 1:
+        raise DistillError(f"data.path={path}: scenes have different image sizes {sorted(sizes)}; render them at one "
+                           "size")
+    return scenes
+
+
+class ViewSampler:
+    """Seeded draws of (scene, S + T distinct views); its state is the generator and the number of draws."""
+
+    def __init__(self, views_per_scene: list[int], views: int, seed: int) -> None:
+        too_small = [i for i, n in enumerate(views_per_scene) if n < views]
+        if too_small:
+            raise DistillError(f"data: scene #{too_small[0]} has {views_per_scene[too_small[0]]} views but each sample "
+                               f"needs {views} (source_views + target_views); render more views or ask for fewer")
+        self.views_per_scene = views_per_scene
+        self.views = views
+        self.generator = torch.Generator().manual_seed(seed)
+        self.position = 0
+
+    def draw(self, n: int) -> list[tuple[int, list[int]]]:
+        picks = []
+        for _ in range(n):
+            scene = int(torch.randint(len(self.views_per_scene), (1,), generator=self.generator))
+            order = torch.randperm(self.views_per_scene[scene], generator=self.generator)[:self.views]
+            picks.append((scene, order.tolist()))
+        self.position += n
+        return picks
+
+    def state_dict(self) -> dict:
+        return {"generator": self.generator.get_state(), "position": self.position}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.generator.set_state(state["generator"])
+        self.position = int(state["position"])
+
+
+def make_sample(scene: Scene, views: list[int], source_views: int) -> dict:
+    """One training sample in the first source camera's frame at VGGT's scale (CONVENTIONS.md): translations and
+    depths divided by the mean distance of the valid source points to the first camera (1 without depth).
+
+    Returns images [S, 3, H, W], K [S, 3, 3], cam_from_world [S, 3, 4], depth [S, H, W], points [S, H, W, 3],
+    valid [S, H, W]; target_images [T, 3, H, W], target_K, target_cam_from_world, target_depth [T, H, W]."""
+    from model import depth_to_world_points
+
+    idx = torch.tensor(views)
+    c2w = scene.cam_from_world[idx]
+    rel = c2w @ torch.linalg.inv(c2w[0])  # cam_i_from_cam_0: the first source camera becomes the world
+    K = scene.K[idx]
+    h, w = scene.images.shape[2:]
+    depth = scene.depth[idx].double() if scene.depth is not None else torch.zeros(len(views), h, w, dtype=torch.float64)
+    valid = depth > 0
+    src = slice(0, source_views)
+    scale = 1.0
+    if valid[src].any():
+        pts = depth_to_world_points(depth[src], K[src], rel[src, :3])
+        scale = float(pts.norm(dim=-1)[valid[src]].mean().clamp_min(1e-8))
+    rel = rel.clone()
+    rel[:, :3, 3] /= scale
+    depth = depth / scale
+    points = depth_to_world_points(depth[src], K[src], rel[src, :3])
+    f = torch.float32
+    tgt = slice(source_views, None)
+    return {"images": scene.images[idx[src]], "K": K[src].to(f), "cam_from_world": rel[src, :3].to(f),
+            "depth": depth[src].to(f), "points": points.to(f), "valid": valid[src],
+            "target_images": scene.images[idx[tgt]], "target_K": K[tgt].to(f),
+            "target_cam_from_world": rel[tgt, :3].to(f), "target_depth": depth[tgt].to(f),
+            "has_depth": torch.tensor(scene.depth is not None)}
+
+
+def collate(samples: list[dict], device: torch.device) -> dict:
+    return {k: torch.stack([s[k] for s in samples]).to(device) for k in samples[0]}
+
+
+# ------------------------------------------------------------------------------------------ model + objective
+def build_model(cfg: TrainConfig) -> nn.Module:
+    """The model the config names, initialised from model.init when given (strict, see model.nvs)."""
+    from model import VGGT, WeightsError
+    from model.nvs import VGGTNVS
+    from model.weights import find_weights, read_state_dict
+
+    cls = VGGTNVS if cfg.model.kind == "nvs" else VGGT
+    try:
+        model = cls(cfg.model.config, enable_track=cfg.model.enable_track,
+                    gradient_checkpointing=cfg.gradient_checkpointing)
+    except ValueError as exc:
+        raise ConfigError(f"model.config={cfg.model.config!r}: {exc}") from None
+    if cfg.model.init:
+        try:
+            weights, _ = find_weights(cfg.model.init)
+            sd = read_state_dict(weights)
+            model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in sd.items()})
+        except (WeightsError, FileNotFoundError) as exc:
+            raise DistillError(f"model.init={cfg.model.init}: {exc}") from None
+    if cfg.model.freeze_aggregator:
+        for p in model.aggregator.parameters():
+            p.requires_grad_(False)
+    return model
+
+
+def _geometry_terms(out: dict, batch: dict, lc: LossConfig) -> dict[str, Tensor]:
+    from model import encode_pose
+
+    terms = {}
+    h, w = batch["images"].shape[-2:]
+    if lc.camera:
+        gt = encode_pose(batch["cam_from_world"], batch["K"], (h, w))
+        terms["camera"] = losses.camera_loss(out["pose_enc_list"], gt, gamma=lc.camera_gamma)["loss_camera"]
+    conf = dict(alpha=lc.conf_alpha, conf_max=lc.conf_max, gradient_weight=lc.gradient_weight)
+    if lc.depth:
+        terms["depth"] = losses.depth_loss(out["depth"], out["depth_conf"], batch["depth"], batch["valid"],
+                                           **conf)["loss_depth"]
+    if lc.points:
+        terms["points"] = losses.points_loss(out["world_points"], out["world_points_conf"], batch["points"],
+                                             batch["valid"], **conf)["loss_points"]
+    return terms
+
+
+def make_objective(cfg: TrainConfig) -> Objective:
+    """The training objective for cfg.model.kind: nvs = photometric + target depth (+ VGGT terms),
+    vggt = VGGT terms on the source views. Generic over the model: it only calls model(images[, rays])."""
+    lc = cfg.loss
+    needs_depth = lc.depth or lc.points or (cfg.model.kind == "nvs" and lc.target_depth)
+    weights = {"photometric": lc.photometric, "target_depth": lc.target_depth, "camera": lc.camera,
+               "depth": lc.depth, "points": lc.points}
+    if cfg.model.kind == "vggt" and not (lc.camera or lc.depth or lc.points):
+        raise ConfigError("model.kind=vggt: loss.camera, loss.depth and loss.points are all 0; set one above 0")
+
+    def objective(model: nn.Module, batch: dict, amp) -> tuple[Tensor, dict]:
+        if needs_depth and not bool(batch["has_depth"].all()):
+            raise DistillError("data: a scene has no depth but a depth loss is on; use rendered data with depth "
+                               "or set loss.target_depth=0 loss.depth=0 loss.points=0")
+        h, w = batch["images"].shape[-2:]
+        with amp():
+            if cfg.model.kind == "nvs":
+                from model.nvs import target_rays
+                out = model(batch["images"], target_rays(batch["target_K"], batch["target_cam_from_world"], h, w))
+            else:
+                out = model(batch["images"])
+        terms = _geometry_terms(out, batch, lc)
+        metrics = {}
+        if cfg.model.kind == "nvs":
+            rgb = out["rgb"].float().flatten(0, 1)
+            gt = batch["target_images"].flatten(0, 1)
+            if lc.photometric:
+                terms["photometric"] = losses.photometric(rgb, gt, lc.ssim_weight, lc.ssim_window)
+            if lc.target_depth:
+                terms["target_depth"] = losses.depth_agreement(out["target_depth"][..., 0].float(),
+                                                               batch["target_depth"])
+            metrics["psnr"] = losses.psnr(rgb, gt)
+        loss = sum(weights[k] * v for k, v in terms.items())
+        metrics.update({f"loss_{k}": v.detach() for k, v in terms.items()})
+        return loss, metrics
+
+    return objective
+
+
+# ------------------------------------------------------------------------------------------ optimisation
+def make_optimizer(model: nn.Module, cfg: TrainConfig) -> torch.optim.Optimizer:
+    decay, no_decay = [], []
+    for name, p in model.named_parameters():
+        if p.requires_grad:
+            (decay if p.dim() >= 2 and "token" not in name else no_decay).append(p)
+    o = cfg.optim
+    groups = [{"params": decay, "weight_decay": o.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+    return torch.optim.AdamW([g for g in groups if g["params"]], lr=o.lr, betas=(o.beta1, o.beta2))
+
+
+def lr_factor(step: int, total: int, warmup: int, min_ratio: float) -> float:
+    """Linear warmup over `warmup` steps (step 0 at 1/warmup), then cosine from 1 to `min_ratio` at `total`."""
+    if warmup and step < warmup:
+        return (step + 1) / warmup
+    progress = min(1.0, (step - warmup) / max(1, total - warmup))
+    return min_ratio + (1 - min_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+
+
+# ------------------------------------------------------------------------------------------ state on disk
+def _rng_state() -> dict:
+    np_state = np.random.get_state()
+    state = {"torch": torch.get_rng_state(), "python": random.getstate(),
+             "numpy": {"keys": torch.from_numpy(np_state[1].astype(np.int64)), "pos": int(np_state[2]),
+                       "has_gauss": int(np_state[3]), "cached_gaussian": float(np_state[4])}}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def _set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    random.setstate(state["python"])
+    n = state["numpy"]
+    np.random.set_state(("MT19937", n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"],
+                         n["cached_gaussian"]))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def _as_tuple(x):
+    return tuple(_as_tuple(v) for v in x) if isinstance(x, (list, tuple)) else x
+
+
+def save_checkpoint(path: Path, state: dict) -> None:
+    """torch.save to a temporary file in the same folder, fsync, then os.replace: never half a checkpoint."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(state, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def load_checkpoint(path: Path, device: torch.device) -> dict:
+    try:
+        state = torch.load(path, map_location=device, weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - any unreadable file is the same user problem
+        raise DistillError(f"{path}: unreadable checkpoint ({type(exc).__name__}: {str(exc)[:120]}); "
+                           "delete it to start over") from None
+    state["rng"]["torch"] = state["rng"]["torch"].cpu()
+    state["rng"]["python"] = _as_tuple(state["rng"]["python"])
+    return state
+
+
+def _rewrite_metrics(path: Path, last_step: int) -> None:
+    """Keep the metric lines of steps <= last_step (a resumed run writes the rest again); drops a torn line."""
+    if not path.exists():
+        return
+    kept = []
+    for line in path.read_text().splitlines():
+        try:
+            if json.loads(line)["step"] <= last_step:
+                kept.append(line)
+        except (json.JSONDecodeError, KeyError, TypeError):
+            continue
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    with os.fdopen(fd, "w") as f:
+        f.write("".join(k + "\n" for k in kept))
+    os.replace(tmp, path)
+
+
+def _config_diff(a: dict, b: dict, prefix: str = "") -> list[str]:
+    out = []
+    for k in sorted(set(a) | set(b)):
+        va, vb = a.get(k), b.get(k)
+        if isinstance(va, dict) and isinstance(vb, dict):
+            out += _config_diff(va, vb, f"{prefix}{k}.")
+        elif va != vb:
+            out.append(f"{prefix}{k} ({vb!r} in the checkpoint, {va!r} now)")
+    return out
+
+
+# ------------------------------------------------------------------------------------------ the loop
+class _Dist:
+    """Process group from torchrun's environment (gloo on the CPU, NCCL on CUDA); world 1 without it."""
+
+    def __init__(self, device_kind: str) -> None:
+        self.world = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        self.local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+        self.active = self.world > 1
+        if self.active and not dist.is_initialized():
+            if device_kind == "cuda":
+                torch.cuda.set_device(self.local_rank)
+            dist.init_process_group("nccl" if device_kind == "cuda" else "gloo")
+
+    def mean(self, values: Tensor) -> Tensor:
+        if self.active:
+            values = values.clone()
+            dist.all_reduce(values)
+            values /= self.world
+        return values
+
+    def close(self) -> None:
+        if self.active and dist.is_initialized():
+            dist.destroy_process_group()
+
+
+def _device(cfg: TrainConfig, local_rank: int) -> torch.device:
+    if cfg.device == "cuda" or (cfg.device == "auto" and torch.cuda.is_available()):
+        if not torch.cuda.is_available():
+            raise ConfigError("device=cuda but no CUDA device is visible; use device=cpu or device=auto")
+        return torch.device("cuda", local_rank)
+    return torch.device("cpu")
+
+
+def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progress: bool = True,
+          objective: Objective | None = None, model: nn.Module | None = None) -> dict:
+    """Run (or continue, with `resume`) the training `cfg` describes; returns the last step's metrics.
+
+    Writes into cfg.out: checkpoint.pt (every checkpoint_every steps and at the end), metrics.jsonl (one JSON
+    line per logged step: step, loss, the loss terms, lr, grad_norm, seconds), config.yaml, and model/
+    (config.json + model.safetensors of the final weights, see VGGT.save_pretrained). `model` / `objective`
+    replace the ones the config names (tests train other models through the same machinery).
+    """
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    out = Path(cfg.out)
+    ckpt_path, metrics_path = out / CHECKPOINT, out / METRICS
+    device_kind = "cuda" if (cfg.device == "cuda" or (cfg.device == "auto" and torch.cuda.is_available())) else "cpu"
+    ddp = _Dist(device_kind)
+    try:
+        device = _device(cfg, ddp.local_rank)
+        if cfg.batch_size % ddp.world:
+            raise ConfigError(f"batch_size={cfg.batch_size} does not divide among {ddp.world} processes; "
+                              f"use a multiple of {ddp.world}")
+        if ckpt_path.exists() and not (resume or overwrite):
+            raise DistillError(f"{ckpt_path}: a run is already there; pass --resume to continue it, --overwrite to "
+                               "start over, or another out=FOLDER")
+        if ddp.rank == 0:
+            out.mkdir(parents=True, exist_ok=True)
+            if overwrite and not resume:
+                for p in (ckpt_path, metrics_path):
+                    p.unlink(missing_ok=True)
+        if ddp.active:
+            dist.barrier()
+
+        torch.manual_seed(cfg.seed)
+        np.random.seed(cfg.seed)
+        random.seed(cfg.seed)
+        model = model if model is not None else build_model(cfg)
+        model.to(device).train()
+        objective = objective or make_objective(cfg)
+        patch = getattr(getattr(model, "config", None), "patch_size", 14)
+        scenes = load_scenes(cfg.data.path, patch, cfg.data.max_scenes)
+        views = cfg.data.source_views + cfg.data.target_views
+        sampler = ViewSampler([len(s.images) for s in scenes], views, cfg.seed)
+        optimizer = make_optimizer(model, cfg)
+        o = cfg.optim
+        scheduler = torch.optim.lr_scheduler.LambdaLR(
+            optimizer, lambda s: lr_factor(s, cfg.steps, o.warmup_steps, o.min_lr_ratio))
+
+        step = 0
+        if resume and ckpt_path.exists():
+            state = load_checkpoint(ckpt_path, device)
+            diff = _config_diff(to_dict(cfg), state["config"])
+            if diff:
+                raise ConfigError(f"--resume: the config differs from the checkpoint's in {'; '.join(diff[:3])}; "
+                                  "resume with the same config or train into another out=FOLDER")
+            model.load_state_dict(state["model"])
+            optimizer.load_state_dict(state["optimizer"])
+            scheduler.load_state_dict(state["scheduler"])
+            sampler.load_state_dict(state["sampler"])
+            _set_rng_state(state["rng"])
+            step = int(state["step"])
+        elif resume and ddp.rank == 0:
+            print(f"train: no checkpoint in {out}; starting from step 0", file=sys.stderr)
+        if ddp.rank == 0:
+            _rewrite_metrics(metrics_path, step)
+            (out / "config.yaml").write_text(_yaml(to_dict(cfg)))
+
+        net = model
+        if ddp.active:
+            net = nn.parallel.DistributedDataParallel(
+                model, device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=True)
+        use_amp = cfg.amp and device.type == "cuda"
+
+        def amp():
+            return torch.autocast("cuda", dtype=torch.bfloat16) if use_amp else contextlib.nullcontext()
+
+        params = [p for p in model.parameters() if p.requires_grad]
+        writer = _tensorboard(out) if ddp.rank == 0 else None
+        bar = None
+        if progress and ddp.rank == 0:
+            from tqdm import tqdm
+            bar = tqdm(total=cfg.steps, initial=step, desc="train", unit="step", dynamic_ncols=True)
+        per_rank = cfg.batch_size // ddp.world
+        record: dict = {}
+        with open(metrics_path, "a") if ddp.rank == 0 else contextlib.nullcontext() as log:
+            while step < cfg.steps:
+                t0 = time.perf_counter()
+                picks = sampler.draw(cfg.batch_size)[ddp.rank * per_rank:(ddp.rank + 1) * per_rank]
+                batch = collate([make_sample(scenes[i], v, cfg.data.source_views) for i, v in picks], device)
+                loss, metrics = objective(net, batch, amp)
+                if not torch.isfinite(loss):
+                    raise DistillError(f"step {step + 1}: the loss is {loss.item()}; lower optim.lr or check the data")
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                grad_norm = torch.nn.utils.clip_grad_norm_(params, o.grad_clip if o.grad_clip > 0 else float("inf"))
+                optimizer.step()
+                lr = scheduler.get_last_lr()[0]
+                scheduler.step()
+                step += 1
+                names = ["loss", "grad_norm", *metrics]
+                values = ddp.mean(torch.stack([loss.detach().float(), grad_norm.float(),
+                                               *(v.float() for v in metrics.values())]).cpu())
+                if step % cfg.log_every == 0 or step == cfg.steps:
+                    record = {"step": step, **{k: float(v) for k, v in zip(names, values)}, "lr": lr,
+                              "seconds": time.perf_counter() - t0}
+                    if log is not None:
+                        log.write(json.dumps(record) + "\n")
+                        log.flush()
+                    if writer is not None:
+                        for k, v in record.items():
+                            if k != "step":
+                                writer.add_scalar(k, v, step)
+                if bar is not None:
+                    bar.set_postfix(loss=f"{float(values[0]):.4f}")
+                    bar.update(1)
+                if step % cfg.checkpoint_every == 0 or step == cfg.steps:
+                    if ddp.rank == 0:
+                        save_checkpoint(ckpt_path, {
+                            "step": step, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+                            "scheduler": scheduler.state_dict(), "sampler": sampler.state_dict(),
+                            "rng": _rng_state(), "config": to_dict(cfg)})
+        if bar is not None:
+            bar.close()
+        if writer is not None:
+            writer.close()
+        if ddp.rank == 0 and hasattr(model, "save_pretrained"):
+            model.save_pretrained(out / "model")
+        if ddp.active:
+            dist.barrier()
+        return record
+    finally:
+        ddp.close()
+
+
+def _yaml(data: dict) -> str:
+    import yaml
+    return yaml.safe_dump(data, sort_keys=False)
+
+
+def _tensorboard(out: Path):
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:  # TensorBoard is optional
+        return None
+    return SummaryWriter(str(out / "tensorboard"))
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m distill.train ...`: the `distill train` command without the CLI's registry (torchrun uses it)."""
+    import argparse
+
+    from .commands import train as command
+
+    parser = argparse.ArgumentParser(prog="distill train", description=command.__doc__)
+    command.add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        return int(command.run(args) or 0)
+    except DistillError as exc:
+        print(f"distill train: error: {str(exc).splitlines()[0]}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+
+
+__all__ = ["train", "load_scenes", "ViewSampler", "make_sample", "make_objective", "build_model", "lr_factor",
+           "save_checkpoint", "load_checkpoint", "config_from_dict"]

@@ -1,0 +1,211 @@
+"""distill.config and distill.train: typed overrides, schedule, sampling, exact resume (also after kill -9), DDP."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from distill.config import ConfigError, TrainConfig, apply_override, load_config
+from distill.data import load_dataset, write_scene_dataset
+from distill.errors import DistillError
+from distill.train import ViewSampler, load_scenes, lr_factor, make_sample, train
+from renderers import Camera
+
+ROOT = Path(__file__).resolve().parents[2]
+SIZE = 30  # cropped to 28 = 2 patches of 14
+
+
+def _write_scenes(root: Path, n_scenes=2, n_views=4, depth=True) -> Path:
+    for s in range(n_scenes):
+        g = torch.Generator().manual_seed(s)
+        cams = Camera.orbit(n_views, 3.0 + s, elevation_deg=20, start_deg=10 * s, fov_x_deg=60,
+                            width=SIZE, height=SIZE)
+        yy, xx = torch.meshgrid(torch.linspace(0, 1, SIZE), torch.linspace(0, 1, SIZE), indexing="ij")
+        phase = torch.rand(n_views, 3, generator=g)[:, None, None] * 6
+        images = 0.5 + 0.4 * torch.sin(6 * xx[None, ..., None] + 4 * yy[None, ..., None] + phase)
+        d = (2.0 + s + torch.rand(n_views, SIZE, SIZE, generator=g)) if depth else None
+        mask = torch.ones(n_views, SIZE, SIZE, dtype=torch.bool) if depth else None
+        if depth:
+            d[:, :3] = 0.0  # a strip of background
+            mask[:, :3] = False
+        write_scene_dataset(root / f"scene_{s:04d}", images.clamp(0, 1), cams, d, mask)
+    return root
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return _write_scenes(tmp_path_factory.mktemp("data"))
+
+
+def _cfg(data, out, **over) -> TrainConfig:
+    base = [f"data.path={data}", f"out={out}", "steps=4", "batch_size=2", "checkpoint_every=2", "threads=1",
+            "optim.warmup_steps=2", "optim.lr=1e-3", "loss.ssim_window=5"]
+    return load_config(None, base + [f"{k}={v}" for k, v in over.items()])
+
+
+def _losses(out: Path) -> list:
+    return [(r["step"], r["loss"]) for r in map(json.loads, (out / "metrics.jsonl").read_text().splitlines())]
+
+
+# ------------------------------------------------------------------------------------------ config
+def test_yaml_and_typed_overrides(tmp_path):
+    p = tmp_path / "c.yaml"
+    p.write_text("steps: 10\noptim:\n  lr: 1e-4\ndata:\n  path: somewhere\n")
+    cfg = load_config(p, ["optim.warmup_steps=3", "amp=false", "loss.camera=0.5", "model.init=a=b.pt"])
+    assert cfg.steps == 10 and cfg.optim.lr == 1e-4 and isinstance(cfg.optim.lr, float)
+    assert cfg.optim.warmup_steps == 3 and cfg.amp is False and cfg.loss.camera == 0.5
+    assert cfg.model.init == "a=b.pt"
+    with pytest.raises(ConfigError, match="optim.nope"):
+        load_config(p, ["optim.nope=1"])
+    with pytest.raises(ConfigError, match="steps: expected int"):
+        load_config(p, ["steps=__import__('os').system('false')"])  # never evaluated
+    with pytest.raises(ConfigError, match="amp: expected bool"):
+        load_config(p, ["amp=maybe"])
+    with pytest.raises(ConfigError, match="key=value"):
+        load_config(p, ["steps"])
+    with pytest.raises(ConfigError, match="group"):
+        apply_override(TrainConfig(), "optim=1")
+    p.write_text("steps: ten\n")
+    with pytest.raises(ConfigError, match="steps"):
+        load_config(p)
+    p.write_text("bogus: 1\n")
+    with pytest.raises(ConfigError, match="bogus"):
+        load_config(p)
+    with pytest.raises(ConfigError, match="data.path"):
+        load_config(None)
+    for f in sorted((ROOT / "configs").glob("*.yaml")):
+        load_config(f)  # the shipped configs parse
+
+
+def test_lr_schedule():
+    assert lr_factor(0, 100, 10, 0.1) == pytest.approx(0.1)
+    assert lr_factor(9, 100, 10, 0.1) == pytest.approx(1.0)
+    assert lr_factor(10, 100, 10, 0.1) == pytest.approx(1.0)
+    assert lr_factor(55, 100, 10, 0.1) == pytest.approx(0.55)
+    assert lr_factor(100, 100, 10, 0.1) == pytest.approx(0.1)
+    assert all(lr_factor(s, 100, 10, 0.1) >= lr_factor(s + 1, 100, 10, 0.1) for s in range(10, 100))
+
+
+# ------------------------------------------------------------------------------------------ data
+def test_sampler_is_seeded_and_resumable():
+    a, b = ViewSampler([4, 5], 3, seed=7), ViewSampler([4, 5], 3, seed=7)
+    assert a.draw(3) == b.draw(3)
+    state = a.state_dict()
+    nxt = a.draw(2)
+    c = ViewSampler([4, 5], 3, seed=0)
+    c.load_state_dict(state)
+    assert c.draw(2) == nxt and c.position == 5
+    assert all(len(set(v)) == 3 for _, v in nxt)
+    with pytest.raises(DistillError, match="needs 6"):
+        ViewSampler([4, 5], 6, seed=0)
+
+
+def test_samples_are_in_the_first_camera_frame_at_vggt_scale(data):
+    scenes = load_scenes(data, 14)
+    assert scenes[0].images.shape == (4, 3, 28, 28)
+    ds = load_dataset(data / "scene_0000")
+    assert torch.allclose(scenes[0].K[:, 0, 2].float(), ds.cameras.K[:, 0, 2] - 1)
+    s = make_sample(scenes[0], [2, 0, 3], source_views=2)
+    assert torch.allclose(s["cam_from_world"][0], torch.eye(3, 4), atol=1e-6)
+    assert s["images"].shape == (2, 3, 28, 28) and s["target_images"].shape == (1, 3, 28, 28)
+    assert s["points"][s["valid"]].norm(dim=-1).mean().item() == pytest.approx(1.0, rel=1e-5)
+    assert (s["depth"][~s["valid"]] == 0).all()
+    # the target camera's view of the scaled world is consistent: depth z = R X + t scales with it
+    raw = ds.depths[0, 5, 5] / s["depth"][1, 4, 4]
+    assert float(raw) == pytest.approx(float(ds.depths[2, 5, 5] / s["depth"][0, 4, 4]), rel=1e-5)
+
+
+# ------------------------------------------------------------------------------------------ training
+def test_vggt_depth_training_resumes_exactly_in_process(data, tmp_path):
+    over = {"model.kind": "vggt", "data.target_views": 0, "loss.depth": 1.0, "loss.camera": 1.0}
+    full = train(_cfg(data, tmp_path / "full", **over), progress=False)
+    assert full["step"] == 4 and (tmp_path / "full" / "model" / "model.safetensors").exists()
+
+    from distill.train import make_objective
+    cfg = _cfg(data, tmp_path / "crash", **over)
+    objective, calls = make_objective(cfg), []
+
+    def crashing(model, batch, amp):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt  # dies in step 3, after the step-2 checkpoint
+        return objective(model, batch, amp)
+
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, progress=False, objective=crashing)
+    with pytest.raises(DistillError, match="--resume"):
+        train(cfg, progress=False)
+    train(cfg, resume=True, progress=False)
+    assert _losses(tmp_path / "crash") == _losses(tmp_path / "full")
+    with pytest.raises(ConfigError, match="optim.lr"):
+        train(_cfg(data, tmp_path / "crash", **over, **{"optim.lr": 0.5}), resume=True, progress=False)
+
+
+def test_depth_loss_without_depth_is_refused(tmp_path):
+    root = _write_scenes(tmp_path / "nodepth", n_scenes=1, depth=False)
+    with pytest.raises(DistillError, match="no depth"):
+        train(_cfg(root, tmp_path / "o", steps=1), progress=False)
+
+
+def _env():
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))
+    env.pop("WORLD_SIZE", None)
+    return env
+
+
+def _write_yaml(tmp_path, data, steps):
+    p = tmp_path / "c.yaml"
+    p.write_text(f"steps: {steps}\nbatch_size: 2\ncheckpoint_every: 2\nthreads: 1\n"
+                 f"data:\n  path: {data}\n  source_views: 2\n  target_views: 2\n"
+                 "loss:\n  ssim_window: 5\noptim:\n  lr: 1.0e-3\n  warmup_steps: 2\n")
+    return p
+
+
+def test_nvs_resume_after_sigkill_matches_uninterrupted_run(data, tmp_path):
+    cfg = _write_yaml(tmp_path, data, steps=7)
+    cmd = lambda out, *x: [sys.executable, "-m", "distill.train", str(cfg), f"out={out}", "--no-progress", *x]  # noqa
+    full = subprocess.run(cmd(tmp_path / "full"), env=_env(), capture_output=True, text=True, timeout=300)
+    assert full.returncode == 0, full.stderr
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen(cmd(killed), env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    metrics = killed / "metrics.jsonl"
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None:
+        # kill in the middle of step 4 or 5: step 3 is logged, the step-2 checkpoint exists
+        if metrics.exists() and len(metrics.read_text().splitlines()) >= 3:
+            break
+        time.sleep(0.005)
+    assert proc.poll() is None, "the run ended before it could be killed"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    logged = len(metrics.read_text().splitlines())
+    assert logged < 7
+    resumed = subprocess.run(cmd(killed, "--resume"), env=_env(), capture_output=True, text=True, timeout=300)
+    assert resumed.returncode == 0, resumed.stderr
+    a, b = _losses(tmp_path / "full"), _losses(killed)
+    assert [s for s, _ in b] == list(range(1, 8))
+    assert a == b  # bit for bit: floats round-trip through JSON exactly
+
+
+def test_ddp_two_processes_match_one_process(data, tmp_path):
+    cfg = _write_yaml(tmp_path, data, steps=3)
+    one = subprocess.run([sys.executable, "-m", "distill.train", str(cfg), f"out={tmp_path / 'one'}",
+                          "--no-progress"], env=_env(), capture_output=True, text=True, timeout=300)
+    assert one.returncode == 0, one.stderr
+    two = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
+                          "-m", "distill.train", str(cfg), f"out={tmp_path / 'two'}", "--no-progress"],
+                         env=_env(), capture_output=True, text=True, timeout=300)
+    assert two.returncode == 0, two.stderr[-3000:]
+    a, b = _losses(tmp_path / "one"), _losses(tmp_path / "two")
+    assert [s for s, _ in a] == [s for s, _ in b] == [1, 2, 3]
+    for (_, x), (_, y) in zip(a, b):
+        assert abs(x - y) <= 1e-5 * max(1.0, abs(x)), (a, b)
+    from safetensors.torch import load_file
+    wa, wb = (load_file(tmp_path / d / "model" / "model.safetensors") for d in ("one", "two"))
+    assert max((wa[k] - wb[k]).abs().max().item() for k in wa) < 1e-4
