@@ -5,7 +5,7 @@ setup:
 	@bash scripts/setup.sh
 
 demo: setup
-	.venv/bin/distill demo
+	.venv/bin/distill demo --overwrite
 
 test: setup
 	.venv/bin/python -m pytest -q

@@ -36,14 +36,14 @@ def render_scene_views(proc, n_views: int, size, rig: str, renderer):
 
 
 def run(args: argparse.Namespace) -> int:
-    from renderers import GLRenderer, MitsubaRenderer
-
-    from ..data import make_scene, write_scene_dataset
-
     if args.scenes < 1 or args.views < 1:
         raise DistillError("--scenes and --views must be at least 1")
     if min(args.size) < 8:
         raise DistillError(f"--size: {args.size} is too small; use at least 8 x 8 pixels")
+    from renderers import GLRenderer, MitsubaRenderer
+
+    from ..data import make_scene, write_scene_dataset
+
     renderer = MitsubaRenderer(spp=args.spp, seed=args.seed) if args.renderer == "mitsuba" else GLRenderer()
     args.out.mkdir(parents=True, exist_ok=True)
     done = skipped = 0
