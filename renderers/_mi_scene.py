@@ -126,8 +126,10 @@ def build_scene(mi, scene: Scene) -> BuiltScene:
     params = mi.traverse(mi_scene)
     bindings = []
     for name, what, value, is_tensor in bindings_src:
-        if what == ".data":
+        if what == ".data":  # the bitmap, wherever the material put it (absent for rough_dielectric)
             keys = [k for k in params.keys() if k.startswith(name + ".") and k.endswith(".data")]
+            if not keys:
+                continue
             key = keys[0]
         else:
             key = f"{name}.{what}"

@@ -1,6 +1,24 @@
 """MitsubaRenderer: physically based, differentiable rendering with Mitsuba 3 behind `render(scene, camera)`.
 
-Conventions: ../shared/CONVENTIONS.md. Mitsuba is imported on first use (renderers._mi_env).
+Conventions (../shared/CONVENTIONS.md), as implemented here (renderers/_mi_scene.py):
+- Camera: perspective sensor, to_world = world_from_cam @ diag(-1, -1, 1, 1), fov_axis 'x' with
+  fov = 2 atan(W / (2 fx)); fx != fy is rejected (Camera.require_square_pixels).
+- Pixel centres: OpenCV pixel centre (u, v) is Mitsuba film position (u + 0.5, v + 0.5), so the principal
+  point offsets are -((cx + 0.5) - W/2) / W and -((cy + 0.5) - H/2) / H (CONVENTIONS' (cx - W/2) / W omits the
+  half pixel). A Mitsuba pixel is then the same ray as Camera.pixel_rays() and as a GL pixel.
+- rgb: path traced with a box filter (spp jittered samples per pixel), except the 'unlit' integrator, which
+  point-samples pixel centres like a rasteriser. Textures, vertex colours and Material.color are sRGB and
+  decoded to linear (differentiably) for Mitsuba; the render is encoded back to sRGB. Where the camera sees
+  nothing, the (sRGB) background is composited in linear light with the film's alpha, unless the scene has an
+  environment light (which is then the background).
+- Unlit and emitter meshes are area emitters (radiance = linear colour, x intensity for emitters) with a black
+  BSDF. The 'unlit' integrator shows them from both sides; other integrators use Mitsuba's one-sided emitters.
+- depth / mask / normal: one ray per pixel centre through scene.ray_intersect (never averaged): z-depth =
+  t * dot(ray direction, optical axis), mask = hit, normal = the shading normal (interpolated vertex normals,
+  Mesh.vertex_normals()) in world space, flipped to face the camera on back faces. Area-light rectangles are
+  not part of these.
+
+Mitsuba is imported on first use (renderers._mi_env).
 """
 from __future__ import annotations
 
@@ -30,14 +48,17 @@ class MitsubaRenderer:
     threads: Dr.Jit worker threads (a process-wide setting); None leaves it alone.
     variant: Mitsuba variant; None picks cuda_ad_rgb when CUDA is available, else llvm_ad_rgb.
 
-    Differentiable (rgb only; depth, mask, normal never carry gradients), from torch tensors that
-    require grad: Mesh.texture and Mesh.vertex_colors (sRGB, converted to linear differentiably) with any
-    integrator built on Mitsuba's AD integrators; Mesh.vertices only with a projective integrator
-    ('prb_projective', 'direct_projective'), which includes silhouette (visibility) gradients of the
-    radiance, but not of the alpha channel, so the background colour's share at silhouettes carries no
-    gradient (use an environment light or a black background when optimising geometry). 'prb' and
-    'unlit' give no visibility gradients (positions then move only through uv / colour interpolation and
-    shading normals). 'path' and 'direct' are Mitsuba's C++ integrators: forward rendering only.
+    Differentiable (rgb only; depth, mask, normal never carry gradients), through dr.wrap, w.r.t. torch
+    tensors that require grad: Mesh.texture and Mesh.vertex_colors (prb, unlit, and any other integrator),
+    and Mesh.vertices. Where it breaks:
+    - 'prb', 'unlit', 'path', 'direct' give no visibility (silhouette, occlusion) gradients: vertex positions
+      then move the image only through uv / colour interpolation and shading (prb "cannot be used for shape
+      optimization"). 'path' and 'direct' differentiate the C++ integrators by plain AD (memory grows with spp).
+    - 'prb_projective' / 'direct_projective' add silhouette gradients of the radiance, but the film's alpha
+      carries none, so the background colour's share of a silhouette pixel has no gradient: optimise geometry
+      against an environment light (or a black background). The image they differentiate is box filtered,
+      not point sampled, so an unlit scene renders slightly differently (anti-aliased edges) with them.
+    - Material.color, light values, uv, faces and cameras are constants.
     """
 
     def __init__(self, spp: int = 64, max_depth: int = 6, integrator: str = "auto", seed: int = 0,
@@ -52,8 +73,9 @@ class MitsubaRenderer:
     # ----------------------------------------------------------------- planning
     def integrator_for(self, scene: Scene, camera: Camera | None = None) -> str:
         """The integrator `render` uses: the one asked for, or with 'auto': 'unlit' when every mesh is
-        unlit (two-sided emission at the first hit), 'prb' otherwise; when any vertex positions require
-        grad, 'direct_projective' (all unlit) or 'prb_projective' instead."""
+        unlit (two-sided emission at pixel centres, exact), 'prb' otherwise; when any vertex positions
+        require grad, 'direct_projective' (all unlit) or 'prb_projective' instead. `camera` is unused (the
+        choice does not depend on it yet) and kept for planners."""
         if self.integrator != "auto":
             return self.integrator
         meshes = [m for m in scene.meshes if m.num_faces]

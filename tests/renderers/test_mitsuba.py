@@ -252,14 +252,15 @@ def test_unlit_vertex_colors_and_constant():
 
 def test_materials_and_lights_render():
     cam = _camera(32, 32, eye=(2.5, -2.5, 2.0))
-    bv, bf, _ = prim.box((0.8, 0.8, 0.8), (0.0, 0.0, 0.4))
+    bv, bf, buv = prim.box((0.8, 0.8, 0.8), (0.0, 0.0, 0.4))
     gv, gf, _ = prim.grid_plane((4.0, 4.0))
     sv, sf, _ = prim.uv_sphere(0.3, (0.8, -0.6, 0.3), rings=12, segments=24)
     lights = [Light.point((2.0, -1.0, 3.0), (20.0, 20.0, 20.0)), Light.directional((0.3, 0.2, -1.0)),
               Light.area((0.0, 0.0, 2.5), size=(0.5, 0.5)), Light.environment((0.1, 0.1, 0.1))]
+    tex = _smooth_texture(8, 8, seed=5).requires_grad_()  # a texture that a glass box ignores
     for mat in (Material.rough_conductor(0.2, "Au"), Material.rough_dielectric(0.1), Material.emitter((1, 0.5, 0.2), 2.0)):
-        scene = Scene([Mesh(bv, bf, material=mat), Mesh(gv, gf), Mesh(sv, sf, material=Material.diffuse((0.2, 0.8, 0.2)))],
-                      lights)
+        box = Mesh(bv, bf, uv=buv, texture=tex, material=mat)
+        scene = Scene([box, Mesh(gv, gf), Mesh(sv, sf, material=Material.diffuse((0.2, 0.8, 0.2)))], lights)
         res = MitsubaRenderer(spp=4, max_depth=3).render(scene, cam)
         assert torch.isfinite(res.rgb).all() and 0 <= res.rgb.min() and res.rgb.max() <= 1
         assert res.rgb.mean() > 0.02
@@ -371,3 +372,25 @@ def test_vertex_translation_gradient_projective_matches_finite_differences():
              h=0.15 * z / float(K[0, 0]))  # the function AD differentiates (auto would point-sample)
     rel, cos = _check_grad(ad, fd, 0.10)
     print(f"translation gradient: ad {ad.tolist()}, fd {fd.tolist()}, rel err {rel:.4f}, cosine {cos:.5f}")
+
+
+def test_vertex_translation_gradient_prb_projective_lit_matches_finite_differences():
+    """The same translation for a diffuse quad lit by a point light (shading and silhouettes both change)."""
+    cam = _camera(32, 32, f=34.0)
+    K, z = cam.K[0], 3.0
+    wx = lambda i: float((i - K[0, 2]) / K[0, 0] * z)
+    wy = lambda j: float((j - K[1, 2]) / K[1, 1] * z)
+    v0, f, _ = _quad(wx(6), wx(23), wy(8), wy(26), z)
+    ramp = torch.linspace(0.0, 1.0, 32)
+    w = 0.5 * _smooth_texture(32, 32, seed=4) + (ramp[None, :, None] + ramp[:, None, None])
+    lights = [Light.environment((0.05, 0.05, 0.05)), Light.point((0.0, 0.0, 0.0), (8.0, 8.0, 8.0))]
+    scene_fn = lambda t: Scene([Mesh(v0 + torch.cat([t, torch.zeros(1)]), f, material=Material.diffuse((0.9, 0.8, 0.7)))],
+                               lights)
+    r = MitsubaRenderer(spp=1024, seed=1, max_depth=2)
+    t0 = torch.zeros(2)
+    assert r.integrator_for(scene_fn(t0.clone().requires_grad_())) == "prb_projective"
+    ad = _ad(r, scene_fn, t0, cam, w)
+    fd = _fd(MitsubaRenderer(spp=2048, seed=1, max_depth=2, integrator="prb_projective"), scene_fn, t0, cam, w,
+             h=0.15 * z / float(K[0, 0]))
+    rel, cos = _check_grad(ad, fd, 0.10)
+    print(f"lit translation gradient: ad {ad.tolist()}, fd {fd.tolist()}, rel err {rel:.4f}, cosine {cos:.5f}")
