@@ -209,3 +209,27 @@ def test_ddp_two_processes_match_one_process(data, tmp_path):
     from safetensors.torch import load_file
     wa, wb = (load_file(tmp_path / d / "model" / "model.safetensors") for d in ("one", "two"))
     assert max((wa[k] - wb[k]).abs().max().item() for k in wa) < 1e-4
+
+
+def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
+    from distill import train as T
+    path = tmp_path / "checkpoint.pt"
+    T.save_checkpoint(path, {"step": 1})
+
+    def torn(obj, f):
+        f.write(b"half a checkpoint")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(T.torch, "save", torn)
+    with pytest.raises(OSError):
+        T.save_checkpoint(path, {"step": 2})
+    monkeypatch.undo()
+    assert torch.load(path, weights_only=True) == {"step": 1}
+    assert [p.name for p in tmp_path.iterdir()] == ["checkpoint.pt"]
+
+
+def test_command_line_entry_reports_errors_in_one_line(tmp_path, capsys):
+    from distill.train import main
+    assert main([str(tmp_path / "missing.yaml")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "config file not found" in err[0]

@@ -101,3 +101,16 @@ def test_from_pretrained_reads_a_vggt_checkpoint(tmp_path, models):
     loaded = VGGTNVS.from_pretrained(tmp_path / "ck")
     for k, v in vggt.state_dict().items():
         assert torch.equal(loaded.state_dict()[k], v)
+
+
+def test_gradient_checkpointing_gives_the_same_gradients():
+    a = _tiny(VGGTNVS)
+    torch.manual_seed(0)
+    b = VGGTNVS("tiny", enable_track=False, gradient_checkpointing=True)
+    b.load_state_dict(a.state_dict())
+    images, rays = _inputs()
+    for m in (a, b):
+        m(images, rays)["rgb"].mean().backward()
+    for (name, p), q in zip(a.named_parameters(), b.parameters()):
+        if p.grad is not None:
+            torch.testing.assert_close(p.grad, q.grad, rtol=1e-5, atol=1e-7, msg=name)
