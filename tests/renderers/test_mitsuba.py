@@ -246,8 +246,9 @@ def test_unlit_vertex_colors_and_constant():
     col = torch.tensor([[0.2, 0.4, 0.6]]).expand(4, 3)
     res = MitsubaRenderer(spp=4).render(Scene([Mesh(v, f, vertex_colors=col, material=Material.unlit())]), cam)
     assert torch.allclose(res.rgb, col[0].expand(32, 32, 3), atol=2e-6)
-    res = MitsubaRenderer(spp=4).render(Scene([Mesh(v, f, material=Material.unlit((0.9, 0.1, 0.5)))]), cam)
-    assert torch.allclose(res.rgb, torch.tensor([0.9, 0.1, 0.5]).expand(32, 32, 3), atol=2e-6)
+    for faces in (f, f.flip(1)):  # unlit is seen from both sides
+        res = MitsubaRenderer(spp=4).render(Scene([Mesh(v, faces, material=Material.unlit((0.9, 0.1, 0.5)))]), cam)
+        assert torch.allclose(res.rgb, torch.tensor([0.9, 0.1, 0.5]).expand(32, 32, 3), atol=2e-6)
 
 
 def test_materials_and_lights_render():
@@ -279,9 +280,15 @@ def test_threads_1_is_bit_exact():
     tex = _smooth_texture(8, 8, seed=3)
     scene = _lit_scene(texture=tex)
     cam = _camera(32, 32)
-    a = MitsubaRenderer(spp=8, threads=1, seed=5).render(scene, cam)
-    b = MitsubaRenderer(spp=8, threads=1, seed=5).render(scene, cam)
-    c = MitsubaRenderer(spp=8, threads=1, seed=6).render(scene, cam)
+    import drjit as dr
+    before = dr.thread_count()
+    try:
+        a = MitsubaRenderer(spp=8, threads=1, seed=5).render(scene, cam)
+        assert dr.thread_count() == 1
+        b = MitsubaRenderer(spp=8, threads=1, seed=5).render(scene, cam)
+        c = MitsubaRenderer(spp=8, threads=1, seed=6).render(scene, cam)
+    finally:
+        dr.set_thread_count(before)  # a process-wide setting
     assert torch.equal(a.rgb, b.rgb) and torch.equal(a.depth, b.depth)
     assert not torch.equal(a.rgb, c.rgb)
 
