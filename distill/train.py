@@ -209,6 +209,9 @@ def make_objective(cfg: TrainConfig) -> Objective:
     needs_depth = lc.depth or lc.points or (cfg.model.kind == "nvs" and lc.target_depth)
     weights = {"photometric": lc.photometric, "target_depth": lc.target_depth, "camera": lc.camera,
                "depth": lc.depth, "points": lc.points}
+    # the heads the terms read (VGGTNVS computes only these; VGGT computes all)
+    heads = {"rgb"} | {name for name, w in (("camera", lc.camera), ("point", lc.points),
+                                            ("depth", lc.depth or lc.target_depth)) if w}
     if cfg.model.kind == "vggt" and not (lc.camera or lc.depth or lc.points):
         raise ConfigError("model.kind=vggt: loss.camera, loss.depth and loss.points are all 0; set one above 0")
 
@@ -220,7 +223,8 @@ def make_objective(cfg: TrainConfig) -> Objective:
         with amp():
             if cfg.model.kind == "nvs":
                 from model.nvs import target_rays
-                out = model(batch["images"], target_rays(batch["target_K"], batch["target_cam_from_world"], h, w))
+                out = model(batch["images"], target_rays(batch["target_K"], batch["target_cam_from_world"], h, w),
+                            heads=heads)
             else:
                 out = model(batch["images"])
         terms = _geometry_terms(out, batch, lc)

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Collection
 
 import torch
 from torch import Tensor, nn
@@ -14,6 +15,7 @@ from .vggt import VGGT
 from .weights import WeightsError, compare_state_dict, find_weights, read_state_dict
 
 NEW_PREFIX = "nvs."  # every parameter VGGT lacks lives under this prefix
+HEADS = ("camera", "depth", "point", "track", "rgb")  # what `VGGTNVS.forward(heads=...)` can compute
 
 
 def target_rays(K: Tensor, cam_from_world: Tensor, height: int, width: int) -> Tensor:
@@ -152,7 +154,8 @@ class VGGTNVS(VGGT):
                              f"got {list(rays.shape)}")
         return rays if rays.shape[1] else None
 
-    def forward(self, images: Tensor, target_rays: Tensor | None = None, query_points: Tensor | None = None) -> dict:
+    def forward(self, images: Tensor, target_rays: Tensor | None = None, query_points: Tensor | None = None,
+                heads: Collection[str] | None = None) -> dict:
         """images [S, 3, H, W] or [B, S, 3, H, W] in [0, 1]; target_rays [B, T, 6, H, W] (see `target_rays`).
 
         Returns VGGT's outputs for the source frames (pose_enc [B, S, 9], pose_enc_list, depth [B, S, H, W, 1],
@@ -161,7 +164,13 @@ class VGGTNVS(VGGT):
         - target_depth [B, T, H, W, 1] and target_depth_conf [B, T, H, W] in the target cameras' frames.
         Differentiable with respect to images, target_rays and all trainable parameters. Heads run in fp32;
         on CUDA the aggregator runs in bf16 autocast, as VGGT.
+
+        `heads` picks the outputs to compute, a subset of HEADS (None = all): training that only needs the
+        generated views passes {"rgb", "depth"} and skips the camera and point heads' work.
         """
+        heads = set(HEADS if heads is None else heads)
+        if not heads <= set(HEADS):
+            raise ValueError(f"heads={sorted(heads)}: choose from {HEADS}")
         images, query_points = self._check_inputs(images, query_points)
         rays = self._check_rays(images, target_rays)
         c = self.config
@@ -178,30 +187,31 @@ class VGGTNVS(VGGT):
         out: dict = {}
         with torch.autocast(images.device.type, enabled=False):
             images32 = images.float()
-            if self.camera_head is not None:
+            if self.camera_head is not None and "camera" in heads:
                 out["pose_enc_list"] = self.camera_head(src[-1].float(), c.camera_iterations)
                 out["pose_enc"] = out["pose_enc_list"][-1]
-            if self.point_head is not None:
+            if self.point_head is not None and "point" in heads:
                 out["world_points"], out["world_points_conf"] = self.point_head(src, images32, start)
-            if self.track_head is not None and query_points is not None:
+            if self.track_head is not None and query_points is not None and "track" in heads:
                 tracks, out["vis"], out["conf"] = self.track_head(src, images32, start, query_points)
                 out["track"] = tracks[-1]
             if rays is None:
-                if self.depth_head is not None:
+                if self.depth_head is not None and "depth" in heads:
                     out["depth"], out["depth_conf"] = self.depth_head(src, images32, start)
             else:
                 tgt = [None if x is None else x[:, s:] for x in layers]
                 # the dense heads read only the frames' shape from `images`
                 frames = torch.cat((images32, images32.new_zeros(rays.shape[0], rays.shape[1], 3, *rays.shape[3:])),
                                    dim=1)
-                if self.depth_head is not None:
+                if self.depth_head is not None and "depth" in heads:
                     depth, conf = self.depth_head(layers, frames, start)
                     out["depth"], out["depth_conf"] = depth[:, :s], conf[:, :s]
                     out["target_depth"], out["target_depth_conf"] = depth[:, s:], conf[:, s:]
-                feats = self.nvs.rgb_head(tgt, frames[:, s:], start)  # [B, T, F, H, W]
-                b, t = feats.shape[:2]
-                logits = self.nvs.rgb_out(feats.flatten(0, 1))
-                out["rgb"] = torch.sigmoid(logits).reshape(b, t, 3, *logits.shape[-2:])
+                if "rgb" in heads:
+                    feats = self.nvs.rgb_head(tgt, frames[:, s:], start)  # [B, T, F, H, W]
+                    b, t = feats.shape[:2]
+                    logits = self.nvs.rgb_out(feats.flatten(0, 1))
+                    out["rgb"] = torch.sigmoid(logits).reshape(b, t, 3, *logits.shape[-2:])
         if not self.training:
             out["images"] = images
         return out

@@ -114,3 +114,14 @@ def test_gradient_checkpointing_gives_the_same_gradients():
     for (name, p), q in zip(a.named_parameters(), b.parameters()):
         if p.grad is not None:
             torch.testing.assert_close(p.grad, q.grad, rtol=1e-5, atol=1e-7, msg=name)
+
+
+def test_heads_selects_outputs(models):
+    _, nvs = models
+    images, rays = _inputs()
+    out = nvs(images, rays, heads={"rgb"})
+    assert set(out) == {"rgb"}
+    full = nvs(images, rays)
+    torch.testing.assert_close(out["rgb"], full["rgb"])
+    with pytest.raises(ValueError, match="heads"):
+        nvs(images, rays, heads={"nope"})
