@@ -21,29 +21,38 @@ def _bicubic(x: Tensor) -> Tensor:
     return torch.where(x < 1.0, near, torch.where(x < 2.0, far, torch.zeros_like(x)))
 
 
-def _resample_weights(in_size: int, out_size: int) -> Tensor:
-    """PIL's fixed-point bicubic weights mapping in_size samples to out_size: int64 [out_size, in_size]."""
+def _resample_weights(in_size: int, out_size: int) -> tuple[Tensor, Tensor]:
+    """PIL's fixed-point bicubic taps mapping in_size samples to out_size: (first tap [out], int64 weights
+    [out, taps]); output i reads inputs first[i] + 0..taps-1 (zero weights pad short rows)."""
     scale = in_size / out_size
     filterscale = max(scale, 1.0)
     support = 2.0 * filterscale
-    weights = torch.zeros(out_size, in_size, dtype=torch.float64)
+    taps = int(math.ceil(support)) * 2 + 1
+    first = torch.zeros(out_size, dtype=torch.long)
+    weights = torch.zeros(out_size, taps, dtype=torch.float64)
     for i in range(out_size):
         center = (i + 0.5) * scale
         lo = max(int(center - support + 0.5), 0)
         hi = min(int(center + support + 0.5), in_size)
-        taps = torch.arange(lo, hi, dtype=torch.float64)
-        w = _bicubic((taps - center + 0.5) * (1.0 / filterscale))
+        x = torch.arange(lo, hi, dtype=torch.float64)
+        w = _bicubic((x - center + 0.5) * (1.0 / filterscale))
         total = float(w.sum())
-        weights[i, lo:hi] = w / total if total != 0.0 else w
+        first[i] = min(lo, in_size - taps) if in_size >= taps else 0
+        offset = lo - int(first[i])
+        weights[i, offset:offset + hi - lo] = w / total if total != 0.0 else w
     one = float(1 << _PRECISION_BITS)
     # C's (int) truncates toward zero after adding +-0.5: rounding half away from zero
-    return torch.where(weights < 0, torch.trunc(weights * one - 0.5), torch.trunc(weights * one + 0.5)).long()
+    fixed = torch.where(weights < 0, torch.trunc(weights * one - 0.5), torch.trunc(weights * one + 0.5)).long()
+    return first, fixed
 
 
-def _resample_axis(img: Tensor, weights: Tensor, dim: int) -> Tensor:
+def _resample_axis(img: Tensor, first: Tensor, weights: Tensor, dim: int) -> Tensor:
     """One 8-bit separable pass along `dim` of a uint8 image, clipped and shifted as PIL does."""
-    x = img.long().movedim(dim, -1)
-    acc = x @ weights.t() + (1 << (_PRECISION_BITS - 1))
+    x = img.movedim(dim, -1).long()
+    in_size = x.shape[-1]
+    index = (first[:, None] + torch.arange(weights.shape[1])).clamp(max=in_size - 1)  # [out, taps]
+    gathered = x[..., index]  # [..., out, taps]
+    acc = (gathered * weights).sum(-1) + (1 << (_PRECISION_BITS - 1))
     out = torch.clamp(acc >> _PRECISION_BITS, 0, 255).to(torch.uint8)
     return out.movedim(-1, dim)
 
@@ -54,9 +63,9 @@ def resize_bicubic_uint8(img: Tensor, height: int, width: int) -> Tensor:
     if (h, w) == (height, width):
         return img.clone()
     if w != width:
-        img = _resample_axis(img, _resample_weights(w, width), 1)
+        img = _resample_axis(img, *_resample_weights(w, width), 1)
     if h != height:
-        img = _resample_axis(img, _resample_weights(h, height), 0)
+        img = _resample_axis(img, *_resample_weights(h, height), 0)
     return img
 
 
