@@ -27,7 +27,7 @@ import torch.distributed as dist
 from torch import Tensor, nn
 
 from . import losses
-from .config import ConfigError, LossConfig, TrainConfig, config_from_dict, to_dict
+from .config import ConfigError, LossConfig, TrainConfig, to_dict
 from .errors import DistillError
 
 CHECKPOINT = "checkpoint.pt"
@@ -543,4 +543,4 @@ if __name__ == "__main__":
 
 
 __all__ = ["train", "load_scenes", "ViewSampler", "make_sample", "make_objective", "build_model", "lr_factor",
-           "save_checkpoint", "load_checkpoint", "config_from_dict"]
+           "save_checkpoint", "load_checkpoint"]

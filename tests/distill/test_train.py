@@ -52,6 +52,12 @@ def _losses(out: Path) -> list:
     return [(r["step"], r["loss"]) for r in map(json.loads, (out / "metrics.jsonl").read_text().splitlines())]
 
 
+def _records(out: Path) -> list:
+    """Every logged number but the wall-clock time."""
+    rows = map(json.loads, (out / "metrics.jsonl").read_text().splitlines())
+    return [{k: v for k, v in r.items() if k != "seconds"} for r in rows]
+
+
 # ------------------------------------------------------------------------------------------ config
 def test_yaml_and_typed_overrides(tmp_path):
     p = tmp_path / "c.yaml"
@@ -185,12 +191,14 @@ def test_nvs_resume_after_sigkill_matches_uninterrupted_run(data, tmp_path):
     proc.wait()
     assert proc.returncode == -signal.SIGKILL
     logged = len(metrics.read_text().splitlines())
-    assert logged < 7
+    ckpt_step = torch.load(killed / "checkpoint.pt", weights_only=True)["step"]
+    assert ckpt_step < logged < 7  # steps after the checkpoint were logged and must be redone identically
     resumed = subprocess.run(cmd(killed, "--resume"), env=_env(), capture_output=True, text=True, timeout=300)
     assert resumed.returncode == 0, resumed.stderr
     a, b = _losses(tmp_path / "full"), _losses(killed)
     assert [s for s, _ in b] == list(range(1, 8))
     assert a == b  # bit for bit: floats round-trip through JSON exactly
+    assert _records(tmp_path / "full") == _records(killed)  # loss terms, PSNR, grad norm and lr too
 
 
 def test_ddp_two_processes_match_one_process(data, tmp_path):
