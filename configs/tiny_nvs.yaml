@@ -24,6 +24,8 @@ loss:
   photometric: 1.0
   ssim_weight: 1.0
   target_depth: 0.1
+  consistency: 0.0     # > 0 needs a teacher render passed to distill.train.train(teacher=...)
+  teacher_depth: 0.0
   camera: 0.0
   depth: 0.0
   points: 0.0

@@ -35,6 +35,8 @@ METRICS = "metrics.jsonl"
 
 # objective(model, batch, amp) -> (loss [] to minimise, metrics {name: [] tensor}); `amp` is a context factory
 Objective = Callable[[nn.Module, dict, Callable], tuple[Tensor, dict]]
+# teacher(batch, model outputs) -> {"rgb", "valid", "depth"} renders of the target cameras (see make_objective)
+Teacher = Callable[[dict, dict], dict]
 
 
 # ------------------------------------------------------------------------------------------ data
@@ -202,18 +204,30 @@ def _geometry_terms(out: dict, batch: dict, lc: LossConfig) -> dict[str, Tensor]
     return terms
 
 
-def make_objective(cfg: TrainConfig) -> Objective:
-    """The training objective for cfg.model.kind: nvs = photometric + target depth (+ VGGT terms),
-    vggt = VGGT terms on the source views. Generic over the model: it only calls model(images[, rays])."""
+def make_objective(cfg: TrainConfig, teacher: Teacher | None = None) -> Objective:
+    """The training objective for cfg.model.kind: nvs = photometric + target depth (+ consistency and teacher
+    depth with a `teacher`) (+ VGGT terms), vggt = VGGT terms on the source views. Generic over the model: it
+    only calls model(images[, rays]).
+
+    teacher(batch, out) -> {"rgb": [B, T, 3, H, W], "valid": [B, T, H, W] bool, "depth": [B, T, H, W] (optional)}
+    is the teacher render of each target camera (e.g. distill.teacher from the predicted geometry), in the
+    batch's frame and scale; it is called under no_grad with the model's outputs `out` for the batch.
+    """
     lc = cfg.loss
     needs_depth = lc.depth or lc.points or (cfg.model.kind == "nvs" and lc.target_depth)
     weights = {"photometric": lc.photometric, "target_depth": lc.target_depth, "camera": lc.camera,
-               "depth": lc.depth, "points": lc.points}
-    # the heads the terms read (VGGTNVS computes only these; VGGT computes all)
+               "depth": lc.depth, "points": lc.points, "consistency": lc.consistency,
+               "teacher_depth": lc.teacher_depth}
+    # the heads the terms read (VGGTNVS computes only these; VGGT computes all); a teacher may read any
     heads = {"rgb"} | {name for name, w in (("camera", lc.camera), ("point", lc.points),
-                                            ("depth", lc.depth or lc.target_depth)) if w}
+                                            ("depth", lc.depth or lc.target_depth or lc.teacher_depth)) if w}
+    if teacher is not None:
+        heads |= {"camera", "depth", "point"}
     if cfg.model.kind == "vggt" and not (lc.camera or lc.depth or lc.points):
         raise ConfigError("model.kind=vggt: loss.camera, loss.depth and loss.points are all 0; set one above 0")
+    if (lc.consistency or lc.teacher_depth) and (teacher is None or cfg.model.kind != "nvs"):
+        raise ConfigError("loss.consistency / loss.teacher_depth need model.kind=nvs and a teacher render "
+                          "(train(cfg, teacher=...)); `distill train` has none wired in yet, so set them to 0")
 
     def objective(model: nn.Module, batch: dict, amp) -> tuple[Tensor, dict]:
         if needs_depth and not bool(batch["has_depth"].all()):
@@ -238,6 +252,16 @@ def make_objective(cfg: TrainConfig) -> Objective:
                 terms["target_depth"] = losses.depth_agreement(out["target_depth"][..., 0].float(),
                                                                batch["target_depth"])
             metrics["psnr"] = losses.psnr(rgb, gt)
+            if teacher is not None:
+                with torch.no_grad():
+                    ref = teacher(batch, {k: v.detach() if isinstance(v, Tensor) else v for k, v in out.items()})
+                t_rgb, t_valid = ref["rgb"].flatten(0, 1), ref["valid"].flatten(0, 1)
+                if lc.consistency:
+                    terms["consistency"] = losses.consistency(rgb, t_rgb, t_valid, lc.ssim_weight, lc.ssim_window)
+                if lc.teacher_depth:
+                    terms["teacher_depth"] = losses.depth_agreement(out["target_depth"][..., 0].float(),
+                                                                    ref["depth"], ref["valid"])
+                metrics["consistency_psnr"] = losses.psnr(rgb, t_rgb, t_valid)
         loss = sum(weights[k] * v for k, v in terms.items())
         metrics.update({f"loss_{k}": v.detach() for k, v in terms.items()})
         return loss, metrics
@@ -378,13 +402,15 @@ def _device(cfg: TrainConfig, local_rank: int) -> torch.device:
 
 
 def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progress: bool = True,
-          objective: Objective | None = None, model: nn.Module | None = None) -> dict:
+          objective: Objective | None = None, model: nn.Module | None = None,
+          teacher: Teacher | None = None) -> dict:
     """Run (or continue, with `resume`) the training `cfg` describes; returns the last step's metrics.
 
     Writes into cfg.out: checkpoint.pt (every checkpoint_every steps and at the end), metrics.jsonl (one JSON
     line per logged step: step, loss, the loss terms, lr, grad_norm, seconds), config.yaml, and model/
     (config.json + model.safetensors of the final weights, see VGGT.save_pretrained). `model` / `objective`
-    replace the ones the config names (tests train other models through the same machinery).
+    replace the ones the config names (tests train other models through the same machinery); `teacher` feeds
+    the consistency terms (see make_objective).
     """
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -413,7 +439,7 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
         random.seed(cfg.seed)
         model = model if model is not None else build_model(cfg)
         model.to(device).train()
-        objective = objective or make_objective(cfg)
+        objective = objective or make_objective(cfg, teacher)
         patch = getattr(getattr(model, "config", None), "patch_size", 14)
         scenes = load_scenes(cfg.data.path, patch, cfg.data.max_scenes)
         views = cfg.data.source_views + cfg.data.target_views

@@ -241,3 +241,27 @@ def test_command_line_entry_reports_errors_in_one_line(tmp_path, capsys):
     assert main([str(tmp_path / "missing.yaml")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "config file not found" in err[0]
+
+
+def test_teacher_feeds_the_consistency_terms(data, tmp_path):
+    from distill import losses
+    from distill.train import make_objective
+
+    seen = {}
+
+    def teacher(batch, out):  # a stand-in for distill.teacher: the true target view, its left half valid
+        assert "pose_enc" in out and "depth" in out and not out["rgb"].requires_grad
+        valid = torch.zeros(batch["target_depth"].shape, dtype=torch.bool)
+        valid[..., :14] = True
+        seen["ref"] = {"rgb": batch["target_images"], "valid": valid, "depth": batch["target_depth"] * 1.1}
+        return seen["ref"]
+
+    over = {"loss.consistency": 0.5, "loss.teacher_depth": 0.2, "steps": 2}
+    with pytest.raises(ConfigError, match="teacher"):
+        make_objective(_cfg(data, tmp_path / "x", **over))
+    record = train(_cfg(data, tmp_path / "t", **over), progress=False, teacher=teacher)
+    assert {"loss_consistency", "loss_teacher_depth", "consistency_psnr"} <= set(record)
+    assert record["loss_teacher_depth"] > 0 and record["loss_consistency"] > 0
+    ref = seen["ref"]
+    depth_term = losses.depth_agreement(ref["depth"] / 1.1, ref["depth"], ref["valid"])
+    assert depth_term.item() == pytest.approx(float(torch.log(torch.tensor(1.1))), rel=1e-5)
