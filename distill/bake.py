@@ -218,26 +218,32 @@ def bake(mesh: Mesh, images, cameras: Camera, confidence=None, size: int = 1024,
     T = P.shape[0]
     csum, wsum, confsum = torch.zeros(T, 3), torch.zeros(T), torch.zeros(T)
     centers = cameras.centers.detach().float()
-    img_c = imgs.permute(0, 3, 1, 2).contiguous()                            # [S, 3, H, W]
+    K_all, E_all = cameras.K.detach().float(), cameras.cam_from_world.detach().float()
+    src = torch.cat([conf[:, None], imgs.permute(0, 3, 1, 2)], 1).contiguous()   # [S, 4, H, W]: conf, rgb
     for s in range(S):
-        cam = cameras[s]
+        K, R, t = K_all[s], E_all[s, :, :3], E_all[s, :, 3]
         for a in range(0, T, st.chunk_texels):
             p, n = P[a:a + st.chunk_texels], N[a:a + st.chunk_texels]
-            pix, z = cam.project(p)
-            pix, z = pix[0], z[0]
-            inb = (z > 0) & (pix[:, 0] > -0.5) & (pix[:, 0] < W - 0.5) & (pix[:, 1] > -0.5) & (pix[:, 1] < H - 0.5)
-            d = _sample(depth[s][None], pix, "nearest")[:, 0]
-            vis = inb & (d > 0) & ((z - d).abs() <= st.depth_tol * z)
             view = centers[s] - p
             cos = (n * view).sum(1) / view.norm(dim=1).clamp_min(1e-12)
-            vis &= cos >= st.min_cos
+            ii = torch.nonzero(cos >= st.min_cos)[:, 0]                         # facing the camera enough
+            pc = p[ii] @ R.T + t
+            z = pc[:, 2]
+            zs = z.clamp_min(1e-12)
+            u = K[0, 0] * pc[:, 0] / zs + K[0, 1] * pc[:, 1] / zs + K[0, 2]
+            v = K[1, 1] * pc[:, 1] / zs + K[1, 2]
+            inb = (z > 0) & (u > -0.5) & (u < W - 0.5) & (v > -0.5) & (v < H - 0.5)
+            ii, z, pix = ii[inb], z[inb], torch.stack([u[inb], v[inb]], 1)
+            d = _sample(depth[s][None], pix, "nearest")[:, 0]
+            vis = (d > 0) & ((z - d).abs() <= st.depth_tol * z)
             if not vis.any():
                 continue
-            c = _sample(conf[s][None], pix[vis], "bilinear")[:, 0].clamp_min(0)
-            w = c * cos[vis].clamp_min(0) ** st.angle_power
-            col = _sample(img_c[s], pix[vis], "bilinear")
-            ii = torch.nonzero(vis)[:, 0] + a
-            csum.index_add_(0, ii, col * w[:, None])
+            ii, pix = ii[vis], pix[vis]
+            smp = _sample(src[s], pix, "bilinear")                              # [P, 4]
+            c = smp[:, 0].clamp_min(0)
+            w = c * cos[ii].clamp_min(0) ** st.angle_power
+            ii = ii + a
+            csum.index_add_(0, ii, smp[:, 1:] * w[:, None])
             wsum.index_add_(0, ii, w)
             confsum.index_add_(0, ii, c * w)
     seen_t = wsum > 0
