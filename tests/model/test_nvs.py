@@ -125,3 +125,41 @@ def test_heads_selects_outputs(models):
     torch.testing.assert_close(out["rgb"], full["rgb"])
     with pytest.raises(ValueError, match="heads"):
         nvs(images, rays, heads={"nope"})
+
+
+def _rot_z(deg):
+    a = torch.deg2rad(torch.tensor(float(deg)))
+    return torch.tensor([[a.cos(), -a.sin(), 0.0], [a.sin(), a.cos(), 0.0], [0.0, 0.0, 1.0]])
+
+
+def test_interpolate_cameras():
+    from model.nvs import interpolate_cameras
+    R = torch.stack((_rot_z(0), _rot_z(90)))
+    cam = torch.cat((R, torch.tensor([[0.0, 0, 0], [1.0, 2, 3]])[..., None]), dim=-1)
+    K = torch.stack((torch.eye(3) * 10, torch.eye(3) * 20))
+    K[:, 2, 2] = 1
+    path, Ks = interpolate_cameras(cam, K, steps=2)
+    assert path.shape == (3, 3, 4) and Ks.shape == (3, 3, 3)
+    torch.testing.assert_close(path[0], cam[0]), torch.testing.assert_close(path[-1], cam[1])
+    torch.testing.assert_close(path[1, :, :3], _rot_z(45), atol=1e-6, rtol=0)
+    centres = -(path[:, :, :3].transpose(1, 2) @ path[:, :, 3:])[..., 0]
+    torch.testing.assert_close(centres[1], 0.5 * (centres[0] + centres[2]), atol=1e-6, rtol=0)
+    assert Ks[1, 0, 0].item() == pytest.approx(15.0)
+
+
+def test_orbit_and_offset_cameras():
+    from model import world_from_cam
+    from model.nvs import offset_cameras, orbit_cameras
+    cam = torch.cat((torch.eye(3), torch.tensor([0.0, 0.0, 2.0])[:, None]), dim=-1)  # looks at (0, 0, 0) from z=-2
+    center = torch.zeros(3)
+    orbit = orbit_cameras(cam, center, n=4)
+    assert orbit.shape == (4, 3, 4)
+    torch.testing.assert_close(orbit[0], cam)
+    centres = world_from_cam(orbit)[:, :, 3]
+    torch.testing.assert_close(centres.norm(dim=-1), torch.full((4,), 2.0))
+    torch.testing.assert_close(centres[1], torch.tensor([2.0, 0.0, 0.0]), atol=1e-6, rtol=0)  # 90 deg about up
+    torch.testing.assert_close(orbit[:, :, 3], torch.tensor([0.0, 0.0, 2.0]).expand(4, 3), atol=1e-6, rtol=0)
+    for m in orbit:  # still a rotation
+        torch.testing.assert_close(m[:, :3] @ m[:, :3].T, torch.eye(3), atol=1e-6, rtol=0)
+    moved = offset_cameras(cam, torch.tensor([[0.1, 0.0, 0.0]]))
+    torch.testing.assert_close(world_from_cam(moved)[0, :, 3], torch.tensor([0.1, 0.0, -2.0]))
