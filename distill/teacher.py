@@ -99,3 +99,48 @@ def teacher_render(meshes: Mesh | BakeResult | Sequence[Mesh], cameras: Camera,
     if not cameras.batched:
         out = TeacherRender(*(t[0] for t in (out.rgb, out.depth, out.hit, out.valid, out.confidence)))
     return out
+
+
+class ReprojectionTeacher:
+    """`teacher(batch, out)` for distill.train: per sample, per-view meshes from depth (vertex colours from the
+    source images, no bake: fast enough per step) rendered at the batch's target cameras.
+
+    geometry: 'predicted' uses the model's depth, depth_conf and decoded pose_enc (what VGGT's geometry says);
+    'oracle' uses the batch's depth and cameras (an upper bound, for tests and ablations).
+    Returns {"rgb": [B, T, 3, H, W], "valid": [B, T, H, W] bool, "depth": [B, T, H, W]} on the batch's device;
+    a sample whose depth yields no mesh gets valid = False everywhere instead of stopping training.
+    """
+
+    def __init__(self, geometry: str = "predicted", grid=None, settings: TeacherSettings | None = None):
+        if geometry not in ("predicted", "oracle"):
+            raise TeacherError(f"geometry: expected 'predicted' or 'oracle', got {geometry!r}")
+        self.geometry, self.grid, self.settings = geometry, grid, settings
+
+    def __call__(self, batch: dict, out: dict) -> dict:
+        from .geometry import GeometryError, GeometrySource, mesh_from_depth
+
+        images = batch["images"]                                    # [B, S, 3, H, W]
+        B, S, _, H, W = images.shape
+        tK, tE = batch["target_K"], batch["target_cam_from_world"]  # [B, T, 3, 3], [B, T, 3, 4]
+        T, h, w = tK.shape[1], batch["target_images"].shape[-2], batch["target_images"].shape[-1]
+        rgb, valid, depth = torch.zeros(B, T, h, w, 3), torch.zeros(B, T, h, w, dtype=torch.bool), torch.zeros(B, T, h, w)
+        for b in range(B):
+            imgs = images[b].detach().float().cpu().permute(0, 2, 3, 1)
+            if self.geometry == "predicted":
+                src = GeometrySource.from_vggt({k: out[k] for k in ("pose_enc", "depth", "depth_conf")},
+                                               images.detach().cpu(), batch_index=b)
+                d, cams, conf = src.depth, src.cameras, src.confidence
+            else:
+                d, conf = batch["depth"][b].detach().float().cpu(), None
+                cams = Camera(batch["K"][b].detach().float().cpu(), batch["cam_from_world"][b].detach().float().cpu(),
+                              W, H)
+            try:
+                mesh = mesh_from_depth(d, cams, conf, imgs, settings=self.grid)
+            except GeometryError:
+                continue
+            target = Camera(tK[b].detach().float().cpu(), tE[b].detach().float().cpu(), w, h)
+            r = teacher_render(mesh, target, self.settings)
+            rgb[b], valid[b], depth[b] = (r.rgb, r.valid, r.depth) if target.batched else \
+                (r.rgb[None], r.valid[None], r.depth[None])
+        dev = images.device
+        return {"rgb": rgb.permute(0, 1, 4, 2, 3).contiguous().to(dev), "valid": valid.to(dev), "depth": depth.to(dev)}

@@ -68,3 +68,37 @@ def test_per_view_meshes_and_errors():
     assert t.hit.float().mean() > 0.3 and torch.equal(t.confidence[t.hit], torch.ones(int(t.hit.sum())))
     with pytest.raises(TeacherError, match="meshes"):
         teacher_render([], cams)
+
+
+def test_reprojection_teacher_for_training_batches():
+    """train's teacher interface: the batch's own geometry reprojected to its target cameras matches them."""
+    from model import encode_pose
+
+    from distill.teacher import ReprojectionTeacher
+
+    scene = box_over_ground(texture_size=64)
+    cams = orbit_cameras(8, size=64)
+    res = GLRenderer().render(scene, cams)
+    src, tgt = [0, 2, 4, 6], [1, 5]
+    batch = {"images": res.rgb[src].permute(0, 3, 1, 2)[None], "K": cams.K[src][None],
+             "cam_from_world": cams.cam_from_world[src][None], "depth": res.depth[src][None],
+             "target_images": res.rgb[tgt].permute(0, 3, 1, 2)[None], "target_K": cams.K[tgt][None],
+             "target_cam_from_world": cams.cam_from_world[tgt][None]}
+    # a perfect model: pose encoding of the true cameras (principal point at W/2 as VGGT decodes it) and true depth
+    K_vggt = cams.K[src].clone()
+    K_vggt[:, :2, 2] = 32.0
+    out = {"pose_enc": encode_pose(cams.cam_from_world[src], K_vggt, (64, 64))[None],
+           "depth": res.depth[src][None, ..., None], "depth_conf": torch.ones(1, 4, 64, 64) * 2}
+    for geometry in ("oracle", "predicted"):
+        ref = ReprojectionTeacher(geometry)(batch, out)
+        assert ref["rgb"].shape == (1, 2, 3, 64, 64) and ref["valid"].shape == (1, 2, 64, 64)
+        v = ref["valid"]
+        assert v.float().mean() > 0.3
+        err = ((ref["rgb"] - batch["target_images"]) ** 2).permute(0, 1, 3, 4, 2)[v].mean()
+        # measured: oracle 22.3 dB, predicted 16.3 dB (VGGT's decoded principal point is W/2, half a pixel off
+        # the true (W-1)/2, which at 64² on a sharp checker costs that much)
+        assert float(-10 * torch.log10(err)) > (20.0 if geometry == "oracle" else 14.0)
+        if geometry == "oracle":
+            assert torch.allclose(ref["depth"][v], res.depth[tgt][None][v], rtol=0.02)
+    empty = dict(out, depth=torch.zeros_like(out["depth"]))
+    assert not ReprojectionTeacher("predicted")(batch, empty)["valid"].any()
