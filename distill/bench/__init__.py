@@ -7,6 +7,7 @@ import importlib
 BENCHES = {
     "render": "distill.bench.render",
     "model": "distill.bench.model",
+    "zoo": "distill.bench.zoo",
 }
 
 

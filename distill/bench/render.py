@@ -48,6 +48,7 @@ def _time(fn, repeats: int) -> float:
 
 def run(args: argparse.Namespace) -> int:
     from renderers import Camera, GLRenderer, MitsubaRenderer
+    from renderers.mitsuba_backend import backend_info
 
     rows = []
     print(f"{'backend':<10} {'variant':<14} {'size':>6} {'faces':>8} {'spp':>5} {'ms/frame':>10}")
@@ -58,13 +59,13 @@ def run(args: argparse.Namespace) -> int:
             if "gl" in args.backends:
                 gl = GLRenderer()
                 t = _time(lambda: gl.render(scene, cam), args.repeats)
-                rows.append(("gl", gl.device_name()[:14] if hasattr(gl, "device_name") else "moderngl", size, nf, "-", t))
+                rows.append(("gl", "moderngl", size, nf, "-", t))
                 print(f"{'gl':<10} {rows[-1][1]:<14} {size:>6} {nf:>8} {'-':>5} {1000 * t:>10.2f}", flush=True)
             if "mitsuba" in args.backends:
                 for spp in args.spp:
                     r = MitsubaRenderer(spp=spp, max_depth=3)
                     t = _time(lambda: r.render(scene, cam), max(1, args.repeats if spp <= 64 else 1))
-                    variant = getattr(r, "variant", "mitsuba")
+                    variant = backend_info()["variant"] or "mitsuba"
                     rows.append(("mitsuba", variant, size, nf, spp, t))
                     print(f"{'mitsuba':<10} {variant:<14} {size:>6} {nf:>8} {spp:>5} {1000 * t:>10.2f}", flush=True)
     return 0

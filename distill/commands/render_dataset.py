@@ -20,19 +20,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--size", type=int, nargs=2, default=(128, 128), metavar=("H", "W"))
     p.add_argument("--out", type=Path, required=True, help="output folder (one sub-folder per scene)")
     p.add_argument("--rig", choices=("orbit", "forward"), default="orbit")
-    p.add_argument("--renderer", choices=("mitsuba", "gl"), default="mitsuba")
-    p.add_argument("--spp", type=int, default=64, help="Mitsuba samples per pixel")
+    p.add_argument("--renderer", choices=("plan", "mitsuba", "gl"), default="plan",
+                   help="plan: the effect planner picks backend, integrator, max_depth and spp per scene (default)")
+    p.add_argument("--effects", choices=("auto", "full"), default="auto",
+                   help="full: path tracing with every effect, whatever the scene needs")
+    p.add_argument("--noise-target", type=float, default=0.02, help="per-pixel noise std the planner aims for")
+    p.add_argument("--spp", type=int, default=64, help="samples per pixel with --renderer mitsuba")
     p.add_argument("--glossy", action="store_true", help="one glossy metal object per scene")
     p.add_argument("--glass", action="store_true", help="one glass object per scene")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--overwrite", action="store_true")
-
-
-def render_scene_views(proc, n_views: int, size, rig: str, renderer):
-    """Render `n_views` views of a ProceduralScene; returns (RenderResult [N], Camera)."""
-    H, W = size
-    cams = proc.orbit(n_views, W, H) if rig == "orbit" else proc.forward_facing(n_views, W, H)
-    return renderer.render(proc.scene, cams), cams
 
 
 def run(args: argparse.Namespace) -> int:
@@ -44,7 +41,11 @@ def run(args: argparse.Namespace) -> int:
 
     from ..data import make_scene, write_scene_dataset
 
-    renderer = MitsubaRenderer(spp=args.spp, seed=args.seed) if args.renderer == "mitsuba" else GLRenderer()
+    from renderers import plan
+
+    fixed = {"mitsuba": lambda: MitsubaRenderer(spp=args.spp, seed=args.seed), "gl": GLRenderer}.get(args.renderer)
+    if fixed is not None and args.effects == "full":
+        raise DistillError("--effects full applies to --renderer plan; drop one of them")
     args.out.mkdir(parents=True, exist_ok=True)
     done = skipped = 0
     for i in tqdm(range(args.scenes), desc="render-dataset", unit="scene"):
@@ -54,10 +55,17 @@ def run(args: argparse.Namespace) -> int:
             skipped += 1
             continue
         proc = make_scene(seed, glossy=args.glossy, glass=args.glass)
-        res, cams = render_scene_views(proc, args.views, args.size, args.rig, renderer)
+        H, W = args.size
+        cams = proc.orbit(args.views, W, H) if args.rig == "orbit" else proc.forward_facing(args.views, W, H)
+        if fixed is None:
+            p = plan(proc.scene, cams[0], noise_target=args.noise_target, effects=args.effects, seed=seed)
+            renderer, how = p.renderer(seed=seed), p.explain()
+        else:
+            renderer, how = fixed(), args.renderer
+        res = renderer.render(proc.scene, cams)
         write_scene_dataset(out, res.rgb, cams, res.depth, res.mask,
-                            meta={"seed": seed, "shapes": proc.shapes, "renderer": args.renderer,
-                                  "spp": args.spp, "world": "z-up, metres"}, overwrite=True)
+                            meta={"seed": seed, "shapes": proc.shapes, "renderer": how,
+                                  "world": "z-up, metres"}, overwrite=True)
         done += 1
     print(f"render-dataset: {done} scenes written, {skipped} already there, in {args.out}")
     return 0
