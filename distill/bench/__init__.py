@@ -8,6 +8,7 @@ BENCHES = {
     "render": "distill.bench.render",
     "model": "distill.bench.model",
     "zoo": "distill.bench.zoo",
+    "bake": "distill.bench.bake",
 }
 
 
