@@ -278,3 +278,63 @@ def _as(x, name: str) -> torch.Tensor:
         raise BakeError(f"{name}: got None; pass an array")
     t = x.detach() if isinstance(x, torch.Tensor) else torch.as_tensor(np.asarray(x))
     return t.float().cpu()
+
+
+# ----------------------------------------------------------------------------- refinement
+
+@dataclass(frozen=True)
+class RefineResult:
+    """mesh: the input mesh with the optimised texture. losses: per step, the confidence-weighted mean squared
+    error between Mitsuba renders and the source views on the pixels the mesh covers (sRGB)."""
+
+    mesh: Mesh
+    losses: list
+
+
+def refine_texture(mesh: Mesh, images, cameras: Camera, confidence=None, *, steps: int = 20, lr: float = 0.02,
+                   spp: int = 1, views_per_step: int | None = None, seed: int = 0) -> RefineResult:
+    """Optimise `mesh.texture` with Adam so that MitsubaRenderer's renders match the source views.
+
+    mesh: with uv and texture [h, w, 3] (e.g. from `bake`); images: [S, H, W, 3] sRGB; cameras: S cameras with
+    square pixels (Mitsuba's requirement); confidence: [S, H, W] per-pixel weights or None.
+    Differentiable w.r.t. the texture only (Mitsuba, 'auto' integrator: 'unlit' for unlit meshes, else prb);
+    geometry, uv and cameras are constants. The texture is kept in [0, 1] by clamping after each step.
+    views_per_step: a seeded random subset of views per step (None: all).
+    """
+    from renderers import GLRenderer, MitsubaRenderer
+
+    imgs = _as(images, "images")
+    if mesh.texture is None or mesh.uv is None:
+        raise BakeError(f"{mesh.name}: refine_texture needs a mesh with uv and a texture; run bake() first")
+    if imgs.dim() != 4 or imgs.shape[-1] != 3:
+        raise BakeError(f"images: expected [S, H, W, 3] sRGB in [0, 1], got {list(imgs.shape)}")
+    S, H, W, _ = imgs.shape
+    if not isinstance(cameras, Camera) or len(cameras) != S or (cameras.width, cameras.height) != (W, H):
+        raise BakeError(f"cameras: need {S} cameras of {W}x{H} for images {list(imgs.shape)}, got {cameras!r}")
+    if steps < 1 or lr <= 0:
+        raise BakeError(f"steps, lr: need steps >= 1 and lr > 0, got {steps}, {lr}")
+    conf = torch.ones(S, H, W) if confidence is None else _as(confidence, "confidence").reshape(S, H, W)
+    hit = GLRenderer().render(Scene(meshes=[mesh]), cameras).mask.reshape(S, H, W)
+    weight = conf * hit                                                      # [S, H, W]
+    tex = mesh.texture.detach().clone().requires_grad_(True)
+    opt = torch.optim.Adam([tex], lr=lr)
+    g = torch.Generator().manual_seed(seed)
+    mi = MitsubaRenderer(spp=spp, seed=seed)
+    losses = []
+    for _ in range(steps):
+        idx = torch.arange(S) if not views_per_step or views_per_step >= S else \
+            torch.randperm(S, generator=g)[:views_per_step]
+        cam = Camera(cameras.K[idx], cameras.cam_from_world[idx], W, H)
+        m = Mesh(mesh.vertices.detach(), mesh.faces, uv=mesh.uv, texture=tex, material=mesh.material, name=mesh.name)
+        rgb = mi.render(Scene(meshes=[m]), cam).rgb.reshape(len(idx), H, W, 3)
+        w = weight[idx]
+        loss = (w[..., None] * (rgb - imgs[idx]) ** 2).sum() / (3 * w.sum()).clamp_min(1e-12)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        with torch.no_grad():
+            tex.clamp_(0, 1)
+        losses.append(float(loss.detach()))
+    out = Mesh(mesh.vertices.detach(), mesh.faces, uv=mesh.uv, texture=tex.detach(), material=mesh.material,
+               name=mesh.name)
+    return RefineResult(out, losses)

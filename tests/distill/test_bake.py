@@ -119,3 +119,21 @@ def test_round_trip_from_oracle_depth(rig):
     print(f"round trip, oracle depth -> fused mesh ({out.mesh.num_faces} faces), 1024² texture: "
           f"PSNR {value:.2f} dB on visible pixels at {SIZE}² (atlas {out.atlas_s:.1f} s, bake {out.bake_s:.1f} s)")
     assert value >= 25.0
+
+
+def test_refine_texture_with_mitsuba_lowers_the_reprojection_error():
+    from distill.bake import refine_texture
+
+    scene = box_over_ground(texture_size=64)
+    cams = orbit_cameras(4, size=48)
+    res = GLRenderer().render(scene, cams)
+    baked = bake(merged(scene), res.rgb, cams, size=128).mesh
+    washed = torch.nn.functional.avg_pool2d(baked.texture.permute(2, 0, 1)[None], 9, 1, 4)[0].permute(1, 2, 0)
+    start = Mesh(baked.vertices, baked.faces, uv=baked.uv, texture=(0.5 * washed + 0.25).contiguous(),
+                 material=baked.material, name="washed")
+    out = refine_texture(start, res.rgb, cams, steps=8, lr=0.03)
+    print(f"refine: reprojection MSE per step {[round(x, 4) for x in out.losses]}")
+    assert out.losses[-1] < 0.3 * out.losses[0]
+    assert out.mesh.texture.min() >= 0 and out.mesh.texture.max() <= 1 and not out.mesh.texture.requires_grad
+    with pytest.raises(BakeError, match="needs a mesh with uv and a texture"):
+        refine_texture(merged(scene), res.rgb, cams)
