@@ -32,11 +32,13 @@ class BakeError(DistillError):
 @dataclass(frozen=True)
 class AtlasSettings:
     """face_budget: decimate above this many faces first (xatlas crashed on 82k and hung on 200k faces whole).
-    chunk_faces: split into spatial chunks of at most this many faces, each its own xatlas mesh.
+    chunk_faces: split into spatial chunks of at most this many faces, each its own xatlas mesh. xatlas's time
+    grows faster than linearly with chunk size: a 200k-face height field took 10 / 12 / 19 / 50 / 151 s with
+    chunks of 1k / 2k / 4k / 8k / 25k faces here (2 shared cores); smaller chunks give more seams.
     timeout_s: kill the child after this long. padding: texels between charts at `resolution`."""
 
     face_budget: int = 50_000
-    chunk_faces: int = 8_000
+    chunk_faces: int = 2_000
     timeout_s: float = 120.0
     padding: int = 2
 

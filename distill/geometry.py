@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -344,7 +343,9 @@ class FuseSettings:
     """Screened Poisson fusion through pymeshlab, then cleaning and quadric decimation.
 
     poisson_depth: octree depth (8 ≈ 256³ cells over the bounding box). threads: pymeshlab's Poisson threads;
-    1 is the measured-fast setting on shared CPUs (more threads ran slower here, see `distill bench bake`).
+    1 is the fast setting on shared CPUs: measured here (2 cores shared), depth 8 on 300k points took 5.7 s with
+    1 thread and 38 s with 2; depth 9 on 8 views of 518² took 85 s and 228 s (`distill bench bake
+    --poisson-threads 1,2`).
     trim: drop output faces farther than `trim` x the median point spacing from every input point (Poisson
     closes holes with surfaces nobody saw). min_component_faces: drop smaller connected components.
     face_budget: decimate to at most this many faces. max_points: random subset of points fed to Poisson.
@@ -444,13 +445,3 @@ def decimate(mesh: Mesh, face_budget: int, *, min_component_faces: int = 0) -> M
     if mesh.vertex_colors is not None:
         vc = mesh.vertex_colors.detach()[torch.from_numpy(cKDTree(V0).query(V, k=1)[1])]
     return Mesh(torch.from_numpy(V), torch.from_numpy(F), vertex_colors=vc, material=mesh.material, name=mesh.name)
-
-
-def time_poisson_threads(depth, cameras: Camera, threads: Sequence[int] = (1, 2), **kw) -> dict[int, float]:
-    """Seconds of `fuse_depth` per pymeshlab thread count (the setting that ran 130x slower with 2 threads)."""
-    out = {}
-    for n in threads:
-        t0 = time.perf_counter()
-        fuse_depth(depth, cameras, settings=FuseSettings(threads=n, **kw))
-        out[n] = time.perf_counter() - t0
-    return out

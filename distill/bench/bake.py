@@ -21,7 +21,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--views", type=int, default=8, help="source views")
     p.add_argument("--faces", type=_ints, default=[10_000, 50_000], help="comma-separated face budgets")
     p.add_argument("--textures", type=_ints, default=[512, 1024, 2048], help="comma-separated texture sizes")
-    p.add_argument("--poisson-depth", type=int, default=9)
+    p.add_argument("--poisson-depth", type=int, default=8)
     p.add_argument("--poisson-threads", type=_ints, default=[1],
                    help="time the fusion with each pymeshlab thread count (e.g. 1,2)")
 
