@@ -10,6 +10,7 @@ COMMANDS = {
     "demo": ("distill.commands.demo", "render a procedural scene and write out/demo/"),
     "render-dataset": ("distill.commands.render_dataset", "render procedural scenes to a nerfstudio-style dataset"),
     "train": ("distill.commands.train", "train VGGTNVS / VGGT from a YAML config (exact --resume, torchrun DDP)"),
+    "eval": ("distill.commands.eval", "evaluate novel views on held-out scenes (PSNR, SSIM, consistency, TSED)"),
     "export": ("distill.commands.export", "reconstruct a textured mesh and export GLB, OBJ, PLY, COLMAP, transforms.json"),
     "bench": ("distill.bench", "print benchmark tables (render, zoo, model, bake)"),
 }

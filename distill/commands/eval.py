@@ -1,0 +1,60 @@
+"""Evaluate novel views on held-out scenes: one table of PSNR, SSIM, consistency PSNR and TSED against baselines.
+
+Examples:
+  distill eval --weights distill/assets/weights/tiny_nvs.safetensors --data data/eval
+  distill eval --weights runs/tiny_nvs/model --data data/eval --geometry oracle --out out/eval.json
+Methods: the model's generated views, the teacher render alone, the nearest source view warped by its depth.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+from dataclasses import asdict
+from pathlib import Path
+
+from ..errors import DistillError
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--weights", type=Path, help="VGGTNVS weights (file or folder); default: the shipped tiny weights")
+    p.add_argument("--config", default=None, help="model config name when the weights carry none (e.g. tiny)")
+    p.add_argument("--data", type=Path, required=True, help="held-out scenes (distill render-dataset output)")
+    p.add_argument("--source-views", type=int, default=4)
+    p.add_argument("--target-views", type=int, default=4)
+    p.add_argument("--geometry", choices=("predicted", "oracle"), default="predicted",
+                   help="the teacher's geometry: the model's prediction or the dataset's depth")
+    p.add_argument("--max-scenes", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--out", type=Path, default=None, help="also write the table as JSON here")
+    p.add_argument("--overwrite", action="store_true")
+
+
+def run(args: argparse.Namespace) -> int:
+    from model.nvs import VGGTNVS
+
+    from ..evaluate import EvalSettings, evaluate
+    from ..weights import shipped_weights
+
+    if args.out is not None and args.out.exists() and not args.overwrite:
+        raise FileExistsError(f"{args.out}: exists; pass --overwrite to replace it")
+    weights = args.weights or shipped_weights()
+    if weights is None:
+        raise DistillError("--weights: no weights given and none shipped; train some with `distill train`")
+    if not Path(weights).exists():
+        raise FileNotFoundError(f"--weights {weights}: no such file or folder")
+    model = VGGTNVS.from_pretrained(weights, config=args.config)
+    st = EvalSettings(args.source_views, args.target_views, geometry=args.geometry, seed=args.seed,
+                      max_scenes=args.max_scenes)
+    table = evaluate(model, args.data, st, device=args.device)
+    print(table.markdown())
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{args.out.name}.", dir=args.out.parent)
+        with os.fdopen(fd, "w") as f:
+            json.dump({"settings": asdict(st), "weights": str(weights), "table": table.rows,
+                       "per_scene": table.per_scene}, f, indent=1)
+        os.replace(tmp, args.out)
+    return 0

@@ -1,0 +1,202 @@
+"""Evaluation of novel views on held-out scenes: PSNR / SSIM to ground truth, consistency with the teacher, TSED.
+
+One table, three methods: the model's generated views, the teacher render alone (the reprojection of the
+geometry), and the nearest source view warped by its depth. Columns:
+- psnr, ssim: against the true target image, whole image.
+- consistency_psnr: against the teacher render on its valid (visible) pixels.
+- tsed: the fraction of neighbouring views along a camera path that are epipolar-consistent: SIFT matches
+  between the two views, the fundamental matrix from their known cameras; a pair counts when it has >= 10
+  matches and a median symmetric epipolar distance < 2 px (Yu et al., "Long-term photometric consistent NVS").
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .errors import DistillError
+
+METHODS = ("model", "teacher", "nearest_warp")
+
+
+@dataclass
+class EvalSettings:
+    source_views: int = 4
+    target_views: int = 4
+    path_steps: int = 3           # cameras per source pair along the TSED path
+    geometry: str = "predicted"   # the teacher's geometry: 'predicted' (the model's) or 'oracle'
+    seed: int = 0
+    max_scenes: int = 0
+    tsed_min_matches: int = 10
+    tsed_max_sed_px: float = 2.0
+
+
+@dataclass
+class EvalTable:
+    rows: dict = field(default_factory=dict)   # method -> metric -> mean
+    per_scene: list = field(default_factory=list)
+
+    def markdown(self) -> str:
+        cols = ("psnr", "ssim", "consistency_psnr", "tsed")
+        lines = ["| method | PSNR (dB) | SSIM | consistency PSNR (dB, visible) | TSED |", "|---|---|---|---|---|"]
+        for m in METHODS:
+            r = self.rows.get(m, {})
+            cells = [("-" if c not in r or not math.isfinite(r[c]) else
+                      f"{r[c]:.3f}" if c in ("ssim", "tsed") else f"{r[c]:.2f}") for c in cols]
+            lines.append(f"| {m} | " + " | ".join(cells) + " |")
+        return "\n".join(lines)
+
+
+def psnr(a: Tensor, b: Tensor, mask: Tensor | None = None) -> float:
+    """a, b [..., 3, H, W] in [0, 1]; mask [..., H, W] bool selects pixels (None: all)."""
+    err = ((a - b) ** 2).mean(-3)
+    if mask is not None:
+        if not mask.any():
+            return float("nan")
+        err = err[mask]
+    return float(-10 * torch.log10(err.mean().clamp_min(1e-10)))
+
+
+def ssim(a: Tensor, b: Tensor) -> float:
+    """a, b [N, 3, H, W] in [0, 1]: kornia's SSIM, 7x7 window, mean over the images."""
+    import kornia
+    return float(kornia.metrics.ssim(a.float(), b.float(), 7).mean())
+
+
+def fundamental(K1: Tensor, E1: Tensor, K2: Tensor, E2: Tensor) -> np.ndarray:
+    """F with x2^T F x1 = 0 for pixels x1 of camera 1 and x2 of camera 2 (K [3, 3], cam_from_world [3, 4])."""
+    K1, E1, K2, E2 = (t.double() for t in (K1, E1, K2, E2))
+    R = E2[:, :3] @ E1[:, :3].T
+    t = E2[:, 3] - R @ E1[:, 3]
+    tx = torch.tensor([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]], dtype=torch.float64)
+    F = torch.linalg.inv(K2).T @ tx @ R @ torch.linalg.inv(K1)
+    return F.numpy()
+
+
+def symmetric_epipolar_distance(F: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+    """x1, x2 [M, 2] pixels -> [M] mean of the two point-to-epipolar-line distances (px)."""
+    h1 = np.concatenate([x1, np.ones((len(x1), 1))], 1)
+    h2 = np.concatenate([x2, np.ones((len(x2), 1))], 1)
+    l2 = h1 @ F.T   # lines in image 2
+    l1 = h2 @ F     # lines in image 1
+    num = np.abs((h2 * l2).sum(1))
+    d2 = num / np.maximum(np.hypot(l2[:, 0], l2[:, 1]), 1e-12)
+    d1 = num / np.maximum(np.hypot(l1[:, 0], l1[:, 1]), 1e-12)
+    return 0.5 * (d1 + d2)
+
+
+def tsed(images: Tensor, K: Tensor, cam_from_world: Tensor, min_matches: int = 10, max_sed: float = 2.0) -> float:
+    """images [M, 3, H, W] along a path with cameras K [M, 3, 3], cam_from_world [M, 3, 4] -> fraction of
+    consistent neighbouring pairs (nan for fewer than two views). SIFT + Lowe's ratio test (0.8)."""
+    import cv2
+
+    if images.shape[0] < 2:
+        return float("nan")
+    sift = cv2.SIFT_create()
+    matcher = cv2.BFMatcher(cv2.NORM_L2)
+    feats = []
+    for img in images:
+        grey = (img.detach().float().mean(0).clamp(0, 1).cpu().numpy() * 255).astype(np.uint8)
+        feats.append(sift.detectAndCompute(grey, None))
+    ok = 0
+    for i in range(len(feats) - 1):
+        (k1, d1), (k2, d2) = feats[i], feats[i + 1]
+        if d1 is None or d2 is None or len(k1) < 2 or len(k2) < 2:
+            continue
+        good = [m for m, n in matcher.knnMatch(d1, d2, k=2) if m.distance < 0.8 * n.distance]
+        if len(good) < min_matches:
+            continue
+        x1 = np.array([k1[m.queryIdx].pt for m in good]) - 0.5  # OpenCV keypoints: pixel-corner origin
+        x2 = np.array([k2[m.trainIdx].pt for m in good]) - 0.5
+        F = fundamental(K[i], cam_from_world[i], K[i + 1], cam_from_world[i + 1])
+        if np.median(symmetric_epipolar_distance(F, x1, x2)) < max_sed:
+            ok += 1
+    return ok / (len(feats) - 1)
+
+
+def _nearest_warp(batch: dict, out: dict, target_K: Tensor, target_E: Tensor, geometry: str) -> Tensor:
+    """The source view nearest each target (camera centres), its depth as a mesh, rendered there: [T, 3, H, W]."""
+    from renderers import Camera
+
+    from .geometry import GeometryError, GeometrySource, mesh_from_depth
+    from .teacher import teacher_render
+
+    images = batch["images"][0].detach().float().cpu()                     # [S, 3, H, W]
+    S, _, H, W = images.shape
+    if geometry == "predicted":
+        src = GeometrySource.from_vggt({k: out[k] for k in ("pose_enc", "depth", "depth_conf")}, images[None])
+        depth, cams, conf = src.depth, src.cameras, src.confidence
+    else:
+        depth, conf = batch["depth"][0].float().cpu(), None
+        cams = Camera(batch["K"][0].float().cpu(), batch["cam_from_world"][0].float().cpu(), W, H)
+    target = Camera(target_K.float(), target_E.float(), W, H)
+    d = torch.cdist(target.centers, cams.centers)                          # [T, S]
+    outs = torch.zeros(len(target), 3, H, W)
+    for t in range(len(target)):
+        s = int(d[t].argmin())
+        try:
+            mesh = mesh_from_depth(depth[s:s + 1], cams[s:s + 1] if cams.batched else cams,
+                                   None if conf is None else conf[s:s + 1], images[s:s + 1].permute(0, 2, 3, 1))
+        except GeometryError:
+            continue
+        r = teacher_render(mesh, target[t])
+        outs[t] = r.rgb.permute(2, 0, 1)
+    return outs
+
+
+@torch.no_grad()
+def evaluate(model, data_path, settings: EvalSettings | None = None, device: str = "cpu",
+             progress: bool = True) -> EvalTable:
+    """Evaluate `model` (a model.nvs.VGGTNVS) on every scene under `data_path` (distill render-dataset output)."""
+    from tqdm import tqdm
+
+    from model import plucker_rays
+    from model.nvs import interpolate_cameras
+
+    from .teacher import ReprojectionTeacher
+    from .train import ViewSampler, collate, load_scenes, make_sample
+
+    st = settings or EvalSettings()
+    if st.geometry not in ("predicted", "oracle"):
+        raise DistillError(f"geometry: expected 'predicted' or 'oracle', got {st.geometry!r}")
+    scenes = load_scenes(Path(data_path), model.config.patch_size, st.max_scenes)
+    sampler = ViewSampler([s.images.shape[0] for s in scenes], st.source_views + st.target_views, st.seed)
+    teacher = ReprojectionTeacher(st.geometry)
+    model = model.to(device).eval()
+    sums: dict = {m: {} for m in METHODS}
+    table = EvalTable()
+    for si, scene in enumerate(tqdm(scenes, desc="eval", unit="scene", disable=not progress)):
+        _, views = sampler.draw(1)[0]
+        sample = make_sample(scene, views, st.source_views)
+        batch = collate([sample], torch.device(device))
+        H, W = batch["images"].shape[-2:]
+        # held-out targets, then a path through the source cameras for TSED, in one forward pass
+        pE, pK = interpolate_cameras(batch["cam_from_world"][0].cpu(), batch["K"][0].cpu(), st.path_steps)
+        tK = torch.cat([batch["target_K"][0].cpu(), pK])
+        tE = torch.cat([batch["target_cam_from_world"][0].cpu(), pE])
+        rays = plucker_rays(tK, tE, H, W)[None].to(device)
+        out = model(batch["images"], rays)
+        T = st.target_views
+        gen = out["rgb"][0].float().cpu()                                  # [T + P, 3, H, W]
+        full = dict(batch, target_K=tK[None].to(device), target_cam_from_world=tE[None].to(device),
+                    target_images=torch.zeros(1, len(tK), 3, H, W, device=device))
+        teach = teacher(full, out)
+        t_rgb, t_valid = teach["rgb"][0].float().cpu(), teach["valid"][0].cpu()
+        warp = _nearest_warp(batch, out, tK, tE, st.geometry)
+        gt = batch["target_images"][0].float().cpu()
+        scene_row = {"scene": scene.name}
+        for name, imgs in (("model", gen), ("teacher", t_rgb), ("nearest_warp", warp)):
+            r = {"psnr": psnr(imgs[:T], gt), "ssim": ssim(imgs[:T], gt),
+                 "consistency_psnr": psnr(imgs[:T], t_rgb[:T], t_valid[:T]) if name != "teacher" else float("nan"),
+                 "tsed": tsed(imgs[T:], tK[T:], tE[T:], st.tsed_min_matches, st.tsed_max_sed_px)}
+            scene_row[name] = r
+            for k, v in r.items():
+                if math.isfinite(v):
+                    sums[name].setdefault(k, []).append(v)
+        table.per_scene.append(scene_row)
+    table.rows = {m: {k: float(np.mean(v)) for k, v in d.items()} for m, d in sums.items()}
+    return table

@@ -1,0 +1,67 @@
+"""Evaluation: epipolar geometry against analytic answers, TSED on real renders, and the eval table end to end."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from distill.data import make_scene, write_scene_dataset
+from distill.evaluate import EvalSettings, evaluate, fundamental, symmetric_epipolar_distance, tsed
+from renderers import Camera, GLRenderer
+
+
+def test_fundamental_matrix_maps_projections_onto_epipolar_lines():
+    g = torch.Generator().manual_seed(0)
+    cams = Camera.orbit(2, 4.0, width=64, height=48)
+    pts = torch.randn(30, 3, generator=g) * 0.5
+    uv, _ = cams.project(pts)
+    F = fundamental(cams.K[0], cams.cam_from_world[0], cams.K[1], cams.cam_from_world[1])
+    sed = symmetric_epipolar_distance(F, uv[0].double().numpy(), uv[1].double().numpy())
+    assert sed.max() < 1e-3
+    shifted = uv[1].double().numpy() + np.array([0.0, 5.0])
+    assert np.median(symmetric_epipolar_distance(F, uv[0].double().numpy(), shifted)) > 1.0
+
+
+@pytest.fixture(scope="module")
+def textured_path():
+    proc = make_scene(2, unlit=True)
+    ring = Camera.orbit(60, 3.2, elevation_deg=30, target=proc.center.tolist(), width=160, height=160)
+    cams = ring[0:5]  # a short path: neighbouring cameras 6 degrees apart
+    res = GLRenderer(supersample=3).render(proc.scene, cams)
+    return res.rgb.permute(0, 3, 1, 2), cams
+
+
+def test_tsed_accepts_true_cameras_and_rejects_wrong_ones(textured_path):
+    imgs, cams = textured_path
+    assert tsed(imgs, cams.K, cams.cam_from_world) == 1.0
+    # cameras rolled about their optical axes by +-8 degrees in turn: the epipolar lines no longer fit
+    a = math.radians(8.0)
+    wrong = []
+    for k in range(len(cams)):
+        s = a if k % 2 else -a
+        Rz = torch.tensor([[math.cos(s), -math.sin(s), 0.0], [math.sin(s), math.cos(s), 0.0], [0.0, 0.0, 1.0]])
+        wrong.append(Rz @ cams.cam_from_world[k])
+    assert tsed(imgs, cams.K, torch.stack(wrong)) == 0.0
+
+
+def test_eval_table_end_to_end(tmp_path):
+    from model.nvs import VGGTNVS
+
+    proc = make_scene(5)
+    cams = proc.orbit(6, 56, 56)
+    res = GLRenderer().render(proc.scene, cams)
+    write_scene_dataset(tmp_path / "scene_a", res.rgb, cams, res.depth, res.mask)
+    torch.manual_seed(0)
+    model = VGGTNVS("tiny")
+    table = evaluate(model, tmp_path, EvalSettings(source_views=2, target_views=2, path_steps=2), progress=False)
+    assert set(table.rows) == {"model", "teacher", "nearest_warp"}
+    for m, r in table.rows.items():
+        assert math.isfinite(r["psnr"]) and 0 < r["psnr"] < 100, (m, r)
+        assert -1 <= r["ssim"] <= 1
+    assert "consistency PSNR" in table.markdown()
+    oracle = evaluate(model, tmp_path, EvalSettings(source_views=2, target_views=2, path_steps=2, geometry="oracle"),
+                      progress=False)
+    # with the true depth, the nearest source view warped agrees with the teacher where the teacher sees,
+    # far better than an untrained generator does
+    assert oracle.rows["nearest_warp"]["consistency_psnr"] > 20.0, oracle.rows
+    assert oracle.rows["nearest_warp"]["consistency_psnr"] > oracle.rows["model"]["consistency_psnr"] + 5
