@@ -328,13 +328,13 @@ def save_checkpoint(path: Path, state: dict) -> None:
             os.unlink(tmp)
 
 
-def load_checkpoint(path: Path, device: torch.device) -> dict:
+def load_checkpoint(path: Path) -> dict:
+    """A checkpoint's state, on the CPU (load_state_dict moves tensors to the model's and optimiser's device)."""
     try:
-        state = torch.load(path, map_location=device, weights_only=True)
+        state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001 - any unreadable file is the same user problem
         raise DistillError(f"{path}: unreadable checkpoint ({type(exc).__name__}: {str(exc)[:120]}); "
                            "delete it to start over") from None
-    state["rng"]["torch"] = state["rng"]["torch"].cpu()
     state["rng"]["python"] = _as_tuple(state["rng"]["python"])
     return state
 
@@ -451,7 +451,7 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
 
         step = 0
         if resume and ckpt_path.exists():
-            state = load_checkpoint(ckpt_path, device)
+            state = load_checkpoint(ckpt_path)
             diff = _config_diff(to_dict(cfg), state["config"])
             if diff:
                 raise ConfigError(f"--resume: the config differs from the checkpoint's in {'; '.join(diff[:3])}; "
@@ -491,8 +491,6 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
                 picks = sampler.draw(cfg.batch_size)[ddp.rank * per_rank:(ddp.rank + 1) * per_rank]
                 batch = collate([make_sample(scenes[i], v, cfg.data.source_views) for i, v in picks], device)
                 loss, metrics = objective(net, batch, amp)
-                if not torch.isfinite(loss):
-                    raise DistillError(f"step {step + 1}: the loss is {loss.item()}; lower optim.lr or check the data")
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 grad_norm = torch.nn.utils.clip_grad_norm_(params, o.grad_clip if o.grad_clip > 0 else float("inf"))
@@ -502,7 +500,10 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
                 step += 1
                 names = ["loss", "grad_norm", *metrics]
                 values = ddp.mean(torch.stack([loss.detach().float(), grad_norm.float(),
-                                               *(v.float() for v in metrics.values())]).cpu())
+                                               *(v.float() for v in metrics.values())])).cpu()
+                if not torch.isfinite(values[0]):  # the mean over processes: every process stops here
+                    raise DistillError(f"step {step}: the loss is {float(values[0])}; lower optim.lr or check the "
+                                       f"data (the last checkpoint, step {step - step % cfg.checkpoint_every}, is intact)")
                 if step % cfg.log_every == 0 or step == cfg.steps:
                     record = {"step": step, **{k: float(v) for k, v in zip(names, values)}, "lr": lr,
                               "seconds": time.perf_counter() - t0}

@@ -265,3 +265,18 @@ def test_teacher_feeds_the_consistency_terms(data, tmp_path):
     ref = seen["ref"]
     depth_term = losses.depth_agreement(ref["depth"] / 1.1, ref["depth"], ref["valid"])
     assert depth_term.item() == pytest.approx(float(torch.log(torch.tensor(1.1))), rel=1e-5)
+
+
+def test_a_non_finite_loss_stops_the_run_and_keeps_the_checkpoint(data, tmp_path):
+    from distill.train import make_objective
+    cfg = _cfg(data, tmp_path / "nan", **{"model.kind": "vggt", "data.target_views": 0, "loss.depth": 1.0})
+    objective, calls = make_objective(cfg), []
+
+    def poisoned(model, batch, amp):
+        calls.append(1)
+        loss, metrics = objective(model, batch, amp)
+        return (loss * float("nan") if len(calls) == 3 else loss), metrics
+
+    with pytest.raises(DistillError, match="step 3: the loss is nan"):
+        train(cfg, progress=False, objective=poisoned)
+    assert torch.load(tmp_path / "nan" / "checkpoint.pt", weights_only=True)["step"] == 2
