@@ -280,3 +280,22 @@ def test_a_non_finite_loss_stops_the_run_and_keeps_the_checkpoint(data, tmp_path
     with pytest.raises(DistillError, match="step 3: the loss is nan"):
         train(cfg, progress=False, objective=poisoned)
     assert torch.load(tmp_path / "nan" / "checkpoint.pt", weights_only=True)["step"] == 2
+
+
+def test_build_model_plumbs_init_freezing_and_checkpointing(data, tmp_path):
+    from model import VGGT
+    from model.nvs import VGGTNVS
+    from distill.train import build_model, make_optimizer
+    torch.manual_seed(3)
+    VGGT("tiny", enable_track=False).save_pretrained(tmp_path / "vggt")
+    cfg = _cfg(data, tmp_path / "o", **{"model.init": tmp_path / "vggt", "model.freeze_aggregator": True,
+                                        "gradient_checkpointing": True})
+    model = build_model(cfg)
+    assert isinstance(model, VGGTNVS) and model.aggregator.gradient_checkpointing
+    ref = VGGT.from_pretrained(tmp_path / "vggt").state_dict()
+    assert all(torch.equal(model.state_dict()[k], v) for k, v in ref.items())
+    trained = {id(p) for g in make_optimizer(model, cfg).param_groups for p in g["params"]}
+    assert not any(id(p) in trained for p in model.aggregator.parameters())
+    assert id(model.nvs.ray_embed.weight) in trained and id(model.nvs.camera_token) in trained
+    with pytest.raises(DistillError, match="model.init"):
+        build_model(_cfg(data, tmp_path / "o", **{"model.init": tmp_path / "missing"}))
