@@ -109,10 +109,10 @@ def test_round_trip_from_oracle_depth(rig):
     _, cams, held, res, gt = rig
     src = GeometrySource.oracle(res.rgb, cams, res.depth, res.mask)
     mesh = fuse_depth(src.depth, src.cameras, images=src.images,
-                      settings=FuseSettings(poisson_depth=8, face_budget=20_000, max_points=80_000))
+                      settings=FuseSettings(poisson_depth=7, face_budget=10_000, max_points=60_000))
     out = bake(mesh, src.images, src.cameras, src.confidence, size=1024,
-               settings=BakeSettings(atlas=AtlasSettings(face_budget=20_000)))
-    assert out.mesh.num_faces <= 20_000
+               settings=BakeSettings(atlas=AtlasSettings(face_budget=10_000)))
+    assert out.mesh.num_faces <= 10_000
     r = GLRenderer().render(Scene(meshes=[out.mesh]), src.to_canonical(held))
     m = gt.mask & r.mask
     value = psnr(r.rgb, gt.rgb, m)
