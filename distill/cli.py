@@ -7,7 +7,8 @@ import sys
 
 # subcommand -> module exposing add_arguments(parser) and run(args) -> int
 COMMANDS = {
-    "demo": ("distill.commands.demo", "render a procedural scene and write out/demo/"),
+    "demo": ("distill.commands.demo", "the whole path on a procedural scene: out/demo/report.html"),
+    "reconstruct": ("distill.commands.reconstruct", "photos or a video -> VGGT cameras, depth, mesh, exports, report"),
     "render-dataset": ("distill.commands.render_dataset", "render procedural scenes to a nerfstudio-style dataset"),
     "train": ("distill.commands.train", "train VGGTNVS / VGGT from a YAML config (exact --resume, torchrun DDP)"),
     "eval": ("distill.commands.eval", "evaluate novel views on held-out scenes (PSNR, SSIM, consistency, TSED)"),

@@ -4,7 +4,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-DEB_PACKAGES="libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 libgl1 libllvm19"
+DEB_PACKAGES="libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 libgl1 libllvm19 chromium"
 PYTHON=${PYTHON:-python3}
 
 missing=()

@@ -1,100 +1,187 @@
-"""Render a procedural scene from several cameras with both backends and write the images and a side-by-side PNG.
+"""The whole path on an embedded default: a procedural scene rendered with Mitsuba (via the effect planner),
+geometry from the shipped tiny model (or the oracle), a fused mesh with a baked texture, teacher views, novel
+views along an orbit, every export, and out/demo/report.html (opens offline, with an orbitable 3D view).
 
-Example:
-  distill demo                      # writes out/demo/
-  distill demo --views 6 --size 192 --spp 64 --out out/demo --overwrite
+Examples:
+  distill demo                                   # writes out/demo/ (refuses an existing folder)
+  distill demo --overwrite                       # what `make demo` runs
+  distill demo --geometry oracle --seed 3 --size 196 --frames 36 --out out/demo3
+  distill demo --quick --out /tmp/demo           # small sizes, a few seconds of rendering (tests)
+Geometry: `auto` uses the tiny VGGT weights shipped under distill/assets/ when there are any, else the oracle
+(the renderer's ground-truth depth), and says which. Novel views come from the VGGTNVS head when the weights
+have one; otherwise they are the teacher's reprojection of the baked mesh, labelled as such.
 """
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import shutil
-import tempfile
-import time
+import math
+import sys
 from pathlib import Path
 
-import numpy as np
 import torch
-from PIL import Image
-from tqdm import tqdm
 
 from ..errors import DistillError
+from .reconstruct import (Progress, add_common, atomic_folder, build_outputs, check_output, finish, load_model,
+                          predict, generate_views, resolve_device, save_png)
+
+ASSETS = Path(__file__).resolve().parent.parent / "assets"
+WEIGHT_NAMES = ("model.safetensors", "model.pt")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", type=Path, default=Path("out/demo"))
-    p.add_argument("--seed", type=int, default=0, help="procedural scene seed")
-    p.add_argument("--views", type=int, default=4)
-    p.add_argument("--size", type=int, default=160, help="image size (square)")
-    p.add_argument("--spp", type=int, default=32, help="Mitsuba samples per pixel")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    p.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default out/demo)")
+    p.add_argument("--geometry", choices=("auto", "model", "oracle"), default="auto",
+                   help="auto: the shipped tiny model when its weights exist, else the oracle")
+    p.add_argument("--weights", type=Path, default=None,
+                   help="model weights (folder with config.json, or a file with --config); default: shipped ones")
+    p.add_argument("--config", default=None, help="model config name for a weights file without config.json")
+    p.add_argument("--views", type=int, default=4, help="source views rendered with Mitsuba")
+    p.add_argument("--size", type=int, default=0,
+                   help="image size, a multiple of 14 (default: 126 for the model, as trained; 168 for the oracle)")
+    p.add_argument("--frames", type=int, default=24, help="novel views along the orbit (the fly-through)")
+    p.add_argument("--texture", type=int, default=512, help="baked texture size")
+    p.add_argument("--faces", type=int, default=20_000, help="mesh face budget")
+    p.add_argument("--noise-target", type=float, default=0.02, help="per-pixel noise std the planner aims for")
+    p.add_argument("--max-spp", type=int, default=64, help="cap on the planner's samples per pixel")
+    p.add_argument("--quick", action="store_true", help="small sizes everywhere (for tests and a first look)")
+    add_common(p)
 
 
-def _png(path: Path, img: torch.Tensor) -> None:
-    Image.fromarray((img.detach().clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)).save(path)
+def shipped_weights() -> Path | None:
+    """A folder under distill/assets/ with config.json and model weights (VGGTNVS ones first), or None."""
+    found = [d for d in sorted(ASSETS.iterdir()) if d.is_dir() and (d / "config.json").is_file()
+             and any((d / n).is_file() for n in WEIGHT_NAMES)] if ASSETS.is_dir() else []
+    found.sort(key=lambda d: "nvs" not in d.name)
+    return found[0] if found else None
 
 
-def depth_to_rgb(depth: torch.Tensor, lo: float, hi: float) -> torch.Tensor:
-    """depth [H, W] -> [H, W, 3] grey ramp (near bright), black where depth == 0."""
-    d = ((hi - depth) / max(hi - lo, 1e-6)).clamp(0, 1) * 0.85 + 0.15
-    return torch.where((depth > 0)[..., None], d[..., None].expand(*depth.shape, 3), torch.zeros(3))
-
-
-def psnr(a: torch.Tensor, b: torch.Tensor) -> float:
-    mse = ((a - b) ** 2).mean().clamp_min(1e-12)
-    return float(-10 * torch.log10(mse))
+def _settings(args) -> dict:
+    s = dict(views=args.views, size=args.size, frames=args.frames, texture=args.texture, faces=args.faces,
+             max_spp=args.max_spp, truth=4)
+    if args.quick:
+        s.update(size=s["size"] or 84, frames=min(args.frames, 8), texture=min(args.texture, 256),
+                 faces=min(args.faces, 4000), max_spp=min(args.max_spp, 8), truth=2)
+    return s
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.views < 1 or args.size < 16:
-        raise DistillError("--views must be >= 1 and --size >= 16")
-    out: Path = args.out
-    if out.exists() and not args.overwrite:
-        raise FileExistsError(f"{out}: exists; pass --overwrite to replace it")
-    from renderers import GLRenderer, MitsubaRenderer
+    check_output(args.out, args.overwrite)
+    s = _settings(args)
+    if s["views"] < 2 or s["frames"] < 2:
+        raise DistillError(f"--views {s['views']} / --frames {s['frames']}: need at least 2 of each")
+    if s["size"] and (s["size"] % 14 or not 28 <= s["size"] <= 1036):
+        raise DistillError(f"--size: {s['size']} must be a multiple of 14 (the model's patch) in 28..1036")
+    if not 16 <= s["texture"] <= 8192 or s["faces"] < 100:
+        raise DistillError("--texture must be in 16..8192 and --faces at least 100")
+    device = resolve_device(args.device)
+    torch.manual_seed(args.seed)
+
+    weights = args.weights or shipped_weights()
+    geometry = args.geometry
+    if geometry == "model" and weights is None:
+        raise DistillError("--geometry model: no weights shipped under distill/assets/ yet; pass --weights PATH "
+                           "or use --geometry oracle")
+    if geometry == "auto":
+        geometry = "model" if weights is not None else "oracle"
+    why = ("" if geometry == "model" or args.geometry == "oracle" else
+           "no shipped tiny weights under distill/assets/ yet, so geometry is the oracle (ground-truth depth)")
+    size = s["size"] or (126 if geometry == "model" else 168)
+
+    from renderers import plan
+    from tqdm import tqdm
 
     from ..data import make_scene
+    from ..geometry import GeometrySource
 
-    proc = make_scene(args.seed)
-    cams = proc.orbit(args.views, args.size, args.size)
-    t0 = time.perf_counter()
-    gl = GLRenderer().render(proc.scene, cams)
-    t_gl = time.perf_counter() - t0
-    mi_r = MitsubaRenderer(spp=args.spp, seed=args.seed)
-    mi_frames, t_mi = [], 0.0
-    for i in tqdm(range(args.views), desc="mitsuba", unit="view"):
-        t0 = time.perf_counter()
-        mi_frames.append(mi_r.render(proc.scene, cams[i]))
-        t_mi += time.perf_counter() - t0
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-    try:
-        rows, metrics = [], []
-        for i, m in enumerate(mi_frames):
-            g = gl[i]
-            _png(tmp / f"gl_{i:02d}.png", g.rgb)
-            _png(tmp / f"mitsuba_{i:02d}.png", m.rgb)
-            both = g.mask & m.mask
-            valid = g.depth[both]
-            lo, hi = (float(valid.min()), float(valid.max())) if valid.numel() else (0.0, 1.0)
-            rows.append(torch.cat([g.rgb, m.rgb, depth_to_rgb(g.depth, lo, hi), depth_to_rgb(m.depth, lo, hi)], 1))
-            rel = ((g.depth - m.depth).abs() / m.depth.clamp_min(1e-6))[both]
-            inter, union = both.sum().item(), (g.mask | m.mask).sum().item()
-            metrics.append({"view": i, "mask_iou": inter / max(union, 1),
-                            "depth_rel_err_median": float(rel.median()) if rel.numel() else 0.0,
-                            "rgb_psnr_gl_vs_mitsuba": psnr(g.rgb, m.rgb)})
-        _png(tmp / "side_by_side.png", torch.cat(rows, 0))
-        summary = {"scene_seed": args.seed, "shapes": proc.shapes, "views": args.views, "size": args.size,
-                   "spp": args.spp, "seconds_gl_total": t_gl, "seconds_mitsuba_total": t_mi, "per_view": metrics}
-        (tmp / "metrics.json").write_text(json.dumps(summary, indent=1))
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    print(f"demo: {args.views} views of scene {args.seed} ({', '.join(proc.shapes)}) -> {out}/side_by_side.png")
-    print(f"demo: GL {1000 * t_gl / args.views:.1f} ms/view, Mitsuba {1000 * t_mi / args.views:.0f} ms/view "
-          f"at {args.spp} spp; columns: GL rgb | Mitsuba rgb | GL depth | Mitsuba depth")
+    progress = Progress(8 + 2 * (geometry == "model"), "demo")
+    if why:
+        print(f"demo: {why}", flush=True)
+    proc = make_scene(args.seed, lights="area")  # an area light: shadows that only Mitsuba simulates
+    cams = proc.orbit(s["views"], size, size)
+    with progress.stage("planning the render (effect planner probes)"):
+        rplan = plan(proc.scene, cams, outputs=("rgb", "depth", "mask"), noise_target=args.noise_target,
+                     max_spp=s["max_spp"], seed=args.seed)
+    print("\n".join("  " + ln for ln in rplan.explain().splitlines()), flush=True)
+    renderer = rplan.renderer(args.seed)
+    with progress.stage(f"rendering {s['views']} source views of {size}² ({rplan.backend}"
+                        f"{' / ' + rplan.integrator if rplan.integrator else ''}, {rplan.spp} spp)"):
+        res = [renderer.render(proc.scene, cams[i]) for i in tqdm(range(s["views"]), unit="view", file=sys.stdout,
+                                                                   leave=False)]
+    rgb = torch.stack([r.rgb for r in res]).clamp(0, 1)                 # [S, H, W, 3]
+    depth, mask = torch.stack([r.depth for r in res]), torch.stack([r.mask for r in res])
+    truth_src = GeometrySource.oracle(rgb, cams, depth, mask, normalize=True)
+
+    # novel cameras: an orbit in the scene's world, half a step off the source views (every one is held out)
+    path_world = proc.orbit(s["frames"], size, size, elevation_deg=20.0, start_deg=180.0 / s["views"])
+    path = truth_src.to_canonical(path_world)
+    generated = None
+    model = None
+    if geometry == "model":
+        with progress.stage(f"loading weights {weights}"):
+            model, is_nvs = load_model(weights, args.config, device, 8)
+        progress.total += int(is_nvs)
+        with progress.stage(f"VGGT ({type(model).__name__}) on {s['views']} views ({device})"):
+            images = rgb.permute(0, 3, 1, 2).contiguous()
+            src = GeometrySource.from_vggt(predict(model, images.to(device)), images)
+        path = _rescale_path(path, truth_src, src)
+        if is_nvs:
+            generated = lambda: generate_views(model, images.to(device), path)  # noqa: E731
+    else:
+        src = truth_src
+    k = s["truth"]
+    idx = sorted({round(i * (s["frames"] - 1) / max(k - 1, 1)) for i in range(k)})
+    with progress.stage(f"rendering ground truth at {len(idx)} novel cameras"):
+        truth = torch.stack([renderer.render(proc.scene, path_world[j]).rgb for j in idx]).clamp(0, 1)
+    up = truth_src.canonical_from_world[:3, :3] @ torch.tensor([0.0, 0.0, 1.0])
+    target = truth_src.canonical_from_world @ torch.cat([proc.center, torch.ones(1)])
+    if geometry == "model":
+        target = target * _scale(truth_src, src)
+    notes = [f"Geometry: oracle — {why}." if why else f"Geometry: {geometry}."]
+    if generated is None:
+        notes.append("Novel views: the teacher's reprojection of the baked mesh (no generative-head weights "
+                     "shipped yet), not the generative head.")
+    with atomic_folder(args.out) as tmp:
+        rep, metrics = build_outputs(
+            tmp, src, [f"{i:04d}.png" for i in range(s["views"])], path, progress, faces=s["faces"],
+            texture=s["texture"], seed=args.seed, conf_percentile=10.0 if geometry == "model" else 0.0,
+            generated=generated, truth=(idx, truth),
+            title=f"vggt-distill demo: procedural scene {args.seed} ({', '.join(proc.shapes)})",
+            subtitle=f"{s['views']} Mitsuba views of {size}², geometry: {geometry}"
+                     + (f" ({weights})" if geometry == "model" else "") + f", {s['frames']} novel views",
+            view={"eye": [0.0, 0.0, 0.0], "up": (up / up.norm()).tolist(),
+                  "target": target[:3].tolist()}, notes=notes)
+        for n, j in enumerate(idx):
+            save_png(tmp / "views" / f"truth_{j:03d}.png", truth[n])
+        rep.heading("Ground truth at novel cameras", "Mitsuba renders of the true scene (not seen by any step)")
+        rep.images([(f"views/truth_{j:03d}.png", f"truth, novel {j}") for j in idx]
+                   + [(f"views/novel_{j:03d}.png", f"shown, novel {j}") for j in idx])
+        rep.heading("Render plan (renderers.plan)")
+        rep.preformatted(rplan.explain())
+        metrics.update(scene_seed=args.seed, shapes=proc.shapes, size=size, geometry_reason=why or geometry,
+                       weights=str(weights) if geometry == "model" else None, device=str(device),
+                       plan={"backend": rplan.backend, "integrator": rplan.integrator, "max_depth": rplan.max_depth,
+                             "spp": rplan.spp, "reasons": list(rplan.reasons)}, quick=bool(args.quick))
+        finish(tmp, rep, metrics, progress)
+    print(f"demo: scene {args.seed} ({', '.join(proc.shapes)}), geometry {geometry}, "
+          f"novel views: {metrics['novel_views_source']} -> {args.out}/report.html ({progress.elapsed:.1f} s)")
+    print(f"demo: mesh {metrics['mesh_faces']} faces; reprojection PSNR {metrics['reprojection_psnr_db_mean']:.1f} dB "
+          f"at the source views; teacher vs truth at novel views: "
+          + ", ".join(f"{r['teacher_psnr_db_valid']:.1f}" for r in metrics["novel_vs_ground_truth"]) + " dB")
     return 0
+
+
+def _scale(truth_src, src) -> float:
+    """Scale of the prediction's frame relative to the true canonical frame (median camera-centre ratio)."""
+    ct, cp = truth_src.cameras.centers[1:].norm(dim=-1), src.cameras.centers[1:].norm(dim=-1)
+    r = cp / ct.clamp_min(1e-9)
+    r = r[torch.isfinite(r) & (r > 0)]
+    return float(r.median()) if r.numel() else 1.0
+
+
+def _rescale_path(path, truth_src, src):
+    """Novel cameras of the true canonical frame moved into the prediction's frame (both: first camera at the
+    origin; only the scale differs)."""
+    from renderers import Camera
+    E = path.cam_from_world.clone()
+    E[:, :, 3] *= _scale(truth_src, src)
+    return Camera(path.K, E, path.width, path.height)

@@ -1,0 +1,515 @@
+"""Reconstruct real photos (or a video) with VGGT: cameras, depth, a textured mesh, every export, novel views
+along a path through the predicted cameras, and report.html.
+
+Examples:
+  distill reconstruct photos/ --weights checkpoints/vggt-1b/model.pt --out out/photos
+  distill reconstruct clip.mp4 --weights runs/tiny_nvs/model --out out/clip --max-frames 16 --chunk 4 --overwrite
+Input: a folder of images (.png .jpg .jpeg .bmp .webp .tif .tiff; mixed sizes are padded as upstream does) or
+a video (needs imageio's ffmpeg plugin). --weights: the official VGGT-1B checkpoint (.pt / .safetensors) or a
+folder written by `distill train` (config.json + model.safetensors); with VGGTNVS weights the novel views are
+generated, otherwise they are the teacher's reprojection of the baked mesh (labelled so). Nothing is downloaded.
+The output folder is written complete or not at all; an existing one is refused without --overwrite.
+"""
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import math
+import os
+import shutil
+import sys
+import tempfile
+import time
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+
+from ..errors import DistillError
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".webp", ".tif", ".tiff")
+VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v", ".gif")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("input", type=Path, help="folder of images, or a video file")
+    p.add_argument("--weights", type=Path, required=True,
+                   help="VGGT / VGGTNVS checkpoint: .pt/.pth/.safetensors file or a folder with config.json")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--config", default=None,
+                   help="model config name (vggt-1b, tiny, ...) when the weights file carries none "
+                        "(default: the folder's config.json, else vggt-1b)")
+    p.add_argument("--max-frames", type=int, default=32, help="use at most N frames, evenly spaced (memory)")
+    p.add_argument("--chunk", type=int, default=8, help="frames per pass of the dense heads (lower: less memory)")
+    p.add_argument("--mode", choices=("crop", "pad"), default="crop", help="upstream preprocessing mode")
+    p.add_argument("--resolution", type=int, default=518,
+                   help="image width fed to the model, a multiple of 14 (518 as upstream; lower is faster on a CPU)")
+    p.add_argument("--conf-percentile", type=float, default=25.0,
+                   help="drop pixels below this percentile of VGGT's depth confidence (0 keeps all)")
+    p.add_argument("--mesh", choices=("fused", "views"), default="fused",
+                   help="fused: screened Poisson over all views; views: per-view depth grids, decimated (faster)")
+    p.add_argument("--faces", type=int, default=30_000, help="face budget of the mesh")
+    p.add_argument("--texture", type=int, default=1024, help="texture size (texels a side)")
+    p.add_argument("--path-steps", type=int, default=6, help="novel views between consecutive predicted cameras")
+    add_common(p)
+
+
+def add_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--device", default="auto", help="auto (cuda when available), cpu, cuda, cuda:N")
+    p.add_argument("--seed", type=int, default=0, help="seed of every random choice (point subsets, ...)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+
+
+# ----------------------------------------------------------------------------- small helpers
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        dev = torch.device(name)
+    except (RuntimeError, ValueError):
+        raise DistillError(f"--device: unknown device {name!r}; use auto, cpu or cuda") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise DistillError(f"--device {name}: CUDA is not available here; use --device cpu")
+    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise DistillError(f"--device {name}: only {torch.cuda.device_count()} CUDA device(s) here")
+    if dev.type not in ("cpu", "cuda"):
+        raise DistillError(f"--device {name}: use auto, cpu or cuda")
+    return dev
+
+
+def check_output(out: Path, overwrite: bool) -> None:
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"{out}: exists; pass --overwrite to replace it or choose another --out")
+    if out.exists() and not out.is_dir():
+        raise DistillError(f"{out}: is a file; --out must be a folder")
+
+
+@contextmanager
+def atomic_folder(out: Path):
+    """Yield a temporary folder next to `out`; on success it replaces `out`, on failure it is removed."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        yield tmp
+        if out.exists():
+            old = out.with_name(f".{out.name}.old-{os.getpid()}")
+            os.replace(out, old)
+            os.replace(tmp, out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+class Progress:
+    """Numbered stages on stdout with their time (stderr stays for the one-line error)."""
+
+    def __init__(self, total: int, name: str):
+        self.total, self.name, self.i, self.times = total, name, 0, {}
+        self.t0 = time.perf_counter()
+
+    @contextmanager
+    def stage(self, what: str):
+        self.i += 1
+        print(f"{self.name} [{self.i}/{self.total}] {what} ...", flush=True)
+        t = time.perf_counter()
+        yield
+        dt = time.perf_counter() - t
+        self.times[what] = round(dt, 2)
+        print(f"{self.name} [{self.i}/{self.total}] {what}: {dt:.1f} s", flush=True)
+
+    @property
+    def elapsed(self) -> float:
+        return time.perf_counter() - self.t0
+
+
+def to_uint8(img: torch.Tensor) -> np.ndarray:
+    """[..., 3] float in [0, 1] -> uint8."""
+    return (img.detach().float().cpu().clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)
+
+
+def save_png(path: Path, img: torch.Tensor) -> None:
+    from PIL import Image
+    Image.fromarray(to_uint8(img)).save(path)
+
+
+def colorize(x: torch.Tensor, valid: torch.Tensor | None = None, cmap: str = "turbo", invert: bool = False) -> torch.Tensor:
+    """[H, W] scalar map -> [H, W, 3] colours (2nd..98th percentile of the valid values), black where invalid."""
+    from matplotlib import colormaps
+
+    valid = (x > 0) if valid is None else valid
+    v = x[valid]
+    lo, hi = (float(torch.quantile(v.float(), 0.02)), float(torch.quantile(v.float(), 0.98))) if v.numel() else (0, 1)
+    t = ((x - lo) / max(hi - lo, 1e-12)).clamp(0, 1)
+    t = 1 - t if invert else t
+    rgb = torch.from_numpy(colormaps[cmap](t.numpy())[..., :3]).float()
+    return torch.where(valid[..., None], rgb, torch.zeros(3))
+
+
+def psnr(a: torch.Tensor, b: torch.Tensor, mask: torch.Tensor | None = None) -> float:
+    d = (a.float() - b.float()) ** 2
+    if mask is not None:
+        if not mask.any():
+            return float("nan")
+        d = d[mask]
+    return float(-10 * torch.log10(d.mean().clamp_min(1e-10)))
+
+
+def write_gif(path: Path, frames: Sequence[torch.Tensor], fps: float = 10.0) -> None:
+    import imageio.v3 as iio
+    iio.imwrite(path, np.stack([to_uint8(f) for f in frames]), extension=".gif", duration=int(1000 / fps), loop=0)
+
+
+# ----------------------------------------------------------------------------- input
+
+def _read_image(path: Path):
+    from PIL import Image, UnidentifiedImageError
+    try:
+        with Image.open(path) as im:
+            im.load()
+            return im.convert("RGBA") if im.mode in ("RGBA", "LA", "P") else im.convert("RGB")
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
+        raise DistillError(f"{path}: unreadable or corrupt image ({type(exc).__name__}); "
+                           "replace it or remove it from the folder") from None
+
+
+def read_frames(source: Path, max_frames: int) -> tuple[list, list[str]]:
+    """PIL images and names from a folder of images or a video, at most `max_frames`, evenly spaced."""
+    if max_frames < 1:
+        raise DistillError(f"--max-frames: {max_frames}; pass at least 1")
+    if not source.exists():
+        raise DistillError(f"{source}: no such file or folder; pass a folder of images or a video file")
+    if source.is_dir():
+        files = sorted(f for f in source.iterdir() if f.is_file() and f.suffix.lower() in IMAGE_SUFFIXES)
+        if not files:
+            raise DistillError(f"{source}: the folder holds no images ({' '.join(IMAGE_SUFFIXES)}); "
+                               "point at the folder that has the photos")
+        files = [files[i] for i in _spaced(len(files), max_frames)]
+        return [_read_image(f) for f in files], [f.name for f in files]
+    if source.suffix.lower() in IMAGE_SUFFIXES:
+        return [_read_image(source)], [source.name]
+    if source.suffix.lower() not in VIDEO_SUFFIXES:
+        raise DistillError(f"{source}: neither an image folder nor a video ({' '.join(VIDEO_SUFFIXES)})")
+    frames = _read_video(source)
+    frames = [frames[i] for i in _spaced(len(frames), max_frames)]
+    from PIL import Image
+    return [Image.fromarray(f) for f in frames], [f"{source.stem}_{i:04d}.png" for i in range(len(frames))]
+
+
+def _spaced(n: int, k: int) -> list[int]:
+    return list(range(n)) if n <= k else sorted({round(i * (n - 1) / (k - 1)) for i in range(k)}) if k > 1 else [0]
+
+
+def _read_video(path: Path) -> list[np.ndarray]:
+    if path.stat().st_size == 0:
+        raise DistillError(f"{path}: the video file is empty (no frames); pass a video with frames")
+    import imageio.v3 as iio
+    if path.suffix.lower() != ".gif":
+        try:
+            import imageio_ffmpeg  # noqa: F401
+        except ImportError:
+            try:
+                import av  # noqa: F401
+            except ImportError:
+                raise DistillError(f"{path}: reading video needs imageio's ffmpeg plugin "
+                                   "(pip install imageio[ffmpeg]) or PyAV; or extract the frames to a folder "
+                                   "and pass that") from None
+    try:
+        frames = [np.asarray(f)[..., :3] if np.asarray(f).ndim == 3 else np.repeat(np.asarray(f)[..., None], 3, -1)
+                  for f in iio.imiter(path)]
+    except Exception as exc:  # noqa: BLE001 - video backends raise many types for a bad file
+        raise DistillError(f"{path}: unreadable video ({type(exc).__name__}: {str(exc).strip()[:120]}); "
+                           "re-encode it or extract the frames to a folder") from None
+    if not frames:
+        raise DistillError(f"{path}: the video has no frames; pass a video with frames or a folder of images")
+    return [f.astype(np.uint8) for f in frames]
+
+
+# ----------------------------------------------------------------------------- model
+
+def _state_keys(weights_file: Path) -> list[str]:
+    if weights_file.suffix == ".safetensors":
+        try:
+            from safetensors import safe_open
+            with safe_open(str(weights_file), "pt") as f:
+                return list(f.keys())
+        except Exception:  # noqa: BLE001 - the loader below reports the bad file properly
+            return []
+    from model.weights import read_state_dict
+    return list(read_state_dict(weights_file))
+
+
+def load_model(weights: Path, config: str | None, device: torch.device, chunk: int):
+    """(model, is_nvs): a VGGTNVS when the checkpoint holds `nvs.*` weights, else a VGGT. WeightsError on a bad file."""
+    from model import VGGT
+    from model.nvs import NEW_PREFIX, VGGTNVS
+    from model.weights import find_weights
+
+    weights_file, _ = find_weights(weights)
+    is_nvs = any(k.startswith(NEW_PREFIX) for k in _state_keys(weights_file))
+    cls = VGGTNVS if is_nvs else VGGT
+    model = cls.from_pretrained(weights, config=config, device=device)
+    for head in (model.depth_head, model.point_head):
+        if head is not None:
+            head.chunk_frames = max(1, int(chunk))
+    return model.eval(), is_nvs
+
+
+@torch.inference_mode()
+def predict(model, images: torch.Tensor) -> dict:
+    """images [S, 3, H, W] in [0, 1] on the model's device -> VGGT outputs on the CPU."""
+    if hasattr(model, "nvs"):
+        out = model(images[None], heads={"camera", "depth", "point"})
+    else:
+        out = model(images[None])
+    return {k: v.float().cpu() for k, v in out.items() if isinstance(v, torch.Tensor)}
+
+
+def downscale(images: torch.Tensor, width: int) -> torch.Tensor:
+    """[S, 3, H, W] preprocessed frames -> width `width`, height a multiple of 14 (antialiased; identity at W)."""
+    S, _, H, W = images.shape
+    if width >= W:
+        return images
+    h = max(14, round(H * width / W / 14) * 14)
+    return torch.nn.functional.interpolate(images, size=(h, width), mode="bilinear", antialias=True,
+                                           align_corners=False).clamp(0, 1)
+
+
+def check_prediction(out: dict, weights: Path) -> None:
+    """Refuse predictions no geometry can come from (an untrained or foreign checkpoint), with a clear error."""
+    pose, depth = out["pose_enc"][0], out["depth"][0]
+    fov = pose[:, 7:]
+    bad = int((~torch.isfinite(pose)).any(-1).sum()) + int(((fov < 0.05) | (fov > 3.0)).any(-1).sum())
+    if bad:
+        raise DistillError(f"{weights}: the model predicted invalid cameras for {bad} of {pose.shape[0]} frames "
+                           "(non-finite, or a field of view outside 3..170 degrees); the checkpoint is untrained or "
+                           "not a VGGT for photos like these")
+    if not (torch.isfinite(depth) & (depth > 0)).any():
+        raise DistillError(f"{weights}: the model predicted no finite positive depth; check the checkpoint")
+
+
+@torch.inference_mode()
+def generate_views(model, images: torch.Tensor, path, chunk: int = 8) -> torch.Tensor:
+    """VGGTNVS novel views: images [S, 3, H, W], path: T target cameras (first-camera frame) -> [T, H, W, 3]."""
+    from model.nvs import target_rays
+
+    dev = images.device
+    H, W = images.shape[-2:]
+    out = []
+    for a in range(0, len(path), chunk):
+        K = path.K[a:a + chunk].to(dev)[None].float()
+        E = path.cam_from_world[a:a + chunk].to(dev)[None].float()
+        rgb = model(images[None], target_rays=target_rays(K, E, H, W), heads={"rgb"})["rgb"][0]
+        out.append(rgb.float().cpu().permute(0, 2, 3, 1))
+    return torch.cat(out)
+
+
+# ----------------------------------------------------------------------------- geometry -> outputs
+
+def build_outputs(tmp: Path, src, names: Sequence[str], path, progress: Progress, *, faces: int, texture: int,
+                  seed: int, conf_percentile: float, generated: Callable[[], torch.Tensor] | None,
+                  title: str, subtitle: str, view: dict | None = None, truth=None, notes: Sequence[str] = (),
+                  mesh_mode: str = "fused"):
+    """Mesh, bake, exports, teacher and novel views of a GeometrySource into folder `tmp`; returns (report, metrics).
+
+    src: GeometrySource; names: one image name per source view; path: Camera of the novel views (src's frame);
+    generated: returns the generative head's views [T, H, W, 3] (None: the teacher's reprojection is shown);
+    truth: optional (indices into path, images [k, H, W, 3]) ground truth of some novel views.
+    """
+    from renderers import Camera  # noqa: F401 - documents the type of `path`
+
+    from .. import export as ex
+    from ..bake import AtlasSettings, BakeSettings, bake
+    from ..geometry import FuseSettings, GeometryError, GridSettings, decimate, fuse_depth, mesh_from_depth
+    from ..report import Report
+    from ..teacher import teacher_render
+
+    S, H, W = src.depth.shape
+    q = max(0.0, min(conf_percentile, 99.0)) / 100.0
+    grid = GridSettings(conf_quantile=q)
+    metrics: dict = {"geometry": src.kind, "views": S, "image_size": [W, H]}
+    for sub in ("images", "views", "colmap"):
+        (tmp / sub).mkdir(exist_ok=True)
+    names = [Path(n).with_suffix(".png").name for n in names]
+    for i in range(S):
+        save_png(tmp / "images" / names[i], src.images[i])
+
+    what = "depth fusion (screened Poisson)" if mesh_mode == "fused" else "per-view depth grids"
+    with progress.stage(f"mesh: {what}, cleaning, decimation"):
+        mesh = None
+        if mesh_mode == "fused":
+            try:
+                mesh = fuse_depth(src.depth, src.cameras, src.confidence, src.images, grid=grid,
+                                  settings=FuseSettings(face_budget=faces, seed=seed))
+                metrics["mesh_kind"] = "fused (screened Poisson)"
+            except GeometryError as exc:
+                metrics["mesh_kind"] = f"per-view depth grids (Poisson failed: {str(exc)[:80]})"
+        if mesh is None:
+            mesh = decimate(mesh_from_depth(src.depth, src.cameras, src.confidence, src.images, settings=grid), faces)
+            metrics.setdefault("mesh_kind", "per-view depth grids, decimated")
+    with progress.stage(f"texture: xatlas atlas and {texture}² bake from {S} views"):
+        baked = bake(mesh, src.images, src.cameras, src.confidence, texture,
+                     BakeSettings(atlas=AtlasSettings(face_budget=faces)))
+    m = baked.mesh
+    metrics.update(mesh_vertices=int(m.vertices.shape[0]), mesh_faces=int(m.num_faces), texture_size=texture,
+                   texels_seen_fraction=float(baked.seen.float().mean()), atlas_s=baked.atlas_s, bake_s=baked.bake_s)
+
+    with progress.stage("exports: GLB, OBJ+MTL+PNG, PLY, COLMAP text, transforms.json"):
+        ex.write_glb(tmp / "mesh.glb", m)
+        ex.write_obj(tmp / "mesh.obj", m)
+        valid = src.valid
+        thr = 0.0
+        if q > 0 and valid.any():
+            c = src.confidence[valid]
+            thr = float(torch.quantile(c[:: max(1, c.numel() // 200_000)].float(), q))
+        pts, cols, conf = ex.points_from_source(src, 200_000, seed, min_confidence=thr)
+        ex.write_ply_points(tmp / "points.ply", pts, cols, conf)
+        ex.write_colmap_text(tmp / "colmap", src.cameras, names, pts[:50_000], cols[:50_000])
+        ex.write_transforms_json(tmp / "transforms.json", src.cameras, names, image_dir="images")
+        metrics.update(points=int(pts.shape[0]), confidence_threshold=thr)
+
+    with progress.stage(f"teacher renders at {S} source and {len(path)} novel cameras"):
+        t_src = teacher_render(baked, src.cameras)
+        t_path = teacher_render(baked, path)
+        per_view = []
+        for i in range(S):
+            vis = t_src.valid[i] & src.valid[i]
+            per_view.append({"view": names[i], "valid_fraction": float(vis.float().mean()),
+                             "reprojection_psnr_db": psnr(t_src.rgb[i], src.images[i], vis)})
+        metrics["source_views"] = per_view
+        metrics["reprojection_psnr_db_mean"] = float(np.nanmean([r["reprojection_psnr_db"] for r in per_view]))
+        metrics["novel_valid_fraction_mean"] = float(t_path.valid.float().mean())
+
+    label = "teacher reprojection (no generative-head weights: the baked mesh rendered at the novel cameras)"
+    novel = t_path.rgb
+    if generated is not None:
+        with progress.stage(f"generative head: {len(path)} novel views"):
+            novel = generated()
+        label = "generated by the VGGTNVS head"
+        metrics["novel_consistency_psnr_db"] = psnr(novel, t_path.rgb, t_path.valid)
+    metrics["novel_views_source"] = "vggtnvs" if generated is not None else "teacher_reprojection"
+    if truth is not None:
+        idx, gt = truth
+        rows = []
+        for k, j in enumerate(idx):
+            hit = t_path.valid[j]
+            rows.append({"novel_view": int(j), "teacher_psnr_db_valid": psnr(t_path.rgb[j], gt[k], hit),
+                         "shown_psnr_db_whole": psnr(novel[j], gt[k]), "teacher_valid_fraction": float(hit.float().mean())})
+        metrics["novel_vs_ground_truth"] = rows
+
+    with progress.stage("report: strips, fly-through GIF, report.html"):
+        for i in range(len(path)):
+            save_png(tmp / "views" / f"novel_{i:03d}.png", novel[i])
+        pick = sorted({round(i * (len(path) - 1) / 7) for i in range(8)}) if len(path) > 8 else list(range(len(path)))
+        save_png(tmp / "novel_strip.png", torch.cat([novel[i] for i in pick], 1))
+        write_gif(tmp / "flythrough.gif", list(novel))
+        src_rows = []
+        for i in range(S):
+            save_png(tmp / "views" / f"depth_{i:02d}.png", colorize(src.depth[i], src.valid[i], invert=True))
+            save_png(tmp / "views" / f"teacher_{i:02d}.png", t_src.rgb[i])
+        rep = Report(title, subtitle)
+        for n in notes:
+            rep.paragraph(n, "warn")
+        rep.heading("Textured mesh (mesh.glb)", f"{metrics['mesh_faces']} faces, {metrics['mesh_vertices']} vertices, "
+                    f"{texture}² texture baked from {S} views; {metrics['mesh_kind']}")
+        rep.viewer((tmp / "mesh.glb").read_bytes(), view)
+        rep.heading("Novel views", label)
+        rep.images([(f"views/novel_{i:03d}.png", f"novel {i}") for i in pick])
+        rep.images([("flythrough.gif", f"fly-through, {len(path)} frames")], "strip wide")
+        rep.heading("Source views", "input · depth (near = red) · teacher render of the baked mesh at the same camera")
+        rep.images([(f"images/{names[i]}", f"input {names[i]}") for i in range(S)])
+        rep.images([(f"views/depth_{i:02d}.png", f"depth {i}") for i in range(S)])
+        rep.images([(f"views/teacher_{i:02d}.png", f"teacher {i}") for i in range(S)])
+        rep.heading("Metrics")
+        rep.table(per_view, "reprojection of the baked mesh into the source views (PSNR on the teacher's valid pixels)")
+        if truth is not None:
+            rep.table(metrics["novel_vs_ground_truth"], "novel views against ground truth renders")
+        summary = {k: v for k, v in metrics.items() if not isinstance(v, (list, dict))}
+        rep.key_values(summary, "summary")
+    return rep, metrics
+
+
+def finish(tmp: Path, rep, metrics: dict, progress: Progress) -> None:
+    metrics["stage_seconds"] = progress.times
+    metrics["wall_seconds"] = round(progress.elapsed, 2)
+    rep.table([{"stage": k, "seconds": v} for k, v in progress.times.items()], "time per stage")
+    rep.heading("Files")
+    files = sorted(str(p.relative_to(tmp)) for p in tmp.rglob("*") if p.is_file() and p.parent.name != "views")
+    rep.files(files + ["metrics.json", "report.html"])
+    (tmp / "metrics.json").write_text(json.dumps(metrics, indent=1, default=float))
+    rep.write(tmp / "report.html")
+
+
+def path_through(cameras, steps: int, loop: bool = False):
+    """Novel cameras interpolated through `cameras` (slerp rotations, linear centres and K)."""
+    from renderers import Camera
+    from model.nvs import interpolate_cameras
+
+    E, K = cameras.cam_from_world.detach().float(), cameras.K.detach().float()
+    if loop and len(cameras) > 2:
+        E, K = torch.cat([E, E[:1]]), torch.cat([K, K[:1]])
+    if E.shape[0] == 1:  # one photo: a small sideways sweep around it
+        from model.nvs import offset_cameras
+        off = torch.linspace(-0.1, 0.1, max(2, steps))[:, None] * torch.tensor([1.0, 0.0, 0.0])
+        return Camera(K.expand(off.shape[0], 3, 3).contiguous(), offset_cameras(E[0], off), cameras.width,
+                      cameras.height)
+    E2, K2 = interpolate_cameras(E, K, max(1, steps))
+    return Camera(K2, E2, cameras.width, cameras.height)
+
+
+# ----------------------------------------------------------------------------- command
+
+def run(args: argparse.Namespace) -> int:
+    from model import preprocess_images
+
+    from ..geometry import GeometrySource
+
+    check_output(args.out, args.overwrite)
+    for flag, v, lo in (("--chunk", args.chunk, 1), ("--faces", args.faces, 100), ("--path-steps", args.path_steps, 1)):
+        if v < lo:
+            raise DistillError(f"{flag}: {v}; pass at least {lo}")
+    if not 16 <= args.texture <= 8192:
+        raise DistillError(f"--texture: {args.texture} is outside 16..8192 texels; use 512..4096")
+    if args.resolution % 14 or not 28 <= args.resolution <= 518:
+        raise DistillError(f"--resolution: {args.resolution} must be a multiple of 14 in 28..518")
+    device = resolve_device(args.device)
+    torch.manual_seed(args.seed)
+    frames, names = read_frames(args.input, args.max_frames)          # bad input fails before any work
+    sizes = sorted({im.size for im in frames})
+    progress = Progress(8, "reconstruct")
+    with progress.stage(f"loading weights {args.weights}"):
+        model, is_nvs = load_model(args.weights, args.config, device, args.chunk)
+    progress.total += int(is_nvs)
+    with progress.stage(f"preprocessing {len(frames)} frames ({args.mode}, as upstream)"):
+        images = preprocess_images(frames, mode=args.mode)            # [S, 3, H, W]; mixed sizes padded
+        images = downscale(images, args.resolution)
+    with progress.stage(f"VGGT on {images.shape[0]} frames of {images.shape[3]}x{images.shape[2]} ({device})"):
+        out = predict(model, images.to(device))
+        check_prediction(out, args.weights)
+        src = GeometrySource.from_vggt(out, images)
+    path = path_through(src.cameras, args.path_steps)
+    generated = (lambda: generate_views(model, images.to(device), path, args.chunk)) if is_nvs else None
+    notes = [] if is_nvs else ["Novel views are the teacher's reprojection of the baked mesh: these weights have no "
+                               "generative (VGGTNVS) head."]
+    if len(sizes) > 1:
+        notes.append(f"Input frames had {len(sizes)} different sizes; they were padded to one size as upstream does.")
+    with atomic_folder(args.out) as tmp:
+        rep, metrics = build_outputs(
+            tmp, src, names, path, progress, faces=args.faces, texture=args.texture, seed=args.seed,
+            conf_percentile=args.conf_percentile, generated=generated,
+            title=f"vggt-distill reconstruct: {args.input.name}",
+            subtitle=f"{len(frames)} frames, weights {args.weights} ({'VGGTNVS' if is_nvs else 'VGGT'}, "
+                     f"{type(model).__name__} config embed_dim={model.config.embed_dim}, depth={model.config.depth})",
+            view={"eye": [0, 0, 0], "up": [0, -1, 0]}, notes=notes, mesh_mode=args.mesh)
+        metrics.update(input=str(args.input), weights=str(args.weights), device=str(device), seed=args.seed,
+                       input_sizes=[list(s) for s in sizes], frames=names)
+        finish(tmp, rep, metrics, progress)
+    print(f"reconstruct: {len(frames)} frames -> {args.out}/report.html ({progress.elapsed:.1f} s); "
+          f"mesh {metrics['mesh_faces']} faces, reprojection PSNR {metrics['reprojection_psnr_db_mean']:.1f} dB")
+    return 0

@@ -1,0 +1,141 @@
+"""`distill reconstruct` on the CPU with a tiny checkpoint and a few small images of mixed sizes, its report in
+headless chromium, and every bad input as one line on stderr with exit code 2 (through the CLI)."""
+import importlib.util
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+_spec = importlib.util.spec_from_file_location("_demo_helpers", Path(__file__).with_name("test_demo.py"))
+_h = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(_h)
+cli, assert_one_line_error, assert_page_ok = _h.cli, _h.assert_one_line_error, _h.assert_page_ok
+
+FAST = ["--resolution", "126", "--mesh", "views", "--texture", "128", "--faces", "2000", "--path-steps", "2"]
+
+
+def _tiny_checkpoint(folder: Path) -> Path:
+    """VGGT.from_config('tiny') whose camera head predicts a sane pose (identity, ~57 degree fov) plus small
+    per-frame variation: random init would predict fields of view of 0, which no geometry comes from."""
+    from model import VGGT
+    torch.manual_seed(0)
+    m = VGGT.from_config("tiny")
+    fc2 = m.camera_head.pose_branch.fc2
+    with torch.no_grad():
+        fc2.weight.mul_(0.02)
+        fc2.bias.copy_(torch.tensor([0, 0, 0, 0, 0, 0, 0.25, 0.25, 0.25]))
+    return m.save_pretrained(folder)
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory):
+    from PIL import Image
+
+    from distill.data import make_scene
+    from renderers import GLRenderer
+
+    root = tmp_path_factory.mktemp("recon")
+    weights = _tiny_checkpoint(root / "tiny")
+    proc = make_scene(1, unlit=True)
+    rgb = GLRenderer().render(proc.scene, proc.orbit(3, 112, 84)).rgb
+    photos = root / "photos"
+    photos.mkdir()
+    for i, (w, h) in enumerate([(112, 84), (96, 96), (84, 112)]):  # mixed sizes and formats
+        im = Image.fromarray((rgb[i].clamp(0, 1).numpy() * 255).astype("uint8")).resize((w, h))
+        im.save(photos / (f"{i}.jpg" if i == 1 else f"{i}.png"))
+    (photos / "notes.txt").write_text("not an image: ignored")
+    return root, weights, photos
+
+
+def test_reconstruct_tiny_checkpoint_cpu(inputs):
+    root, weights, photos = inputs
+    out = root / "out"
+    r = cli("reconstruct", photos, "--weights", weights, "--out", out, "--device", "cpu", *FAST)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    for name in ("report.html", "metrics.json", "mesh.glb", "mesh.obj", "mesh.mtl", "mesh.png", "points.ply",
+                 "colmap/cameras.txt", "colmap/images.txt", "colmap/points3D.txt", "transforms.json",
+                 "flythrough.gif", "novel_strip.png", "images/0.png", "images/1.png"):
+        assert (out / name).is_file(), name
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["views"] == 3 and len(m["input_sizes"]) == 3 and m["geometry"] == "vggt"
+    assert m["novel_views_source"] == "teacher_reprojection"  # a plain VGGT checkpoint has no generative head
+    from distill.export import read_colmap_text, read_transforms_json
+    assert len(read_colmap_text(out / "colmap").names) == 3
+    cams, files = read_transforms_json(out / "transforms.json")
+    assert len(cams) == 3 and all((out / f).is_file() for f in files)
+    # the output exists now: refused without --overwrite, replaced with it
+    assert_one_line_error(cli("reconstruct", photos, "--weights", weights, "--out", out), "--overwrite")
+    assert_page_ok(out / "report.html")
+
+
+def _truncated(src: Path, dst: Path) -> Path:
+    data = src.read_bytes()
+    dst.write_bytes(data[: len(data) // 3])
+    return dst
+
+
+def test_reconstruct_bad_inputs_one_line(inputs, tmp_path):
+    root, weights, photos = inputs
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    (empty / "readme.md").write_text("no images here")
+    corrupt = tmp_path / "corrupt"
+    corrupt.mkdir()
+    (corrupt / "a.png").write_bytes((photos / "0.png").read_bytes())
+    (corrupt / "b.png").write_bytes(b"\x89PNG\r\n\x1a\n" + b"garbage" * 20)
+    truncated_img = tmp_path / "truncated"
+    truncated_img.mkdir()
+    _truncated(photos / "0.png", truncated_img / "t.png")
+    (tmp_path / "empty.mp4").write_bytes(b"")
+    (tmp_path / "noise.mp4").write_bytes(b"\x00\x00\x00\x18ftypmp42" + bytes(200))
+    trunc_w = _truncated(weights / "model.safetensors", tmp_path / "trunc.safetensors")
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"encoder.weight": torch.zeros(3, 3)}, foreign)
+    not_ckpt = tmp_path / "notes.dat"
+    not_ckpt.write_text("hello")
+    w = ["--weights", weights]
+    o = ["--out", tmp_path / "never"]
+    cases = {
+        "missing folder": (["reconstruct", tmp_path / "nope", *w, *o], ("no such file",)),
+        "empty folder": (["reconstruct", empty, *w, *o], ("no images",)),
+        "corrupt image": (["reconstruct", corrupt, *w, *o], ("b.png", "corrupt")),
+        "truncated image": (["reconstruct", truncated_img, *w, *o], ("t.png", "corrupt")),
+        "video with no frames": (["reconstruct", tmp_path / "empty.mp4", *w, *o], ("no frames",)),
+        "unreadable video": (["reconstruct", tmp_path / "noise.mp4", *w, *o], ("noise.mp4",)),
+        "weights missing": (["reconstruct", photos, "--weights", tmp_path / "none.pt", *o], ("none.pt",)),
+        "weights truncated": (["reconstruct", photos, "--weights", trunc_w, "--config", "tiny", *o], ("truncated",)),
+        "weights foreign": (["reconstruct", photos, "--weights", foreign, "--config", "tiny", *o], ("missing",)),
+        "not a checkpoint": (["reconstruct", photos, "--weights", not_ckpt, *o], ("not a checkpoint",)),
+        "no cuda": (["reconstruct", photos, *w, *o, "--device", "cuda:7"], ("--device",)),
+        "bad resolution": (["reconstruct", photos, *w, *o, "--resolution", "100"], ("--resolution",)),
+    }
+    procs = {}
+    names = list(cases)
+    for a in range(0, len(names), 4):  # a few at a time: each starts Python and torch
+        for n in names[a:a + 4]:
+            procs[n] = subprocess.Popen([sys.executable, "-m", "distill.cli", *map(str, cases[n][0])],
+                                        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        for n in names[a:a + 4]:
+            out, err = procs[n].communicate(timeout=300)
+            procs[n] = subprocess.CompletedProcess([], procs[n].returncode, out, err)
+    for n in names:
+        assert_one_line_error(procs[n], *cases[n][1])
+    assert not (tmp_path / "never").exists()
+
+
+def test_out_of_memory_is_one_line_with_advice(inputs, tmp_path):
+    """Out of memory in the model (simulated: predict raises torch.OutOfMemoryError) through the CLI's main."""
+    root, weights, photos = inputs
+    code = ("import sys, torch\n"
+            "import distill.commands.reconstruct as rc\n"
+            "def oom(*a, **k): raise torch.OutOfMemoryError('CUDA out of memory. Tried to allocate 20.00 GiB')\n"
+            "rc.predict = oom\n"
+            "from distill.cli import main\n"
+            "sys.exit(main(sys.argv[1:]))\n")
+    r = subprocess.run([sys.executable, "-c", code, "reconstruct", str(photos), "--weights", str(weights),
+                        "--out", str(tmp_path / "o"), *FAST], capture_output=True, text=True, timeout=300)
+    err = assert_one_line_error(r, "out of memory", "fewer frames", "--chunk")
+    assert "20.00 GiB" in err and not (tmp_path / "o").exists()
