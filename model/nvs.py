@@ -264,7 +264,7 @@ class VGGTNVS(VGGT):
         with torch.autocast(images.device.type, enabled=False):
             images32 = images.float()
             if self.camera_head is not None and "camera" in heads:
-                out["pose_enc_list"] = self.camera_head(src[-1].float(), c.camera_iterations)
+                out["pose_enc_list"] = self.camera_head(src[-1][:, :, :1].float(), c.camera_iterations)
                 out["pose_enc"] = out["pose_enc_list"][-1]
             if self.point_head is not None and "point" in heads:
                 out["world_points"], out["world_points_conf"] = self.point_head(src, images32, start)
