@@ -25,6 +25,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mesh", choices=("fused", "views"), default="fused",
                    help="fused: screened Poisson over all views; views: per-view depth grids, decimated")
     p.add_argument("--faces", type=int, default=50_000, help="face budget of the exported mesh")
+    p.add_argument("--poisson-depth", type=int, default=8, help="octree depth of the fused mesh (7..10)")
     p.add_argument("--texture", type=int, default=1024, help="texture size in texels (512..4096)")
     p.add_argument("--points", type=int, default=200_000, help="points in the PLY and points3D.txt")
     p.add_argument("--max-frames", type=int, default=None, help="use only the first N frames")
@@ -45,6 +46,8 @@ def run(args: argparse.Namespace) -> int:
     fmts = _formats(args.formats)
     if not 16 <= args.texture <= 8192:
         raise DistillError(f"--texture: {args.texture} is outside 16..8192 texels; use 512..4096")
+    if not 4 <= args.poisson_depth <= 12:
+        raise DistillError(f"--poisson-depth: {args.poisson_depth} is outside 4..12; use 7..10")
     if args.faces < 100:
         raise DistillError(f"--faces: {args.faces} is too few; pass at least 100")
     from .. import export as ex
@@ -69,7 +72,8 @@ def run(args: argparse.Namespace) -> int:
     if "glb" in fmts or "obj" in fmts:
         if args.mesh == "fused":
             mesh = fuse_depth(src.depth, src.cameras, src.confidence, src.images,
-                              settings=FuseSettings(face_budget=args.faces, seed=args.seed))
+                              settings=FuseSettings(poisson_depth=args.poisson_depth, face_budget=args.faces,
+                                                    seed=args.seed))
         else:
             mesh = decimate(mesh_from_depth(src.depth, src.cameras, src.confidence, src.images), args.faces)
         res = bake(mesh, src.images, src.cameras, src.confidence, args.texture,

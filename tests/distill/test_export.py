@@ -160,7 +160,7 @@ def test_export_command_writes_every_format(tmp_path):
     parser = argparse.ArgumentParser()
     cmd.add_arguments(parser)
     args = parser.parse_args([str(tmp_path / "ds"), "--out", str(tmp_path / "out"), "--faces", "3000",
-                              "--texture", "256", "--points", "2000"])
+                              "--texture", "256", "--points", "2000", "--poisson-depth", "7"])
     assert cmd.run(args) == 0
     out = tmp_path / "out"
     glb = trimesh.load(out / "mesh.glb", force="mesh", process=False)

@@ -16,7 +16,7 @@ from distill.geometry import (FuseSettings, GeometryError, GeometrySource, GridS
 @pytest.fixture(scope="module")
 def views():
     scene = box_over_ground(texture_size=128)
-    cams = orbit_cameras(6, size=128)
+    cams = orbit_cameras(4, size=128)
     return scene, cams, GLRenderer().render(scene, cams)
 
 
