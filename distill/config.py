@@ -47,7 +47,8 @@ class LossConfig:
     ssim_weight: float = 1.0
     ssim_window: int = 7
     target_depth: float = 0.1     # depth_agreement of the generated views' depth against true target depth
-    consistency: float = 0.0      # masked L1 + SSIM against the teacher render (needs a teacher, see train)
+    consistency: float = 0.0      # masked L1 + SSIM against the teacher render (distill.teacher.ReprojectionTeacher)
+    teacher_geometry: str = "predicted"  # the teacher's geometry: the model's own ('predicted') or the data's ('oracle')
     teacher_depth: float = 0.0    # depth_agreement against the teacher's depth on its valid pixels
     camera: float = 0.0           # VGGT losses on the source views (joint fine-tuning)
     depth: float = 0.0

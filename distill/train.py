@@ -226,8 +226,8 @@ def make_objective(cfg: TrainConfig, teacher: Teacher | None = None) -> Objectiv
     if cfg.model.kind == "vggt" and not (lc.camera or lc.depth or lc.points):
         raise ConfigError("model.kind=vggt: loss.camera, loss.depth and loss.points are all 0; set one above 0")
     if (lc.consistency or lc.teacher_depth) and (teacher is None or cfg.model.kind != "nvs"):
-        raise ConfigError("loss.consistency / loss.teacher_depth need model.kind=nvs and a teacher render "
-                          "(train(cfg, teacher=...)); `distill train` has none wired in yet, so set them to 0")
+        raise ConfigError("loss.consistency / loss.teacher_depth need model.kind=nvs and a teacher render; "
+                          "set model.kind=nvs or the two weights to 0")
 
     def objective(model: nn.Module, batch: dict, amp) -> tuple[Tensor, dict]:
         if needs_depth and not bool(batch["has_depth"].all()):
@@ -439,6 +439,12 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
         random.seed(cfg.seed)
         model = model if model is not None else build_model(cfg)
         model.to(device).train()
+        if teacher is None and (cfg.loss.consistency or cfg.loss.teacher_depth):
+            from .teacher import ReprojectionTeacher
+            if cfg.loss.teacher_geometry not in ("predicted", "oracle"):
+                raise ConfigError(f"loss.teacher_geometry={cfg.loss.teacher_geometry!r}: expected 'predicted' (the "
+                                  "model's own depth and cameras) or 'oracle' (the dataset's)")
+            teacher = ReprojectionTeacher(cfg.loss.teacher_geometry)
         objective = objective or make_objective(cfg, teacher)
         patch = getattr(getattr(model, "config", None), "patch_size", 14)
         scenes = load_scenes(cfg.data.path, patch, cfg.data.max_scenes)

@@ -1,5 +1,6 @@
 """distill.config and distill.train: typed overrides, schedule, sampling, exact resume (also after kill -9), DDP."""
 import json
+import math
 import os
 import signal
 import subprocess
@@ -299,3 +300,25 @@ def test_build_model_plumbs_init_freezing_and_checkpointing(data, tmp_path):
     assert id(model.nvs.ray_embed.weight) in trained and id(model.nvs.camera_token) in trained
     with pytest.raises(DistillError, match="model.init"):
         build_model(_cfg(data, tmp_path / "o", **{"model.init": tmp_path / "missing"}))
+
+
+def test_config_wires_the_reprojection_teacher(tmp_path):
+    """loss.consistency > 0 without a teacher argument: train builds distill.teacher.ReprojectionTeacher from
+    loss.teacher_geometry (the real GL teacher on a rendered scene), and the consistency terms are logged."""
+    from distill.data import make_scene
+    from renderers import GLRenderer
+
+    proc = make_scene(3)
+    cams = proc.orbit(4, 56, 56, start_deg=0.0)
+    cams = Camera(cams.K, Camera.orbit(16, float(cams.centers[0].sub(proc.center).norm()), elevation_deg=30,
+                                       target=proc.center.tolist(), width=56, height=56).cam_from_world[:4], 56, 56)
+    res = GLRenderer().render(proc.scene, cams)
+    write_scene_dataset(tmp_path / "d" / "scene_0000", res.rgb, cams, res.depth, res.mask)
+    data = tmp_path / "d"
+    over = {"loss.consistency": 0.5, "loss.teacher_geometry": "oracle", "steps": 1, "batch_size": 1,
+            "data.source_views": 2, "data.target_views": 2}
+    record = train(_cfg(data, tmp_path / "o", **over), progress=False)
+    assert record["loss_consistency"] > 0 and math.isfinite(record["consistency_psnr"])
+    with pytest.raises(ConfigError, match="teacher_geometry"):
+        train(_cfg(data, tmp_path / "bad", **{"loss.consistency": 0.5, "loss.teacher_geometry": "magic"}),
+              progress=False)
