@@ -9,6 +9,7 @@ BENCHES = {
     "model": "distill.bench.model",
     "zoo": "distill.bench.zoo",
     "bake": "distill.bench.bake",
+    "tradeoff": "distill.bench.tradeoff",
 }
 
 
