@@ -135,7 +135,7 @@ h1 {{ font-size: 22px; margin: 4px 0; }} h2 {{ font-size: 17px; margin: 22px 0 6
 #viewer-status {{ font-size: 12px; color: #555; }} #viewer-status[data-state=error] {{ color: #b00020; }}
 #page-errors:empty {{ display: none; }} #page-errors {{ color: #b00020; white-space: pre-wrap; }}
 .strip {{ display: flex; flex-wrap: wrap; gap: 6px; }} .strip figure {{ margin: 0; }}
-.strip img {{ display: block; height: 140px; image-rendering: pixelated; }} .wide img {{ max-width: 100%; }}
+.strip img {{ display: block; height: 140px; image-rendering: pixelated; outline: 1px solid #ccc; }} .wide img {{ max-width: 100%; }}
 figcaption {{ font-size: 11px; color: #555; }}
 table {{ border-collapse: collapse; margin: 6px 0 12px; }} caption {{ text-align: left; font-weight: 600; }}
 td, th {{ border: 1px solid #ddd; padding: 2px 8px; text-align: left; font-variant-numeric: tabular-nums; }}

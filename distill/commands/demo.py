@@ -57,10 +57,11 @@ def shipped_weights() -> Path | None:
 
 def _settings(args) -> dict:
     s = dict(views=args.views, size=args.size, frames=args.frames, texture=args.texture, faces=args.faces,
-             max_spp=args.max_spp, truth=4)
+             max_spp=args.max_spp, truth=4, probe_size=40, probe_spp=128, poisson_depth=8)
     if args.quick:
         s.update(size=s["size"] or 84, frames=min(args.frames, 8), texture=min(args.texture, 256),
-                 faces=min(args.faces, 4000), max_spp=min(args.max_spp, 8), truth=2)
+                 faces=min(args.faces, 4000), max_spp=min(args.max_spp, 8), truth=2, probe_size=24,
+                 probe_spp=32, poisson_depth=7)
     return s
 
 
@@ -100,7 +101,7 @@ def run(args: argparse.Namespace) -> int:
     cams = proc.orbit(s["views"], size, size)
     with progress.stage("planning the render (effect planner probes)"):
         rplan = plan(proc.scene, cams, outputs=("rgb", "depth", "mask"), noise_target=args.noise_target,
-                     max_spp=s["max_spp"], seed=args.seed)
+                     max_spp=s["max_spp"], probe_size=s["probe_size"], probe_spp=s["probe_spp"], seed=args.seed)
     print("\n".join("  " + ln for ln in rplan.explain().splitlines()), flush=True)
     renderer = rplan.renderer(args.seed)
     with progress.stage(f"rendering {s['views']} source views of {size}² ({rplan.backend}"
@@ -144,7 +145,7 @@ def run(args: argparse.Namespace) -> int:
         rep, metrics = build_outputs(
             tmp, src, [f"{i:04d}.png" for i in range(s["views"])], path, progress, faces=s["faces"],
             texture=s["texture"], seed=args.seed, conf_percentile=10.0 if geometry == "model" else 0.0,
-            generated=generated, truth=(idx, truth),
+            generated=generated, truth=(idx, truth), poisson_depth=s["poisson_depth"],
             title=f"vggt-distill demo: procedural scene {args.seed} ({', '.join(proc.shapes)})",
             subtitle=f"{s['views']} Mitsuba views of {size}², geometry: {geometry}"
                      + (f" ({weights})" if geometry == "model" else "") + f", {s['frames']} novel views",

@@ -315,7 +315,7 @@ def generate_views(model, images: torch.Tensor, path, chunk: int = 8) -> torch.T
 def build_outputs(tmp: Path, src, names: Sequence[str], path, progress: Progress, *, faces: int, texture: int,
                   seed: int, conf_percentile: float, generated: Callable[[], torch.Tensor] | None,
                   title: str, subtitle: str, view: dict | None = None, truth=None, notes: Sequence[str] = (),
-                  mesh_mode: str = "fused"):
+                  mesh_mode: str = "fused", poisson_depth: int = 8):
     """Mesh, bake, exports, teacher and novel views of a GeometrySource into folder `tmp`; returns (report, metrics).
 
     src: GeometrySource; names: one image name per source view; path: Camera of the novel views (src's frame);
@@ -346,7 +346,8 @@ def build_outputs(tmp: Path, src, names: Sequence[str], path, progress: Progress
         if mesh_mode == "fused":
             try:
                 mesh = fuse_depth(src.depth, src.cameras, src.confidence, src.images, grid=grid,
-                                  settings=FuseSettings(face_budget=faces, seed=seed))
+                                  settings=FuseSettings(poisson_depth=poisson_depth, face_budget=faces,
+                                                        seed=seed))
                 metrics["mesh_kind"] = "fused (screened Poisson)"
             except GeometryError as exc:
                 metrics["mesh_kind"] = f"per-view depth grids (Poisson failed: {str(exc)[:80]})"
@@ -504,8 +505,8 @@ def run(args: argparse.Namespace) -> int:
             tmp, src, names, path, progress, faces=args.faces, texture=args.texture, seed=args.seed,
             conf_percentile=args.conf_percentile, generated=generated,
             title=f"vggt-distill reconstruct: {args.input.name}",
-            subtitle=f"{len(frames)} frames, weights {args.weights} ({'VGGTNVS' if is_nvs else 'VGGT'}, "
-                     f"{type(model).__name__} config embed_dim={model.config.embed_dim}, depth={model.config.depth})",
+            subtitle=f"{len(frames)} frames of {images.shape[3]}x{images.shape[2]}, weights {args.weights} "
+                     f"({type(model).__name__}, embed_dim {model.config.embed_dim}, depth {model.config.depth})",
             view={"eye": [0, 0, 0], "up": [0, -1, 0]}, notes=notes, mesh_mode=args.mesh)
         metrics.update(input=str(args.input), weights=str(args.weights), device=str(device), seed=args.seed,
                        input_sizes=[list(s) for s in sizes], frames=names)

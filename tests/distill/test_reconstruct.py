@@ -14,7 +14,7 @@ _h = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(_h)
 cli, assert_one_line_error, assert_page_ok = _h.cli, _h.assert_one_line_error, _h.assert_page_ok
 
-FAST = ["--resolution", "126", "--mesh", "views", "--texture", "128", "--faces", "2000", "--path-steps", "2"]
+FAST = ["--resolution", "84", "--mesh", "views", "--texture", "128", "--faces", "2000", "--path-steps", "2"]
 
 
 def _tiny_checkpoint(folder: Path) -> Path:
@@ -66,8 +66,6 @@ def test_reconstruct_tiny_checkpoint_cpu(inputs):
     assert len(read_colmap_text(out / "colmap").names) == 3
     cams, files = read_transforms_json(out / "transforms.json")
     assert len(cams) == 3 and all((out / f).is_file() for f in files)
-    # the output exists now: refused without --overwrite, replaced with it
-    assert_one_line_error(cli("reconstruct", photos, "--weights", weights, "--out", out), "--overwrite")
     assert_page_ok(out / "report.html")
 
 
@@ -111,18 +109,33 @@ def test_reconstruct_bad_inputs_one_line(inputs, tmp_path):
         "not a checkpoint": (["reconstruct", photos, "--weights", not_ckpt, *o], ("not a checkpoint",)),
         "no cuda": (["reconstruct", photos, *w, *o, "--device", "cuda:7"], ("--device",)),
         "bad resolution": (["reconstruct", photos, *w, *o, "--resolution", "100"], ("--resolution",)),
+        "output exists": (["reconstruct", photos, *w, "--out", root], ("exists", "--overwrite")),
     }
-    procs = {}
+    # every case through distill.cli.main in one child process (one torch import), stdout/stderr per case
+    driver = ("import contextlib, io, json, sys, traceback\n"
+              "from distill.cli import main\n"
+              "res = []\n"
+              "for argv in json.loads(sys.argv[1]):\n"
+              "    out, err = io.StringIO(), io.StringIO()\n"
+              "    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):\n"
+              "        try:\n"
+              "            rc = main(argv)\n"
+              "        except SystemExit as e:\n"
+              "            rc = e.code\n"
+              "        except BaseException:\n"
+              "            rc = -1; traceback.print_exc()\n"
+              "    res.append([rc, out.getvalue(), err.getvalue()])\n"
+              "print(json.dumps(res))\n")
     names = list(cases)
-    for a in range(0, len(names), 4):  # a few at a time: each starts Python and torch
-        for n in names[a:a + 4]:
-            procs[n] = subprocess.Popen([sys.executable, "-m", "distill.cli", *map(str, cases[n][0])],
-                                        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        for n in names[a:a + 4]:
-            out, err = procs[n].communicate(timeout=300)
-            procs[n] = subprocess.CompletedProcess([], procs[n].returncode, out, err)
-    for n in names:
-        assert_one_line_error(procs[n], *cases[n][1])
+    argvs = [[str(a) for a in cases[n][0]] for n in names]
+    r = subprocess.run([sys.executable, "-c", driver, json.dumps(argvs)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    results = json.loads(r.stdout.strip().splitlines()[-1])
+    for n, (rc, out, err) in zip(names, results):
+        assert_one_line_error(subprocess.CompletedProcess([], rc, out, err), *cases[n][1]), n
+    # and a few as separate processes: the real exit status of `distill`
+    for n in ("missing folder", "corrupt image", "weights truncated"):
+        assert_one_line_error(cli(*cases[n][0]), *cases[n][1])
     assert not (tmp_path / "never").exists()
 
 
@@ -139,3 +152,26 @@ def test_out_of_memory_is_one_line_with_advice(inputs, tmp_path):
                         "--out", str(tmp_path / "o"), *FAST], capture_output=True, text=True, timeout=300)
     err = assert_one_line_error(r, "out of memory", "fewer frames", "--chunk")
     assert "20.00 GiB" in err and not (tmp_path / "o").exists()
+
+
+def test_generative_checkpoint_is_detected_and_generates(tmp_path):
+    """A VGGTNVS checkpoint (nvs.* keys) loads as VGGTNVS and renders the novel path; a VGGT one does not."""
+    from model import VGGT
+    from model.nvs import VGGTNVS
+
+    from distill.commands.reconstruct import generate_views, load_model, path_through, predict
+    from distill.geometry import GeometrySource
+
+    torch.manual_seed(0)
+    VGGTNVS("tiny").save_pretrained(tmp_path / "nvs")
+    VGGT("tiny").save_pretrained(tmp_path / "vggt")
+    model, is_nvs = load_model(tmp_path / "nvs", None, torch.device("cpu"), chunk=2)
+    assert is_nvs and isinstance(model, VGGTNVS) and model.depth_head.chunk_frames == 2
+    assert load_model(tmp_path / "vggt", None, torch.device("cpu"), chunk=2)[1] is False
+    images = torch.rand(2, 3, 28, 42, generator=torch.Generator().manual_seed(0))
+    out = predict(model, images)
+    src = GeometrySource.from_vggt(out, images)
+    path = path_through(src.cameras, 3)
+    assert len(path) == 4
+    rgb = generate_views(model, images, path, chunk=3)
+    assert rgb.shape == (4, 28, 42, 3) and torch.isfinite(rgb).all()
