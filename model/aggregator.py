@@ -29,6 +29,7 @@ class Aggregator(nn.Module):
         else:
             self.patch_embed = DinoBackbone(c.img_size, c.patch_size, c.embed_dim, c.dino_depth, c.dino_num_heads,
                                             c.num_register_tokens, c.mlp_ratio)
+            self.patch_embed.gradient_checkpointing = c.gradient_checkpointing
         self.rope = Rope2D(c.rope_freq) if c.rope_freq > 0 else None
 
         def blocks() -> nn.ModuleList:

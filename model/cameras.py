@@ -78,15 +78,16 @@ def decode_pose(pose_enc: Tensor, image_hw: tuple[int, int]) -> tuple[Tensor, Te
     """VGGT pose encoding [..., 9] -> (cam_from_world [..., 3, 4], K [..., 3, 3]).
 
     K = [[fx, 0, W/2], [0, fy, H/2], [0, 0, 1]] with fx = (W/2) / tan(fov_w/2), fy likewise, exactly as the
-    release. The quaternion need not be unit (it is normalised). Differentiable; keeps the input dtype.
+    release for FoVs in (0, pi) (outside it tan is clamped to eps rather than giving a negative or infinite focal). The quaternion need not be unit (it is normalised). Differentiable; keeps the input dtype.
     """
     _check("pose_enc", pose_enc, (9,))
     height, width = image_hw
     t, quat, fov_h, fov_w = pose_enc[..., :3], pose_enc[..., 3:7], pose_enc[..., 7], pose_enc[..., 8]
     cam_from_world = torch.cat((_quat_to_rotation(quat), t[..., None]), dim=-1)
-    tiny = _eps(pose_enc.dtype)
-    fy = (height / 2.0) / torch.tan(fov_h / 2.0).clamp_min(tiny)
-    fx = (width / 2.0) / torch.tan(fov_w / 2.0).clamp_min(tiny)
+    # FoVs outside (0, pi) have no camera; clamping tan keeps the focal length finite and positive there
+    eps = torch.finfo(pose_enc.dtype).eps if pose_enc.is_floating_point() else 1e-7
+    fy = (height / 2.0) / torch.tan(fov_h / 2.0).clamp_min(eps)
+    fx = (width / 2.0) / torch.tan(fov_w / 2.0).clamp_min(eps)
     zero, one = torch.zeros_like(fx), torch.ones_like(fx)
     K = torch.stack((fx, zero, zero + width / 2, zero, fy, zero + height / 2, zero, zero, one), dim=-1)
     return cam_from_world, K.reshape(fx.shape + (3, 3))

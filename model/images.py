@@ -58,7 +58,12 @@ def _resample_axis(img: Tensor, first: Tensor, weights: Tensor, dim: int) -> Ten
 
 
 def resize_bicubic_uint8(img: Tensor, height: int, width: int) -> Tensor:
-    """PIL `Image.resize((width, height), BICUBIC)` of a uint8 image [H, W, C], bit for bit -> [height, width, C]."""
+    """PIL `Image.resize((width, height), BICUBIC)` of a uint8 image [H, W, C] -> [height, width, C].
+
+    Bit for bit for the aspect-preserving resizes preprocessing makes (horizontal pass, then vertical, as
+    Pillow's Resample.c). Pillow 13 runs the vertical pass first for some strongly anisotropic resizes; there
+    the two can differ by a few levels.
+    """
     h, w = img.shape[:2]
     if (h, w) == (height, width):
         return img.clone()

@@ -12,30 +12,10 @@ from .dpt_head import DPTHead
 from .layers import Mlp
 
 
-class MultiheadAttention(nn.Module):
-    """Attention with `nn.MultiheadAttention`'s parameter layout (packed in_proj, out_proj), through SDPA."""
-
-    def __init__(self, dim: int, num_heads: int) -> None:
-        super().__init__()
-        self.num_heads = num_heads
-        self.in_proj_weight = nn.Parameter(torch.empty(3 * dim, dim))
-        self.in_proj_bias = nn.Parameter(torch.zeros(3 * dim))
-        self.out_proj = nn.Linear(dim, dim)
-        nn.init.xavier_uniform_(self.in_proj_weight)
-
-    def forward(self, x: Tensor, context: Tensor | None = None) -> Tensor:
-        b, n, d = x.shape
-        h = self.num_heads
-        if context is None:
-            q, k, v = F.linear(x, self.in_proj_weight, self.in_proj_bias).chunk(3, dim=-1)
-        else:
-            wq, wkv = self.in_proj_weight.split((d, 2 * d))
-            bq, bkv = self.in_proj_bias.split((d, 2 * d))
-            q = F.linear(x, wq, bq)
-            k, v = F.linear(context, wkv, bkv).chunk(2, dim=-1)
-        q, k, v = (t.reshape(b, -1, h, d // h).transpose(1, 2) for t in (q, k, v))
-        out = F.scaled_dot_product_attention(q, k, v)
-        return self.out_proj(out.transpose(1, 2).reshape(b, n, d))
+def _attend(attn: nn.MultiheadAttention, q: Tensor, kv: Tensor) -> Tensor:
+    # Called as the release calls it in eval (need_weights=True), which keeps its outputs bit for bit; in
+    # training need_weights=False lets PyTorch use scaled_dot_product_attention instead of explicit weights.
+    return attn(q, kv, kv, need_weights=not attn.training)[0]
 
 
 class AttnBlock(nn.Module):
@@ -45,12 +25,12 @@ class AttnBlock(nn.Module):
         super().__init__()
         self.norm1 = nn.LayerNorm(dim)
         self.norm2 = nn.LayerNorm(dim)
-        self.attn = MultiheadAttention(dim, num_heads)
+        self.attn = nn.MultiheadAttention(dim, num_heads, batch_first=True)
         self.mlp = Mlp(dim, int(dim * mlp_ratio))
 
     def forward(self, x: Tensor) -> Tensor:
         x = self.norm1(x)
-        x = x + self.attn(x)
+        x = x + _attend(self.attn, x, x)
         return x + self.mlp(self.norm2(x))
 
 
@@ -62,12 +42,12 @@ class CrossAttnBlock(nn.Module):
         self.norm1 = nn.LayerNorm(dim)
         self.norm_context = nn.LayerNorm(dim)
         self.norm2 = nn.LayerNorm(dim)
-        self.cross_attn = MultiheadAttention(dim, num_heads)
+        self.cross_attn = nn.MultiheadAttention(dim, num_heads, batch_first=True)
         self.mlp = Mlp(dim, int(dim * mlp_ratio))
 
     def forward(self, x: Tensor, context: Tensor) -> Tensor:
         x = self.norm1(x)
-        x = x + self.cross_attn(x, self.norm_context(context))
+        x = x + _attend(self.cross_attn, x, self.norm_context(context))
         return x + self.mlp(self.norm2(x))
 
 

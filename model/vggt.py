@@ -134,6 +134,12 @@ class VGGT(nn.Module):
                 or query_points.shape[1] < 1:
             raise ValueError(f"query_points must have shape [N, 2] or [B={b}, N, 2] (pixels of the first "
                              f"frame), got {list(query_points.shape)}")
+        if self.track_head is not None:
+            # the tracker's correlation pyramid halves the half-resolution feature map corr_levels - 1 times
+            need = 2 * 2 ** (self.config.corr_levels - 1)
+            if min(images.shape[-2:]) < need:
+                raise ValueError(f"tracking needs images at least {need} pixels on each side (a {self.config.corr_levels}"
+                                 f"-level correlation pyramid at half resolution), got {list(images.shape[-2:])}")
         return images, query_points.to(device=images.device, dtype=torch.float32)
 
     def forward(self, images: Tensor, query_points: Tensor | None = None) -> dict:
@@ -171,7 +177,8 @@ class VGGT(nn.Module):
         with torch.autocast(device_type, enabled=False):
             images32 = images.float()
             if self.camera_head is not None:
-                pose_list = self.camera_head(layers[-1].float(), c.camera_iterations)
+                # only the camera tokens leave the token dtype (a full fp32 copy of a layer is GBs at 200 frames)
+                pose_list = self.camera_head(layers[-1][:, :, :1].float(), c.camera_iterations)
                 out["pose_enc"] = pose_list[-1]
                 out["pose_enc_list"] = pose_list
             if self.depth_head is not None:

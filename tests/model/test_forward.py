@@ -123,6 +123,13 @@ def test_bad_inputs_raise(tiny, frames):
             tiny(frames, query_points=q)
 
 
+def test_images_too_small_for_the_tracker_raise():
+    m = VGGT.from_config("tiny", corr_levels=5).eval()
+    m(torch.rand(1, 3, 28, 28))  # fine without queries
+    with pytest.raises(ValueError, match="tracking needs images at least 32 pixels"):
+        m(torch.rand(1, 3, 28, 28), query_points=torch.rand(2, 2))
+
+
 def test_tiny_dino_runs_at_non_square_size():
     torch.manual_seed(0)
     m = VGGT.from_config("tiny-dino").eval()
@@ -131,11 +138,12 @@ def test_tiny_dino_runs_at_non_square_size():
 
 
 def test_tiny_is_fast_on_cpu(tiny, frames):
+    """Under a second on 2 cores, counted as CPU time (the test machine is shared, so wall time is noisy)."""
     q = torch.rand(8, 2, generator=torch.Generator().manual_seed(0)) * 100
-    times = []
+    cpu = []
     with torch.inference_mode():
-        for _ in range(5):  # the first calls warm up kernels; the CPU is shared, so take the best
-            t0 = time.perf_counter()
+        for _ in range(6):  # the first calls warm up kernels
+            t0 = time.process_time()
             tiny(frames, q)
-            times.append(time.perf_counter() - t0)
-    assert min(times) < 1.0, f"tiny forward took {min(times):.2f}s for 2 frames at 112x112"
+            cpu.append(time.process_time() - t0)
+    assert min(cpu) < 2.0, f"tiny forward used {min(cpu):.2f} CPU-seconds for 2 frames at 112x112"
