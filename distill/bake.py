@@ -100,6 +100,9 @@ def uv_atlas(mesh: Mesh, resolution: int = 1024, settings: AtlasSettings | None 
                 f"{time.perf_counter() - t0:.1f} s ({tail[0][:200]}); decimate the mesh or lower "
                 f"chunk_faces (now {st.chunk_faces}) — xatlas is known to crash on large single meshes")
         out = np.load(dst)
+        if int(out["atlas_count"]) != 1:
+            raise AtlasError(f"{mesh.name}: xatlas packed the charts into {int(out['atlas_count'])} pages, not one; "
+                             f"raise the texture size (now {resolution}) or decimate the mesh")
         verts, faces, uvs, base = [], [], [], 0
         for c in range(int(out["n_chunks"])):
             vmap, fc, uv = out[f"vmapping_{c}"], out[f"faces_{c}"], out[f"uv_{c}"]

@@ -137,3 +137,25 @@ def test_refine_texture_with_mitsuba_lowers_the_reprojection_error():
     assert out.mesh.texture.min() >= 0 and out.mesh.texture.max() <= 1 and not out.mesh.texture.requires_grad
     with pytest.raises(BakeError, match="needs a mesh with uv and a texture"):
         refine_texture(merged(scene), res.rgb, cams)
+
+
+@pytest.mark.slow
+def test_round_trip_on_a_procedural_scene():
+    """distill.data's procedural scene (Lambert-lit, view-independent under GL), oracle depth → fused → bake."""
+    from distill.data import make_scene
+
+    proc = make_scene(0)
+    cams, held = proc.orbit(8, SIZE, SIZE), proc.orbit(3, SIZE, SIZE, start_deg=22.5, elevation_deg=40.0)
+    gl = GLRenderer()
+    res, gt = gl.render(proc.scene, cams), gl.render(proc.scene, held)
+    src = GeometrySource.oracle(res.rgb, cams, res.depth, res.mask)
+    mesh = fuse_depth(src.depth, src.cameras, images=src.images,
+                      settings=FuseSettings(poisson_depth=7, face_budget=10_000, max_points=60_000))
+    out = bake(mesh, src.images, src.cameras, src.confidence, size=512,
+               settings=BakeSettings(atlas=AtlasSettings(face_budget=10_000)))
+    r = gl.render(Scene(meshes=[out.mesh]), src.to_canonical(held))
+    m = gt.mask & r.mask
+    assert m.sum() > 0.98 * gt.mask.sum()
+    value = psnr(r.rgb, gt.rgb, m)
+    print(f"round trip, procedural scene {proc.shapes}, 512² texture: PSNR {value:.2f} dB at {SIZE}²")
+    assert value >= 25.0
