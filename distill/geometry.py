@@ -56,7 +56,8 @@ def unproject(depth: torch.Tensor, cameras: Camera) -> torch.Tensor:
 # ----------------------------------------------------------------------------- pose decoding
 
 def _quat_xyzw_to_matrix(q: torch.Tensor) -> torch.Tensor:
-    """q [..., 4] XYZW (VGGT's pose encoding) → R [..., 3, 3]."""
+    """q [..., 4] XYZW (VGGT's pose encoding), any norm → R [..., 3, 3]."""
+    q = q / q.abs().amax(-1, keepdim=True).clamp_min(torch.finfo(q.dtype).tiny)  # no under/overflow when squared
     i, j, k, r = torch.unbind(q, -1)
     two_s = 2.0 / (q * q).sum(-1).clamp_min(1e-12)
     o = torch.stack([1 - two_s * (j * j + k * k), two_s * (i * j - k * r), two_s * (i * k + j * r),
