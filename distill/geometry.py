@@ -350,8 +350,13 @@ class FuseSettings:
     trim: drop output faces farther than `trim` x the median point spacing from every input point (Poisson
     closes holes with surfaces nobody saw). min_component_faces: drop smaller connected components.
     face_budget: decimate to at most this many faces. max_points: random subset of points fed to Poisson.
+    method: 'poisson' (screened Poisson on oriented points) or 'tsdf' (VCG's volumetric merge of the per-view
+    grid meshes, Curless-Levoy signed distances; keeps holes open, no trimming needed) with voxels of
+    `tsdf_voxel_percent` percent of the bounding-box diagonal.
     """
 
+    method: str = "poisson"
+    tsdf_voxel_percent: float = 0.5
     poisson_depth: int = 8
     threads: int = 1
     trim: float = 4.0
@@ -363,7 +368,7 @@ class FuseSettings:
 
 def fuse_depth(depth, cameras: Camera, confidence=None, images=None, *, grid: GridSettings | None = None,
                settings: FuseSettings | None = None, name: str = "fused_mesh") -> Mesh:
-    """Fuse S depth maps into one watertight-where-seen mesh (screened Poisson), cleaned and decimated.
+    """Fuse S depth maps into one mesh (screened Poisson or TSDF, see FuseSettings), cleaned and decimated.
 
     depth [S, H, W], cameras S x (W x H), confidence [S, H, W] or None, images [S, H, W, 3] or None.
     Oriented points come from the per-view grid meshes (so discontinuities never give points normals).
@@ -373,7 +378,11 @@ def fuse_depth(depth, cameras: Camera, confidence=None, images=None, *, grid: Gr
     from scipy.spatial import cKDTree
 
     st = settings or FuseSettings()
+    if st.method not in ("poisson", "tsdf"):
+        raise GeometryError(f"FuseSettings.method: unknown {st.method!r}; use 'poisson' or 'tsdf'")
     views = mesh_from_depth(depth, cameras, confidence, images, settings=grid, name=name)
+    if st.method == "tsdf":
+        return _fuse_tsdf(depth, cameras, confidence, images, grid, views, st, name)
     pts = views.vertices.numpy().astype(np.float64)
     nrm = views.vertex_normals().numpy().astype(np.float64)
     cols = views.vertex_colors.numpy() if views.vertex_colors is not None else None
@@ -406,6 +415,62 @@ def fuse_depth(depth, cameras: Camera, confidence=None, images=None, *, grid: Gr
         vc = torch.from_numpy(cols[tree.query(V, k=1)[1]]).float()
     return Mesh(torch.from_numpy(V).float(), torch.from_numpy(F).long(), vertex_colors=vc,
                 material=Material.unlit(), name=name)
+
+
+def _fuse_tsdf(depth, cameras, confidence, images, grid, views: Mesh, st: FuseSettings, name: str) -> Mesh:
+    """VCG volumetric merge (pymeshlab generate_surface_reconstruction_vcg) of the views' grid meshes, one
+    range map (layer) per view."""
+    import pymeshlab as ml
+    from scipy.spatial import cKDTree
+
+    d = _tensor(depth, "depth")
+    d = d[None] if d.dim() == 2 else d
+    ms = ml.MeshSet()
+    for s in range(d.shape[0]):
+        pick = (lambda x: None if x is None else _tensor(x, "view")[s:s + 1])
+        try:
+            m = mesh_from_depth(d[s:s + 1], cameras[s], pick(confidence), pick(images), settings=grid)
+        except GeometryError:
+            continue  # a view with nothing left; the others still merge
+        ms.add_mesh(ml.Mesh(vertex_matrix=m.vertices.numpy().astype(np.float64),
+                            face_matrix=m.faces.numpy().astype(np.int32)))
+    with _quiet_output():  # the VCG filter prints its progress from C++
+        ms.generate_surface_reconstruction_vcg(voxsize=ml.PercentageValue(st.tsdf_voxel_percent), geodesic=2.0,
+                                               openresult=True, smoothnum=1, mergecolor=False)
+    if ms.current_mesh().face_number() == 0:
+        raise GeometryError("depth: the TSDF merge produced no surface; lower FuseSettings.tsdf_voxel_percent "
+                            "or use method='poisson'")
+    V, F = _clean_and_decimate(ms, st.min_component_faces, st.face_budget)
+    vc = None
+    if views.vertex_colors is not None:
+        vc = views.vertex_colors[torch.from_numpy(cKDTree(views.vertices.numpy()).query(V, k=1)[1])]
+    return Mesh(torch.from_numpy(V).float(), torch.from_numpy(F).long(), vertex_colors=vc,
+                material=Material.unlit(), name=name)
+
+
+class _quiet_output:
+    """Send file descriptors 1 and 2 to /dev/null for the block (C++ progress output), restoring them after."""
+
+    def __enter__(self):
+        import ctypes
+        import os
+        import sys
+        sys.stdout.flush()
+        sys.stderr.flush()
+        self._libc = ctypes.CDLL(None)
+        self._saved = [os.dup(1), os.dup(2)]
+        self._null = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(self._null, 1)
+        os.dup2(self._null, 2)
+
+    def __exit__(self, *exc):
+        import os
+        self._libc.fflush(None)  # C stdio buffers still pointing at /dev/null
+        for fd, saved in zip((1, 2), self._saved):
+            os.dup2(saved, fd)
+            os.close(saved)
+        os.close(self._null)
+        return False
 
 
 def _cell(pts: np.ndarray, depth: int) -> float:

@@ -22,8 +22,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("dataset", type=Path, help="dataset folder with transforms.json and depth maps")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--formats", default=",".join(FORMATS), help=f"comma-separated subset of {','.join(FORMATS)}")
-    p.add_argument("--mesh", choices=("fused", "views"), default="fused",
-                   help="fused: screened Poisson over all views; views: per-view depth grids, decimated")
+    p.add_argument("--mesh", choices=("poisson", "tsdf", "views"), default="poisson",
+                   help="poisson: screened Poisson over all views; tsdf: volumetric merge of the views' depth "
+                        "grids; views: the per-view depth grids themselves, decimated")
     p.add_argument("--faces", type=int, default=50_000, help="face budget of the exported mesh")
     p.add_argument("--poisson-depth", type=int, default=8, help="octree depth of the fused mesh (7..10)")
     p.add_argument("--texture", type=int, default=1024, help="texture size in texels (512..4096)")
@@ -70,10 +71,10 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     written = []
     if "glb" in fmts or "obj" in fmts:
-        if args.mesh == "fused":
+        if args.mesh in ("poisson", "tsdf"):
             mesh = fuse_depth(src.depth, src.cameras, src.confidence, src.images,
-                              settings=FuseSettings(poisson_depth=args.poisson_depth, face_budget=args.faces,
-                                                    seed=args.seed))
+                              settings=FuseSettings(method=args.mesh, poisson_depth=args.poisson_depth,
+                                                    face_budget=args.faces, seed=args.seed))
         else:
             mesh = decimate(mesh_from_depth(src.depth, src.cameras, src.confidence, src.images), args.faces)
         res = bake(mesh, src.images, src.cameras, src.confidence, args.texture,

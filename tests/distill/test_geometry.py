@@ -116,10 +116,12 @@ def test_confidence_quantile_and_errors(views):
     assert issubclass(GeometryError, ValueError)
 
 
-def test_fuse_and_decimate_to_budget(views):
+@pytest.mark.parametrize("method", ["poisson", "tsdf"])
+def test_fuse_and_decimate_to_budget(views, method, capfd):
     _, cams, res = views
-    mesh = fuse_depth(res.depth, cams, images=res.rgb,
-                      settings=FuseSettings(poisson_depth=7, face_budget=8000, max_points=60_000, threads=1))
+    mesh = fuse_depth(res.depth, cams, images=res.rgb, settings=FuseSettings(
+        method=method, poisson_depth=7, face_budget=8000, max_points=60_000, threads=1))
+    assert "Voxel" not in capfd.readouterr().out  # pymeshlab's C++ progress output is kept off stdout
     assert 4000 < mesh.num_faces <= 8000
     v = mesh.vertices
     # every fused vertex lies near the ground plane or the box surface
@@ -127,5 +129,7 @@ def test_fuse_and_decimate_to_budget(views):
     box_in = ((v - torch.tensor([0, 0, 1.0])).abs() - 0.5).amax(1).clamp_max(0).abs()
     dist = torch.minimum(v[:, 2].abs(), torch.maximum(box_d, box_in))
     assert dist.quantile(0.95) < 0.05 and dist.max() < 0.3
+    with pytest.raises(GeometryError, match="method"):
+        fuse_depth(res.depth, cams, settings=FuseSettings(method="marching"))
     small = decimate(mesh, 1000)
     assert small.num_faces <= 1000 and small.vertex_colors is not None
