@@ -21,8 +21,8 @@ from pathlib import Path
 import torch
 
 from ..errors import DistillError
-from .reconstruct import (Progress, add_common, atomic_folder, build_outputs, check_output, finish, load_model,
-                          predict, generate_views, resolve_device, save_png)
+from .reconstruct import (Progress, add_common, atomic_folder, build_outputs, check_output, check_prediction, finish,
+                          generate_views, load_model, predict, resolve_device, save_png)
 
 ASSETS = Path(__file__).resolve().parent.parent / "assets"
 WEIGHT_NAMES = ("model.safetensors", "model.pt")
@@ -97,6 +97,11 @@ def run(args: argparse.Namespace) -> int:
     progress = Progress(8 + 2 * (geometry == "model"), "demo")
     if why:
         print(f"demo: {why}", flush=True)
+    model = is_nvs = None
+    if geometry == "model":  # a bad weights file fails before any rendering
+        with progress.stage(f"loading weights {weights}"):
+            model, is_nvs = load_model(weights, args.config, device, 8)
+        progress.total += int(is_nvs)
     proc = make_scene(args.seed, lights="area")  # an area light: shadows that only Mitsuba simulates
     cams = proc.orbit(s["views"], size, size)
     with progress.stage("planning the render (effect planner probes)"):
@@ -116,14 +121,12 @@ def run(args: argparse.Namespace) -> int:
     path_world = proc.orbit(s["frames"], size, size, elevation_deg=20.0, start_deg=180.0 / s["views"])
     path = truth_src.to_canonical(path_world)
     generated = None
-    model = None
     if geometry == "model":
-        with progress.stage(f"loading weights {weights}"):
-            model, is_nvs = load_model(weights, args.config, device, 8)
-        progress.total += int(is_nvs)
         with progress.stage(f"VGGT ({type(model).__name__}) on {s['views']} views ({device})"):
             images = rgb.permute(0, 3, 1, 2).contiguous()
-            src = GeometrySource.from_vggt(predict(model, images.to(device)), images)
+            pred = predict(model, images.to(device))
+            check_prediction(pred, weights)
+            src = GeometrySource.from_vggt(pred, images)
         path = _rescale_path(path, truth_src, src)
         if is_nvs:
             generated = lambda: generate_views(model, images.to(device), path)  # noqa: E731

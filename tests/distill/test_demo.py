@@ -1,6 +1,7 @@
 """`distill demo --quick`: every output is written, and report.html works in a real headless browser offline
 (no console errors, the 3D view draws something). Also the helpers the reconstruct tests share."""
 import json
+import os
 import re
 import shutil
 import subprocess
@@ -13,8 +14,7 @@ import pytest
 
 CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--enable-unsafe-swiftshader", "--disable-quic",
                   "--no-first-run", "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                  "--enable-logging=stderr", "--v=0", "--hide-scrollbars", "--window-size=1100,900",
-                  "--virtual-time-budget=10000"]
+                  "--enable-logging=stderr", "--v=0", "--hide-scrollbars", "--window-size=1100,900"]
 # console lines that are not page errors: the software GL driver's performance notes
 BENIGN = ("GL Driver Message", "GPU stall due to ReadPixels")
 
@@ -40,31 +40,115 @@ def assert_one_line_error(r, *needles):
     return err
 
 
-def open_in_browser(page: Path) -> dict:
-    """Load `page` from file:// twice (DOM dump, screenshot); return status, errors, console and the canvas crop."""
+def _fds_3_4(read_end: int, write_end: int) -> None:
+    """In the child: the browser reads commands from fd 3 and writes replies to fd 4."""
+    import fcntl
+    a, b = fcntl.fcntl(read_end, fcntl.F_DUPFD, 10), fcntl.fcntl(write_end, fcntl.F_DUPFD, 10)
+    os.dup2(a, 3)
+    os.dup2(b, 4)
+
+
+class DevTools:
+    """Chromium driven over --remote-debugging-pipe (fd 3 in, fd 4 out, NUL-separated JSON messages)."""
+
+    def __init__(self, exe: str, profile: str, url: str):
+        to_browser_r, self._w = os.pipe()
+        self._r, from_browser_w = os.pipe()
+        self.proc = subprocess.Popen([exe, *CHROMIUM_FLAGS, f"--user-data-dir={profile}", "--remote-debugging-pipe",
+                                      "about:blank"], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                     stderr=subprocess.PIPE, pass_fds=(3, 4),
+                                     preexec_fn=lambda: _fds_3_4(to_browser_r, from_browser_w))
+        os.close(to_browser_r)
+        os.close(from_browser_w)
+        self._buf, self._id, self.events = b"", 0, []
+        page = next(t for t in self.call("Target.getTargets")["targetInfos"] if t["type"] == "page")
+        self.session = self.call("Target.attachToTarget", targetId=page["targetId"], flatten=True)["sessionId"]
+        for domain in ("Runtime", "Log", "Page"):
+            self.call(f"{domain}.enable", session=True)
+        self.call("Page.navigate", session=True, url=url)
+
+    def call(self, method, session=False, **params):
+        self._id += 1
+        msg = {"id": self._id, "method": method, "params": params}
+        if session:
+            msg["sessionId"] = self.session
+        os.write(self._w, json.dumps(msg).encode() + b"\0")
+        while True:
+            while b"\0" not in self._buf:
+                chunk = os.read(self._r, 1 << 20)
+                if not chunk:
+                    raise RuntimeError("chromium closed the DevTools pipe")
+                self._buf += chunk
+            raw, self._buf = self._buf.split(b"\0", 1)
+            reply = json.loads(raw)
+            if reply.get("id") == self._id:
+                if "error" in reply:
+                    raise RuntimeError(f"{method}: {reply['error']}")
+                return reply["result"]
+            self.events.append(reply)
+
+    def evaluate(self, expr: str):
+        return self.call("Runtime.evaluate", session=True, expression=expr, returnByValue=True)["result"].get("value")
+
+    def close(self) -> str:
+        try:
+            self.call("Browser.close")
+        except RuntimeError:
+            pass
+        try:
+            _, err = self.proc.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            _, err = self.proc.communicate()
+        os.close(self._w)
+        os.close(self._r)
+        return err.decode(errors="replace")
+
+
+def open_in_browser(page: Path, timeout: float = 90.0) -> dict:
+    """Load `page` from file:// in headless chromium, wait until the 3D view reports ok or error, then read the
+    page's status, script errors, console messages and a screenshot of the canvas."""
+    import base64
+    import io
+    import time
+
+    from PIL import Image
+
     exe = chromium()
-    url = page.resolve().as_uri()
     with tempfile.TemporaryDirectory(prefix="distill-chromium-") as prof:
-        dom = subprocess.run([exe, *CHROMIUM_FLAGS, f"--user-data-dir={prof}/a", "--dump-dom", url],
-                             capture_output=True, text=True, timeout=120)
-        shot = Path(prof) / "shot.png"
-        sc = subprocess.run([exe, *CHROMIUM_FLAGS, f"--user-data-dir={prof}/b", f"--screenshot={shot}", url],
-                            capture_output=True, text=True, timeout=120)
-        assert dom.returncode == 0 and sc.returncode == 0, (dom.stderr[-2000:], sc.stderr[-2000:])
-        from PIL import Image
-        img = np.asarray(Image.open(shot).convert("RGB")).astype(np.float32)
-    status = re.search(r'<div id="viewer-status"([^>]*)>([^<]*)<', dom.stdout)
-    assert status, dom.stdout[:2000]
-    attrs = dict(re.findall(r'data-([a-z]+)="([^"]*)"', status.group(1)))
-    errors = re.search(r'<div id="page-errors">([^<]*)<', dom.stdout).group(1)
-    console = [ln for ln in (dom.stderr + sc.stderr).splitlines()
-               if ":CONSOLE" in ln and not any(b in ln for b in BENIGN)]
+        dt = DevTools(exe, prof, page.resolve().as_uri())
+        try:
+            t0 = time.monotonic()
+            state = None
+            while time.monotonic() - t0 < timeout:
+                state = dt.evaluate("(document.getElementById('viewer-status') || {dataset: {}}).dataset.state")
+                if state in ("ok", "error"):
+                    break
+                time.sleep(0.25)
+            attrs = dt.evaluate("Object.assign({}, document.getElementById('viewer-status').dataset)") or {}
+            text = dt.evaluate("document.getElementById('viewer-status').textContent")
+            errors = dt.evaluate("document.getElementById('page-errors').textContent")
+            dom = dt.evaluate("document.documentElement.outerHTML")
+            png = base64.b64decode(dt.call("Page.captureScreenshot", session=True, format="png")["data"])
+        finally:
+            stderr = dt.close()
+    img = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(np.float32)
+    console = []
+    for ev in dt.events:
+        m, p = ev.get("method"), ev.get("params", {})
+        if m == "Runtime.exceptionThrown":
+            console.append(json.dumps(p.get("exceptionDetails", {}))[:300])
+        elif m == "Runtime.consoleAPICalled" and p.get("type") in ("error", "warning", "assert"):
+            console.append(" ".join(str(a.get("value", a.get("description", ""))) for a in p.get("args", [])))
+        elif m == "Log.entryAdded" and p.get("entry", {}).get("level") in ("error", "warning"):
+            console.append(p["entry"].get("text", ""))
+    console = [c for c in console if not any(b in c for b in BENIGN)]
     crop = None
     if "rect" in attrs:
         x, y, w, h = map(int, attrs["rect"].split(","))
         crop = img[y:y + h, x:x + w]
-    return {"state": attrs.get("state"), "text": status.group(2), "attrs": attrs, "errors": errors.strip(),
-            "console": console, "canvas": crop, "dom": dom.stdout}
+    return {"state": attrs.get("state"), "text": text, "attrs": attrs, "errors": (errors or "").strip(),
+            "console": console, "canvas": crop, "dom": dom or "", "stderr": stderr}
 
 
 def assert_page_ok(page: Path) -> dict:
@@ -122,12 +206,19 @@ def test_demo_refuses_existing_output(tmp_path):
     assert_one_line_error(cli("demo", "--out", tmp_path / "d"), "--overwrite")
 
 
-def test_demo_bad_options_one_line():
-    assert_one_line_error(cli("demo", "--size", "100", "--out", "/nonexistent/never"), "--size")
-    assert_one_line_error(cli("demo", "--device", "cuda:7", "--out", "/nonexistent/never"), "--device")
+def test_demo_bad_options_one_line(tmp_path, capsys):
+    from distill.cli import main
+    for argv, needle in ((["demo", "--size", "100"], "--size"), (["demo", "--device", "cuda:7"], "--device"),
+                         (["demo", "--geometry", "model", "--weights", str(tmp_path / "none")], "none")):
+        assert main([*argv, "--out", str(tmp_path / "never")]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and needle in err and "Traceback" not in err, err
+    assert not (tmp_path / "never").exists()
 
 
 def test_help_has_examples():
+    from distill.cli import build_parser
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
     for cmd in ("demo", "reconstruct"):
-        r = cli(cmd, "--help")
-        assert r.returncode == 0 and "Example" in r.stdout and "--seed" in r.stdout and "--overwrite" in r.stdout
+        text = sub.choices[cmd].format_help()
+        assert "Example" in text and "--seed" in text and "--overwrite" in text and "--device" in text

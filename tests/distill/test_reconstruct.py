@@ -110,12 +110,19 @@ def test_reconstruct_bad_inputs_one_line(inputs, tmp_path):
         "no cuda": (["reconstruct", photos, *w, *o, "--device", "cuda:7"], ("--device",)),
         "bad resolution": (["reconstruct", photos, *w, *o, "--resolution", "100"], ("--resolution",)),
         "output exists": (["reconstruct", photos, *w, "--out", root], ("exists", "--overwrite")),
+        # out of memory in the model, simulated: predict raises torch.OutOfMemoryError
+        "out of memory": (["reconstruct", photos, *w, "--out", tmp_path / "never", *FAST],
+                          ("out of memory", "fewer frames", "--chunk", "20.00 GiB")),
     }
     # every case through distill.cli.main in one child process (one torch import), stdout/stderr per case
     driver = ("import contextlib, io, json, sys, traceback\n"
               "from distill.cli import main\n"
               "res = []\n"
-              "for argv in json.loads(sys.argv[1]):\n"
+              "import torch, distill.commands.reconstruct as recon\n"
+              "real_predict = recon.predict\n"
+              "def oom(*a, **k): raise torch.OutOfMemoryError('CUDA out of memory. Tried to allocate 20.00 GiB')\n"
+              "for argv, simulate_oom in json.loads(sys.argv[1]):\n"
+              "    recon.predict = oom if simulate_oom else real_predict\n"
               "    out, err = io.StringIO(), io.StringIO()\n"
               "    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):\n"
               "        try:\n"
@@ -127,7 +134,7 @@ def test_reconstruct_bad_inputs_one_line(inputs, tmp_path):
               "    res.append([rc, out.getvalue(), err.getvalue()])\n"
               "print(json.dumps(res))\n")
     names = list(cases)
-    argvs = [[str(a) for a in cases[n][0]] for n in names]
+    argvs = [[[str(a) for a in cases[n][0]], n == "out of memory"] for n in names]
     r = subprocess.run([sys.executable, "-c", driver, json.dumps(argvs)], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
     results = json.loads(r.stdout.strip().splitlines()[-1])
@@ -137,21 +144,6 @@ def test_reconstruct_bad_inputs_one_line(inputs, tmp_path):
     for n in ("missing folder", "corrupt image", "weights truncated"):
         assert_one_line_error(cli(*cases[n][0]), *cases[n][1])
     assert not (tmp_path / "never").exists()
-
-
-def test_out_of_memory_is_one_line_with_advice(inputs, tmp_path):
-    """Out of memory in the model (simulated: predict raises torch.OutOfMemoryError) through the CLI's main."""
-    root, weights, photos = inputs
-    code = ("import sys, torch\n"
-            "import distill.commands.reconstruct as rc\n"
-            "def oom(*a, **k): raise torch.OutOfMemoryError('CUDA out of memory. Tried to allocate 20.00 GiB')\n"
-            "rc.predict = oom\n"
-            "from distill.cli import main\n"
-            "sys.exit(main(sys.argv[1:]))\n")
-    r = subprocess.run([sys.executable, "-c", code, "reconstruct", str(photos), "--weights", str(weights),
-                        "--out", str(tmp_path / "o"), *FAST], capture_output=True, text=True, timeout=300)
-    err = assert_one_line_error(r, "out of memory", "fewer frames", "--chunk")
-    assert "20.00 GiB" in err and not (tmp_path / "o").exists()
 
 
 def test_generative_checkpoint_is_detected_and_generates(tmp_path):
@@ -175,3 +167,16 @@ def test_generative_checkpoint_is_detected_and_generates(tmp_path):
     assert len(path) == 4
     rgb = generate_views(model, images, path, chunk=3)
     assert rgb.shape == (4, 28, 42, 3) and torch.isfinite(rgb).all()
+
+
+def test_video_frames_and_even_spacing(tmp_path):
+    """A video (GIF here: imageio's pillow plugin, no ffmpeg needed) gives its frames, evenly thinned."""
+    import imageio.v3 as iio
+    import numpy as np
+
+    from distill.commands.reconstruct import read_frames
+    frames = np.stack([np.full((20, 30, 3), 10 * i, np.uint8) for i in range(9)])
+    iio.imwrite(tmp_path / "clip.gif", frames, extension=".gif", duration=50, loop=0)
+    ims, names = read_frames(tmp_path / "clip.gif", max_frames=3)
+    assert len(ims) == 3 and ims[0].size == (30, 20) and names[0] == "clip_0000.png"
+    assert [int(np.asarray(im)[0, 0, 0]) for im in ims] == [0, 40, 80]
