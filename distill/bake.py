@@ -1,7 +1,6 @@
 """UV atlas (xatlas in a child process, in spatial chunks) and texture baking from posed source views."""
 from __future__ import annotations
 
-import math
 import os
 import subprocess
 import sys

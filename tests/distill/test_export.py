@@ -148,7 +148,6 @@ def test_atomic_write_leaves_no_temporary(tmp_path):
 def test_export_command_writes_every_format(tmp_path):
     """`distill export` on a dataset written by distill.data; outputs opened by trimesh and the readers."""
     import trimesh
-    from distill.cli import main
     from distill.commands import export as cmd
     from distill.data import load_dataset, write_scene_dataset
     import argparse

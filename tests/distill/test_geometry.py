@@ -1,11 +1,10 @@
 """distill.geometry: oracle / VGGT sources, grid triangulation that never bridges discontinuities, fusion."""
 import sys
 
-import numpy as np
 import pytest
 import torch
 
-from renderers import Camera, GLRenderer
+from renderers import GLRenderer
 
 from distill._synthetic import box_over_ground, orbit_cameras
 from distill.errors import DistillError
