@@ -115,13 +115,15 @@ def depth_agreement(pred_depth: Tensor, teacher_depth: Tensor, mask: Tensor | No
 
     Scale-aware: a global scale error s costs |log s| per pixel. Both depths are clamped to `min_depth`
     before the log (so log 0 never happens); pixels where the prediction is below it get no gradient.
-    Pixels with teacher_depth <= 0 never count, whatever the mask says.
+    Pixels with teacher_depth <= 0 or non-finite never count, whatever the mask says.
     """
     _check(pred_depth, "pred_depth", (2, 3, 4, 5), "[B, ...] depth with at least two axes")
     _same(pred_depth, teacher_depth, "pred_depth", "teacher_depth")
     p = _float(pred_depth)
     t = teacher_depth.detach().to(p.dtype)
-    valid = (t > 0).to(p.dtype)
+    ok = (t > 0) & torch.isfinite(t)  # inf / NaN in the teacher are holes too, never a log of them
+    t = torch.where(ok, t, torch.ones_like(t))
+    valid = ok.to(p.dtype)
     for name, extra in (("mask", mask), ("conf", conf)):
         if extra is not None:
             _same(pred_depth, extra, "pred_depth", name)
@@ -215,8 +217,10 @@ def _dense_loss(pred: Tensor, conf: Tensor, gt: Tensor, mask: Tensor, alpha: flo
                            f"{list(gt.shape)}")
     p = _float(pred)
     g = _float(gt).detach().to(p.dtype)
+    finite = torch.isfinite(g).all(-1)  # non-finite ground truth is invalid (0 * NaN would poison the mean)
+    g = torch.where(finite[..., None], g, torch.zeros_like(g))
     c = _float(conf)
-    m = mask.detach().to(p.dtype)
+    m = mask.detach().to(p.dtype) * finite.to(p.dtype)
     diff = p - g
     reg = confidence_regression(diff.norm(dim=-1) if ch > 1 else diff[..., 0].abs(), c, m, alpha, conf_max)
     out = {f"loss_conf_{name}": reg}
@@ -238,7 +242,7 @@ def depth_loss(depth: Tensor, depth_conf: Tensor, gt_depth: Tensor, mask: Tensor
     depth: Tensor       # [B, S, H, W, 1] or [B, S, H, W] predicted z-depth
     depth_conf: Tensor  # [B, S, H, W] >= 1
     gt_depth: Tensor    # like depth (0 = no hit), no gradient
-    mask: Tensor | None # [B, S, H, W]; None = where gt_depth > 0
+    mask: Tensor | None # [B, S, H, W]; None = where gt_depth > 0 (non-finite ground truth never counts)
     returns: dict       # loss_depth (total), loss_conf_depth, loss_grad_depth: [] scalars
 
     Bounded below by -alpha * log(conf_max) (the gradient term is >= 0). Differentiable with respect to depth
@@ -263,7 +267,7 @@ def points_loss(world_points: Tensor, world_points_conf: Tensor, gt_points: Tens
     returns: dict              # loss_points (total), loss_conf_points, loss_grad_points: [] scalars
 
     Bounded below by -alpha * log(conf_max). Differentiable with respect to points and confidence (the norm
-    is smoothed at 0 by autograd's subgradient 0).
+    is smoothed at 0 by autograd's subgradient 0). Non-finite ground-truth points never count (as for depth).
     """
     _check(world_points, "world_points", 5, "[B, S, H, W, 3]")
     return _dense_loss(world_points, world_points_conf, gt_points, mask, alpha, conf_max, gradient_weight, scales,

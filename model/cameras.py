@@ -22,7 +22,8 @@ def _eps(dtype: torch.dtype) -> float:
 
 
 def _quat_to_rotation(q: Tensor) -> Tensor:
-    """XYZW quaternions [..., 4] (any norm) -> rotation matrices [..., 3, 3]."""
+    """XYZW quaternions [..., 4] (any norm) -> rotation matrices [..., 3, 3]; the zero quaternion gives I."""
+    q = q / q.abs().amax(-1, keepdim=True).clamp_min(_eps(q.dtype))  # no under/overflow when squared below
     i, j, k, r = q.unbind(-1)
     two_s = 2.0 / (q * q).sum(-1).clamp_min(_eps(q.dtype))
     m = torch.stack((

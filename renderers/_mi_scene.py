@@ -52,6 +52,9 @@ def _colour_source(mi, mesh: Mesh, scale: float):
     src = mesh.albedo_source()
     if src == "texture":
         lin = srgb_to_linear(mesh.texture) * scale                      # [h, w, 3]
+        h, w = lin.shape[:2]
+        if h == 1 or w == 1:  # Mitsuba refuses to update a bitmap under 2x2 (gradients); with clamp-to-edge
+            lin = lin.repeat(2 if h == 1 else 1, 2 if w == 1 else 1, 1)  # bilinear, repeating changes no lookup
         tex = {"type": "bitmap", "data": mi.TensorXf(lin.detach().cpu().numpy().astype(np.float32)), "raw": True,
                "filter_type": "bilinear", "wrap_mode": "clamp"}
         return tex, lin, "texture"
