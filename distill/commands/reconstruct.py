@@ -336,7 +336,7 @@ def build_outputs(tmp: Path, src, names: Sequence[str], path, progress: Progress
     metrics: dict = {"geometry": src.kind, "views": S, "image_size": [W, H]}
     for sub in ("images", "views", "colmap"):
         (tmp / sub).mkdir(exist_ok=True)
-    names = [Path(n).with_suffix(".png").name for n in names]
+    names = safe_names(names)
     for i in range(S):
         save_png(tmp / "images" / names[i], src.images[i])
 
@@ -447,6 +447,15 @@ def finish(tmp: Path, rep, metrics: dict, progress: Progress) -> None:
     rep.write(tmp / "report.html")
 
 
+def safe_names(names: Sequence[str]) -> list[str]:
+    """Unique PNG names without whitespace or URL-special characters (COLMAP splits on spaces; the page links them)."""
+    import re
+    stems = [re.sub(r"[^A-Za-z0-9._-]+", "_", Path(n).stem) or "frame" for n in names]
+    if len(set(stems)) < len(stems):
+        stems = [f"{i:04d}_{s}" for i, s in enumerate(stems)]
+    return [f"{s}.png" for s in stems]
+
+
 def path_through(cameras, steps: int, loop: bool = False):
     """Novel cameras interpolated through `cameras` (slerp rotations, linear centres and K)."""
     from renderers import Camera
@@ -511,6 +520,6 @@ def run(args: argparse.Namespace) -> int:
         metrics.update(input=str(args.input), weights=str(args.weights), device=str(device), seed=args.seed,
                        input_sizes=[list(s) for s in sizes], frames=names)
         finish(tmp, rep, metrics, progress)
-    print(f"reconstruct: {len(frames)} frames -> {args.out}/report.html ({progress.elapsed:.1f} s); "
+    print(f"reconstruct: {len(frames)} frame{'s' if len(frames) > 1 else ''} -> {args.out}/report.html ({progress.elapsed:.1f} s); "
           f"mesh {metrics['mesh_faces']} faces, reprojection PSNR {metrics['reprojection_psnr_db_mean']:.1f} dB")
     return 0

@@ -45,7 +45,7 @@ def inputs(tmp_path_factory):
     photos.mkdir()
     for i, (w, h) in enumerate([(112, 84), (96, 96), (84, 112)]):  # mixed sizes and formats
         im = Image.fromarray((rgb[i].clamp(0, 1).numpy() * 255).astype("uint8")).resize((w, h))
-        im.save(photos / (f"{i}.jpg" if i == 1 else f"{i}.png"))
+        im.save(photos / ("photo #1.jpg" if i == 1 else f"{i}.png"))  # a name COLMAP and URLs need cleaned
     (photos / "notes.txt").write_text("not an image: ignored")
     return root, weights, photos
 
@@ -57,7 +57,7 @@ def test_reconstruct_tiny_checkpoint_cpu(inputs):
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     for name in ("report.html", "metrics.json", "mesh.glb", "mesh.obj", "mesh.mtl", "mesh.png", "points.ply",
                  "colmap/cameras.txt", "colmap/images.txt", "colmap/points3D.txt", "transforms.json",
-                 "flythrough.gif", "novel_strip.png", "images/0.png", "images/1.png"):
+                 "flythrough.gif", "novel_strip.png", "images/0.png", "images/photo_1.png"):
         assert (out / name).is_file(), name
     m = json.loads((out / "metrics.json").read_text())
     assert m["views"] == 3 and len(m["input_sizes"]) == 3 and m["geometry"] == "vggt"
