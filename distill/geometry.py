@@ -41,14 +41,17 @@ def _check_cameras(cameras: Camera, S: int, H: int, W: int, name: str = "cameras
 
 
 def unproject(depth: torch.Tensor, cameras: Camera) -> torch.Tensor:
-    """depth [S, H, W] z-depth → world points [S, H, W, 3] (pixel centres at integer coordinates)."""
+    """depth [S, H, W] z-depth → world points [S, H, W, 3] (pixel centres at integer coordinates).
+
+    Differentiable in depth (the cameras are constants); float32, or float64 for float64 depth."""
     S, H, W = depth.shape
-    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
+    dt = torch.float64 if depth.dtype == torch.float64 else torch.float32
+    v, u = torch.meshgrid(torch.arange(H, dtype=dt), torch.arange(W, dtype=dt), indexing="ij")
     pix = torch.stack([u, v, torch.ones_like(u)], -1).reshape(1, -1, 3)           # [1, HW, 3]
-    K = cameras.K.detach().float()
+    K = cameras.K.detach().to(dt)
     rays = pix @ torch.linalg.inv(K).transpose(1, 2)                                 # [S, HW, 3]
-    pc = rays * depth.reshape(S, -1, 1)
-    R, t = cameras.cam_from_world.detach()[:, :, :3].float(), cameras.cam_from_world.detach()[:, :, 3].float()
+    pc = rays * depth.to(dt).reshape(S, -1, 1)
+    R, t = cameras.cam_from_world.detach()[:, :, :3].to(dt), cameras.cam_from_world.detach()[:, :, 3].to(dt)
     pw = (pc - t[:, None, :]) @ R                                                    # R^T (x - t)
     return pw.reshape(S, H, W, 3)
 
