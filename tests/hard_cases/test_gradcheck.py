@@ -3,7 +3,7 @@ of the analytic Jacobian against central differences for the gradient-check tabl
 from branch switches (|x| kinks, clamps, the quaternion candidate switch), where no derivative exists.
 
 Camera.project and Mesh normals: renderers store float32 (Camera, Mesh), so they are checked in float32 with
-central differences of step 1e-2 and 1e-2 tolerances instead."""
+central differences (steps 1e-3 / 1e-2) and 1e-2 tolerances instead."""
 import math
 
 import pytest
@@ -242,10 +242,10 @@ def test_gradcheck_camera_loss():
     check("distill.losses.camera_loss", lambda a, b, c: losses.camera_loss([a, b, c], gt)["loss_camera"], preds)
 
 
-def test_geometry_unproject_gradient_float32():
+def test_gradcheck_geometry_unproject():
     """distill.geometry.unproject (depth -> world points) in the depth, the differentiable part of depth -> mesh
     (mesh_from_depth, fuse_depth and decimate detach: triangulation and Poisson are not differentiable).
-    float32 only: with float64 depth it raises a RuntimeError (float64 points @ the camera's float32 R)."""
+    Float64 depth raised a RuntimeError before (float64 points @ the camera's float32 R); it now stays float64."""
     cam = Camera(_K(W=4, H=3, dtype=torch.float32), _pose(41, torch.float32), 4, 3)
-    depth = _rand(1, 3, 4, seed=42, lo=1.0, hi=2.0, dtype=torch.float32)
-    _f32_fd_check("distill.geometry.unproject", lambda d: unproject(d, cam), depth, h=1e-2)
+    depth = _rand(1, 3, 4, seed=42, lo=1.0, hi=2.0).requires_grad_()
+    check("distill.geometry.unproject", lambda d: unproject(d, cam), (depth,))
