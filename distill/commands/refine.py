@@ -1,0 +1,69 @@
+"""Refine a baked texture against the source views by gradient descent through Mitsuba (prb), showing the
+reprojection error falling step by step.
+
+Example:
+  distill refine data/train/scene_0000 --out out/refine --steps 30 --texture 512
+Input: a dataset folder with transforms.json and depth (`distill render-dataset`). The mesh comes from the
+dataset's depth (oracle geometry, fused by screened Poisson) and is baked through xatlas, then its texture
+is optimised with Adam; writes refined.glb and refine.json (the error per step).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+
+from ..errors import DistillError
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("dataset", type=Path, help="dataset folder with transforms.json and depth maps")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--steps", type=int, default=30)
+    p.add_argument("--lr", type=float, default=0.02)
+    p.add_argument("--spp", type=int, default=4, help="Mitsuba samples per pixel per step")
+    p.add_argument("--texture", type=int, default=512, help="texture size in texels")
+    p.add_argument("--faces", type=int, default=20_000, help="face budget of the fused mesh")
+    p.add_argument("--max-frames", type=int, default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--overwrite", action="store_true")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.steps < 1 or args.lr <= 0 or args.spp < 1:
+        raise DistillError("--steps, --spp must be >= 1 and --lr > 0")
+    outs = [args.out / "refined.glb", args.out / "refine.json"]
+    existing = [p for p in outs if p.exists()]
+    if existing and not args.overwrite:
+        raise FileExistsError(f"{existing[0]}: exists; pass --overwrite to replace it")
+    from ..bake import AtlasSettings, BakeSettings, bake, refine_texture
+    from ..data import load_dataset
+    from ..export import write_glb
+    from ..geometry import FuseSettings, GeometrySource, fuse_depth
+
+    ds = load_dataset(args.dataset, max_frames=args.max_frames)
+    if ds.depths is None:
+        raise DistillError(f"{args.dataset}: the dataset has no depth maps; render it with `distill render-dataset`")
+    src = GeometrySource.oracle(ds.images, ds.cameras, ds.depths, ds.masks, normalize=False)
+    mesh = fuse_depth(src.depth, src.cameras, src.confidence, src.images,
+                      settings=FuseSettings(face_budget=args.faces, seed=args.seed))
+    baked = bake(mesh, src.images, src.cameras, src.confidence, args.texture,
+                 BakeSettings(atlas=AtlasSettings(face_budget=args.faces)))
+    print(f"refine: baked {baked.mesh.num_faces} faces, texture {args.texture}²; optimising {args.steps} steps")
+    res = refine_texture(baked.mesh, src.images, src.cameras, None, steps=args.steps, lr=args.lr, spp=args.spp,
+                         seed=args.seed)
+    psnr = [-10 * math.log10(max(l, 1e-12)) for l in res.losses]
+    for i, (l, p) in enumerate(zip(res.losses, psnr)):
+        if i in (0, len(psnr) - 1) or (i + 1) % max(1, len(psnr) // 10) == 0:
+            print(f"  step {i + 1:4d}  reprojection MSE {l:.5f}  PSNR {p:.2f} dB")
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_glb(outs[0], res.mesh, overwrite=args.overwrite)
+    fd, tmp = tempfile.mkstemp(prefix=".refine.", dir=args.out)
+    with os.fdopen(fd, "w") as f:
+        json.dump({"mse": res.losses, "psnr": psnr, "steps": args.steps, "lr": args.lr, "spp": args.spp}, f, indent=1)
+    os.replace(tmp, outs[1])
+    print(f"refine: reprojection PSNR {psnr[0]:.2f} -> {psnr[-1]:.2f} dB; wrote {outs[0]} and {outs[1]}")
+    return 0
