@@ -13,6 +13,7 @@ PSNR and SSIM, Pareto fronts highlighted) and tradeoff.md (a table):
 Examples:
   distill bench tradeoff --quick                 # under a minute on 2 cores
   distill bench tradeoff                         # a few minutes
+  distill bench tradeoff --scenes cornell --sizes 48 --ref-spp 8192 --no-bake --no-model   # interreflection
   distill bench tradeoff --scenes cornell --sizes 64 --spp 16 256 --depths 3 6 12 --no-bake --no-model
 """
 from __future__ import annotations
@@ -39,12 +40,12 @@ FILES = ("tradeoff.csv", "tradeoff.png", "tradeoff.md")
 class TradeoffSettings:
     """What the sweep covers; see the module docstring. Sizes are square image sides in pixels."""
 
-    scenes: tuple[str, ...] = ("occluders", "cornell")
-    sizes: tuple[int, ...] = (64, 128)
+    scenes: tuple[str, ...] = ("occluders", "convex_point")
+    sizes: tuple[int, ...] = (48, 96)
     spp: tuple[int, ...] = (1, 4, 16, 64, 256)
-    depths: tuple[int, ...] = (3, 4, 6, 12)
+    depths: tuple[int, ...] = (3, 6, 12)
     supersample: tuple[int, ...] = (1, 3, 5)
-    ref_spp: int = 4096
+    ref_spp: int = 2048
     plan: bool = True
     faces: tuple[int, ...] = (250, 1000, 4000)
     textures: tuple[int, ...] = (64, 128, 256, 512)
@@ -53,8 +54,9 @@ class TradeoffSettings:
     models: tuple[str, ...] = ("tiny", "tiny-dino", "small")
     model_size: int = 112
     model_frames: int = 4
-    repeats: int = 3
+    repeats: int = 2
     seed: int = 0
+    threads: int = 1  # torch intra-op threads (0: torch's default); Dr.Jit keeps its own pool
 
 
 PRESETS = {
@@ -67,7 +69,8 @@ PRESETS = {
 _FLAGS = {"scenes": "--scenes", "sizes": "--sizes", "spp": "--spp", "depths": "--depths",
           "supersample": "--supersample", "ref_spp": "--ref-spp", "faces": "--faces", "textures": "--textures",
           "bake_size": "--bake-size", "bake_views": "--bake-views", "models": "--models",
-          "model_size": "--model-size", "model_frames": "--model-frames", "repeats": "--repeats", "seed": "--seed"}
+          "model_size": "--model-size", "model_frames": "--model-frames", "repeats": "--repeats", "seed": "--seed",
+          "threads": "--threads"}
 COLUMNS = ("axis", "scene", "setting", "renderer", "integrator", "supersample", "spp", "max_depth", "size",
            "faces", "texture", "model", "time_s", "psnr", "ssim", "pareto_psnr", "pareto_ssim", "note")
 
@@ -96,6 +99,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-model", action="store_true", help="skip the model sweep")
     p.add_argument("--repeats", type=int, default=None, help="timed runs per point (best is kept)")
     p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch CPU threads (default 1: steady timings on a shared machine, and tiny tensors gain "
+                        "nothing from more; 0: torch's default)")
 
 
 def settings_from_args(args: argparse.Namespace) -> TradeoffSettings:
@@ -139,6 +145,7 @@ def check_settings(st: TradeoffSettings) -> None:
     positive("bake_size", [st.bake_size], 16)
     positive("bake_views", [st.bake_views], 2)
     positive("model_frames", [st.model_frames])
+    positive("threads", [st.threads], 0)
     bad_ss = [s for s in st.supersample if not isinstance(s, int) or s < 1 or s % 2 == 0]
     if bad_ss:
         raise DistillError(f"--supersample {bad_ss}: GL supersampling must be odd and >= 1 (1, 3, 5, ...)")
@@ -373,6 +380,8 @@ def sweep(st: TradeoffSettings, progress: bool = True) -> tuple[list[dict], list
     """Run every sweep in `st`; returns (rows, reference notes)."""
     from tqdm import tqdm
 
+    if st.threads:
+        torch.set_num_threads(st.threads)
     per_size = 1 + len(render_points(st)) + int(st.plan)
     total = len(st.scenes) * len(st.sizes) * per_size + len(st.faces) * len(st.textures) + len(st.models)
     rows, refs = [], []
@@ -495,13 +504,17 @@ def plot(rows: list[dict], path: str | os.PathLike | None = None):
             keys = [f"faces={f}" for f in sorted({r["faces"] for r in group})]
             texs = sorted({r["texture"] for r in group})
             key_of, mark_of = (lambda r: f"faces={r['faces']}"), (lambda r: markers[texs.index(r["texture"]) % 8])
-        cmap = plt.get_cmap("tab10")
+        tab = plt.get_cmap("tab10")
+        palette = [tab(i) for i in (0, 1, 2, 3, 4, 5, 6, 8, 9)]  # no gray: gray marks the marker legend
+
+        def cmap(i):
+            return palette[i % len(palette)]
         for row_i, metric in enumerate(("psnr", "ssim")):
             ax = fig.add_subplot(gs[row_i, c])
             for r in group:
                 if not math.isfinite(r[metric]):
                     continue
-                ax.scatter(r["time_s"], r[metric], color=cmap(keys.index(key_of(r)) % 10), marker=mark_of(r),
+                ax.scatter(r["time_s"], r[metric], color=cmap(keys.index(key_of(r))), marker=mark_of(r),
                            s=60 if r[f"pareto_{metric}"] else 28, edgecolors="k" if r[f"pareto_{metric}"] else "none",
                            linewidths=1.2, zorder=3)
             for size in sizes:
@@ -515,20 +528,20 @@ def plot(rows: list[dict], path: str | os.PathLike | None = None):
             title = f"render: {scene}" if axis == "render" else "bake: faces x texture (held-out views)"
             ax.set_title(title, fontsize=10)
             if row_i == 0:
-                handles = [plt.Line2D([], [], ls="", marker="o", color=cmap(i % 10), label=k)
+                handles = [plt.Line2D([], [], ls="", marker="o", color=cmap(i), label=k)
                            for i, k in enumerate(keys)]
                 if axis == "render":
-                    handles += [plt.Line2D([], [], ls="", marker=markers[i % 8], color="gray", label=f"{s} px")
-                                for i, s in enumerate(sizes)]
+                    handles += [plt.Line2D([], [], ls="", marker=markers[i % 8], color="gray", mfc="none",
+                                           label=f"{s} px") for i, s in enumerate(sizes)]
                 else:
-                    handles += [plt.Line2D([], [], ls="", marker=markers[i % 8], color="gray", label=f"tex {t}")
-                                for i, t in enumerate(texs)]
+                    handles += [plt.Line2D([], [], ls="", marker=markers[i % 8], color="gray", mfc="none",
+                                           label=f"tex {t}") for i, t in enumerate(texs)]
                 ax.legend(handles=handles, fontsize=7, loc="best", framealpha=0.7)
     if models:
         ax = fig.add_subplot(gs[:, ncol - 1])
         ax.barh([r["setting"] for r in models], [r["time_s"] for r in models], color="tab:gray")
         ax.set_xlabel("forward time per generated view (s)")
-        ax.set_title(f"model: VGGTNVS at {models[0]['size']} px (random weights)", fontsize=10)
+        ax.set_title(f"model: VGGTNVS, {models[0]['size']} px\n(random weights: time only)", fontsize=10)
         ax.invert_yaxis()
         ax.grid(True, axis="x", alpha=0.3)
     fig.suptitle("Accuracy against time (black ring and step line: Pareto front)", fontsize=11)
@@ -544,6 +557,9 @@ def _atomic_write(path: Path, write) -> None:
     try:
         with os.fdopen(fd, "wb") as f:
             write(f)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 would outlive the rename
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

@@ -43,6 +43,7 @@ def test_outputs_round_trip_and_refuse_to_overwrite(tmp_path):
     md = paths["md"].read_text()
     assert "**a**" in md and "**b**" not in md and "| b |" in md and "distill bench tradeoff --scenes occluders" in md
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary files left behind
+    assert all(p.stat().st_mode & 0o044 for p in paths.values())  # readable by others, as a plain open() makes it
     with pytest.raises(DistillError, match="--overwrite"):
         tradeoff.write_outputs(rows, [], st, tmp_path)
     tradeoff.write_outputs(rows, [], st, tmp_path, overwrite=True)
