@@ -330,3 +330,16 @@ def test_bad_depth_fusion(kind):
         return
     assert_finite(mesh.vertices)
     assert mesh.num_faces > 0
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_degenerate_mesh_export(kind, tmp_path):
+    """write_glb and write_obj of degenerate and non-manifold meshes (with vertex colours): files are written
+    (degenerate faces kept as given), and the OBJ reads back the same face count."""
+    from distill.export import write_glb, write_obj
+    v, f = _degenerate(kind)
+    m = Mesh(v, f, vertex_colors=torch.rand(v.shape[0], 3, generator=torch.Generator().manual_seed(0)), name="hard")
+    assert write_glb(tmp_path / "m.glb", m).stat().st_size > 0
+    paths = write_obj(tmp_path / "m.obj", m)
+    obj = [p for p in paths if str(p).endswith(".obj")][0]
+    assert sum(line.startswith("f ") for line in obj.read_text().splitlines()) == f.shape[0]

@@ -4,7 +4,6 @@ from branch switches (|x| kinks, clamps, the quaternion candidate switch), where
 
 Camera.project and Mesh normals: renderers store float32 (Camera, Mesh), so they are checked in float32 with
 central differences (steps 1e-3 / 1e-2) and 1e-2 tolerances instead."""
-import math
 
 import pytest
 import torch

@@ -107,6 +107,7 @@ def test_camera_inside_an_object(backend, kind, gl_ok):
     out = render(backend, Scene([_enclosure(kind)]), cam)
     assert out["mask"].all()
     assert out["depth"].max() <= 2.6
+    assert (out["rgb"].reshape(-1, 3) - torch.tensor([0.6, 0.7, 0.8])).abs().max() < 2e-3
     if out["normal"] is not None:
         _, dirs = cam.pixel_rays()
         assert ((out["normal"].reshape(8, 8, 3) * dirs[0]).sum(-1) <= 1e-4).all()
