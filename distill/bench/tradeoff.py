@@ -380,27 +380,32 @@ def sweep(st: TradeoffSettings, progress: bool = True) -> tuple[list[dict], list
     """Run every sweep in `st`; returns (rows, reference notes)."""
     from tqdm import tqdm
 
-    if st.threads:
-        torch.set_num_threads(st.threads)
     per_size = 1 + len(render_points(st)) + int(st.plan)
     total = len(st.scenes) * len(st.sizes) * per_size + len(st.faces) * len(st.textures) + len(st.models)
     rows, refs = [], []
-    with tqdm(total=total, desc="tradeoff", unit="pt", disable=not progress, dynamic_ncols=True) as bar:
-        if st.scenes and st.sizes:
-            r, refs = sweep_render(st, bar)
-            rows += r
-        if st.faces:
-            rows += sweep_bake(st, bar)
-        if st.models:
-            rows += sweep_model(st, bar)
+    threads = torch.get_num_threads()
+    if st.threads:
+        torch.set_num_threads(st.threads)
+    try:
+        with tqdm(total=total, desc="tradeoff", unit="pt", disable=not progress, dynamic_ncols=True) as bar:
+            if st.scenes and st.sizes:
+                r, refs = sweep_render(st, bar)
+                rows += r
+            if st.faces:
+                rows += sweep_bake(st, bar)
+            if st.models:
+                rows += sweep_model(st, bar)
+    finally:
+        torch.set_num_threads(threads)
     mark_pareto(rows)
     return rows, refs
 
 
-def machine_note() -> str:
+def machine_note(st: TradeoffSettings) -> str:
     """CPU count, thread counts and load: timings on a shared machine move with its load."""
     load = "n/a" if not hasattr(os, "getloadavg") else ", ".join(f"{x:.1f}" for x in os.getloadavg())
-    return f"{os.cpu_count()} CPUs, torch threads {torch.get_num_threads()}, load average (1/5/15 min) {load}"
+    threads = st.threads or torch.get_num_threads()
+    return f"{os.cpu_count()} CPUs, torch threads {threads}, load average (1/5/15 min) {load}"
 
 
 # ------------------------------------------------------------------------------------------ outputs
@@ -411,7 +416,7 @@ def _fmt(v, digits=2) -> str:
 
 
 def markdown(rows: list[dict], refs: list[dict], st: TradeoffSettings) -> str:
-    lines = ["# Accuracy against time", "", f"Command: `{command_for(st)}`", "", f"Machine: {machine_note()}.", "",
+    lines = ["# Accuracy against time", "", f"Command: `{command_for(st)}`", "", f"Machine: {machine_note(st)}.", "",
              "Time: best of the timed runs after a warm-up, on this machine. PSNR / SSIM (sRGB, whole image) "
              "against a reference of the same scene and resolution; **bold**: on the Pareto front of time against "
              "PSNR within its group (axis, scene, size).", ""]
