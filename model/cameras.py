@@ -23,7 +23,11 @@ def _eps(dtype: torch.dtype) -> float:
 
 def _quat_to_rotation(q: Tensor) -> Tensor:
     """XYZW quaternions [..., 4] (any norm) -> rotation matrices [..., 3, 3]; the zero quaternion gives I."""
-    q = q / q.abs().amax(-1, keepdim=True).clamp_min(_eps(q.dtype))  # no under/overflow when squared below
+    # rescale only quaternions whose squares would under/overflow, so ordinary ones round exactly as released
+    amax = q.abs().amax(-1, keepdim=True)
+    info = torch.finfo(q.dtype)
+    safe = (amax > 4 * info.tiny ** 0.5) & (amax < info.max ** 0.5 / 4)
+    q = q / torch.where(safe, torch.ones_like(amax), amax.clamp_min(_eps(q.dtype)))
     i, j, k, r = q.unbind(-1)
     two_s = 2.0 / (q * q).sum(-1).clamp_min(_eps(q.dtype))
     m = torch.stack((

@@ -49,6 +49,14 @@ def test_pose_encoding_fields_and_principal_point():
     assert torch.allclose(rz, torch.tensor([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]]), atol=1e-6)
 
 
+def test_quaternion_extreme_scales():
+    q = torch.tensor([0.1, -0.2, 0.3, 0.9])
+    ref = _quat_to_rotation(q)
+    for scale in (1e-30, 1e30):
+        assert torch.allclose(_quat_to_rotation(q * scale), ref, atol=1e-6)
+    assert torch.equal(_quat_to_rotation(torch.zeros(4)), torch.eye(3))
+
+
 def test_quaternion_sign_and_bad_shapes():
     q = _rotation_to_quat(torch.eye(3)[None])
     assert torch.equal(q, torch.tensor([[0.0, 0, 0, 1]]))
