@@ -71,9 +71,16 @@ def test_depth_and_mask_agree(renders):
 
 
 def test_unlit_rgb_agrees(renders):
-    gl, mi, _, _ = renders
+    """Pixel-centre unlit (Mitsuba's 'unlit' integrator) equals GL; box-filtered path tracing at 256 spp matches
+    GL with a 5 x 5 box filter (supersample=5) to >= 35 dB."""
+    gl, mi, _, cam = renders
     p = _psnr(gl.rgb, mi.rgb)
     assert p >= 35.0, f"unlit GL vs Mitsuba PSNR {p:.2f} dB"
+    scene, _ = _unlit_scene()
+    box = MitsubaRenderer(spp=256, seed=2, integrator="path").render(scene, cam)
+    gl5 = GLRenderer(supersample=5).render(scene, cam)
+    p = _psnr(gl5.rgb, box.rgb)
+    assert p >= 35.0, f"unlit GL (5x5 box) vs Mitsuba path (box filter, 256 spp) PSNR {p:.2f} dB"
 
 
 def test_normals_agree(renders):
