@@ -63,6 +63,7 @@ class Report:
     parts: list[str] = field(default_factory=list)
     glb: bytes | None = None
     view: dict = field(default_factory=dict)   # initial 3D camera: eye [3], target [3] (optional), up [3]
+    summary: dict = field(default_factory=dict)  # headline numbers, shown under the title
 
     def heading(self, text: str, note: str = "") -> None:
         self.parts.append(f"<h2>{esc(text)}</h2>" + (f'<p class="note">{esc(note)}</p>' if note else ""))
@@ -106,6 +107,10 @@ class Report:
 
     def html(self) -> str:
         body = "\n".join(self.parts)
+        if self.summary:
+            cells = "".join(f'<div class="kv"><span>{esc(k)}</span><b>{esc(fmt(v))}</b></div>'
+                            for k, v in self.summary.items())
+            body = f'<div class="summary">{cells}</div>\n' + body
         viewer = ""
         if self.glb is not None:
             data = base64.b64encode(self.glb).decode()
@@ -136,7 +141,9 @@ h1 {{ font-size: 22px; margin: 4px 0; }} h2 {{ font-size: 17px; margin: 22px 0 6
 #page-errors:empty {{ display: none; }} #page-errors {{ color: #b00020; white-space: pre-wrap; }}
 .strip {{ display: flex; flex-wrap: wrap; gap: 6px; }} .strip figure {{ margin: 0; }}
 .strip img {{ display: block; height: 140px; image-rendering: pixelated; outline: 1px solid #ccc; }} .wide img {{ max-width: 100%; }}
-figcaption {{ font-size: 11px; color: #555; }}
+figcaption {{ font-size: 11px; color: #555; }} .wide img {{ height: 280px; }}
+.summary {{ display: flex; flex-wrap: wrap; gap: 8px; margin: 8px 0; }}
+.kv {{ border: 1px solid #ddd; border-radius: 4px; padding: 4px 10px; }} .kv span {{ display: block; font-size: 11px; color: #666; }}
 table {{ border-collapse: collapse; margin: 6px 0 12px; }} caption {{ text-align: left; font-weight: 600; }}
 td, th {{ border: 1px solid #ddd; padding: 2px 8px; text-align: left; font-variant-numeric: tabular-nums; }}
 th {{ background: #f4f4f4; }} pre {{ background: #f6f6f6; padding: 8px; overflow-x: auto; font-size: 12px; }}

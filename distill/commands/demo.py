@@ -157,8 +157,8 @@ def run(args: argparse.Namespace) -> int:
         for n, j in enumerate(idx):
             save_png(tmp / "views" / f"truth_{j:03d}.png", truth[n])
         rep.heading("Ground truth at novel cameras", "Mitsuba renders of the true scene (not seen by any step)")
-        rep.images([(f"views/truth_{j:03d}.png", f"truth, novel {j}") for j in idx]
-                   + [(f"views/novel_{j:03d}.png", f"shown, novel {j}") for j in idx])
+        rep.images([(f"views/truth_{j:03d}.png", f"truth, novel {j}") for j in idx])
+        rep.images([(f"views/novel_{j:03d}.png", f"shown, novel {j}") for j in idx])
         rep.heading("Render plan (renderers.plan)")
         rep.preformatted(rplan.explain())
         metrics.update(scene_seed=args.seed, shapes=proc.shapes, size=size, geometry_reason=why or geometry,

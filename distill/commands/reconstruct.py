@@ -400,8 +400,11 @@ def build_outputs(tmp: Path, src, names: Sequence[str], path, progress: Progress
         rows = []
         for k, j in enumerate(idx):
             hit = t_path.valid[j]
-            rows.append({"novel_view": int(j), "teacher_psnr_db_valid": psnr(t_path.rgb[j], gt[k], hit),
-                         "shown_psnr_db_whole": psnr(novel[j], gt[k]), "teacher_valid_fraction": float(hit.float().mean())})
+            row = {"novel_view": int(j), "teacher_psnr_db_valid": psnr(t_path.rgb[j], gt[k], hit),
+                   "teacher_valid_fraction": float(hit.float().mean())}
+            if generated is not None:  # the generator fills what the teacher cannot see: score the whole image
+                row["generated_psnr_db_whole_image"] = psnr(novel[j], gt[k])
+            rows.append(row)
         metrics["novel_vs_ground_truth"] = rows
 
     with progress.stage("report: strips, fly-through GIF, report.html"):
@@ -439,6 +442,13 @@ def build_outputs(tmp: Path, src, names: Sequence[str], path, progress: Progress
 def finish(tmp: Path, rep, metrics: dict, progress: Progress) -> None:
     metrics["stage_seconds"] = progress.times
     metrics["wall_seconds"] = round(progress.elapsed, 2)
+    rep.summary = {"geometry": metrics["geometry"], "novel views": metrics["novel_views_source"].replace("_", " "),
+                   "mesh faces": metrics["mesh_faces"],
+                   "reprojection PSNR (source views)": f"{metrics['reprojection_psnr_db_mean']:.1f} dB"}
+    if metrics.get("novel_vs_ground_truth"):
+        v = [r["teacher_psnr_db_valid"] for r in metrics["novel_vs_ground_truth"]]
+        rep.summary["teacher PSNR at novel views (valid px)"] = f"{float(np.nanmean(v)):.1f} dB"
+    rep.summary["wall time"] = f"{metrics['wall_seconds']:.0f} s"
     rep.table([{"stage": k, "seconds": v} for k, v in progress.times.items()], "time per stage")
     rep.heading("Files")
     files = sorted(str(p.relative_to(tmp)) for p in tmp.rglob("*") if p.is_file() and p.parent.name != "views")
