@@ -7,8 +7,9 @@ Examples:
   distill demo --overwrite                       # what `make demo` runs
   distill demo --geometry oracle --seed 3 --size 196 --frames 36 --out out/demo3
   distill demo --quick --out /tmp/demo           # small sizes, a few seconds of rendering (tests)
-Geometry: `auto` uses the tiny VGGT weights shipped under distill/assets/ when there are any, else the oracle
-(the renderer's ground-truth depth), and says which. Novel views come from the VGGTNVS head when the weights
+Geometry: `auto` uses the tiny VGGT weights shipped under distill/assets/ when there are any (a folder with
+config.json + model.safetensors as `distill train` writes it, or a bare tiny*.safetensors), else the oracle (the
+renderer's ground-truth depth), and says which. Novel views come from the VGGTNVS head when the weights
 have one; otherwise they are the teacher's reprojection of the baked mesh, labelled as such.
 """
 from __future__ import annotations
@@ -47,11 +48,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_common(p)
 
 
-def shipped_weights() -> Path | None:
-    """A folder under distill/assets/ with config.json and model weights (VGGTNVS ones first), or None."""
-    found = [d for d in sorted(ASSETS.iterdir()) if d.is_dir() and (d / "config.json").is_file()
-             and any((d / n).is_file() for n in WEIGHT_NAMES)] if ASSETS.is_dir() else []
-    found.sort(key=lambda d: "nvs" not in d.name)
+def shipped_weights(assets: Path = ASSETS) -> tuple[Path, str | None] | None:
+    """(weights, config) shipped under distill/assets/: a folder with config.json and model.safetensors / model.pt
+    (what `distill train` writes as runs/NAME/model), config None; or a bare tiny*.safetensors file, config "tiny".
+    Names with "nvs" first (the generative head); None when nothing is shipped."""
+    if not assets.is_dir():
+        return None
+    found: list[tuple[Path, str | None]] = [
+        (d, None) for d in sorted(assets.iterdir())
+        if d.is_dir() and (d / "config.json").is_file() and any((d / n).is_file() for n in WEIGHT_NAMES)]
+    found += [(f, "tiny") for f in sorted(assets.glob("tiny*.safetensors"))]
+    found.sort(key=lambda wc: "nvs" not in wc[0].name)
     return found[0] if found else None
 
 
@@ -77,7 +84,9 @@ def run(args: argparse.Namespace) -> int:
     device = resolve_device(args.device)
     torch.manual_seed(args.seed)
 
-    weights = args.weights or shipped_weights()
+    weights, config = args.weights, args.config
+    if weights is None and (shipped := shipped_weights()) is not None:
+        weights, config = shipped[0], config or shipped[1]
     geometry = args.geometry
     if geometry == "model" and weights is None:
         raise DistillError("--geometry model: no weights shipped under distill/assets/ yet; pass --weights PATH "
@@ -100,7 +109,7 @@ def run(args: argparse.Namespace) -> int:
     model = is_nvs = None
     if geometry == "model":  # a bad weights file fails before any rendering
         with progress.stage(f"loading weights {weights}"):
-            model, is_nvs = load_model(weights, args.config, device, 8)
+            model, is_nvs = load_model(weights, config, device, 8)
         progress.total += int(is_nvs)
     proc = make_scene(args.seed, lights="area")  # an area light: shadows that only Mitsuba simulates
     cams = proc.orbit(s["views"], size, size)

@@ -222,3 +222,18 @@ def test_help_has_examples():
     for cmd in ("demo", "reconstruct"):
         text = sub.choices[cmd].format_help()
         assert "Example" in text and "--seed" in text and "--overwrite" in text and "--device" in text
+
+
+def test_shipped_weights_are_found(tmp_path):
+    from distill.commands.demo import shipped_weights
+    assert shipped_weights(tmp_path) is None
+    (tmp_path / "three").mkdir()
+    (tmp_path / "three" / "three.module.min.js").write_text("")
+    assert shipped_weights(tmp_path) is None
+    (tmp_path / "tiny_vggt.safetensors").write_bytes(b"x")
+    assert shipped_weights(tmp_path) == (tmp_path / "tiny_vggt.safetensors", "tiny")
+    nvs = tmp_path / "tiny_nvs"
+    nvs.mkdir()
+    (nvs / "config.json").write_text("{}")
+    (nvs / "model.safetensors").write_bytes(b"x")
+    assert shipped_weights(tmp_path) == (nvs, None)  # the generative head first
