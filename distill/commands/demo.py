@@ -15,7 +15,6 @@ have one; otherwise they are the teacher's reprojection of the baked mesh, label
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from pathlib import Path
 

@@ -13,12 +13,9 @@ The output folder is written complete or not at all; an existing one is refused 
 from __future__ import annotations
 
 import argparse
-import io
 import json
-import math
 import os
 import shutil
-import sys
 import tempfile
 import time
 from contextlib import contextmanager
@@ -322,8 +319,6 @@ def build_outputs(tmp: Path, src, names: Sequence[str], path, progress: Progress
     generated: returns the generative head's views [T, H, W, 3] (None: the teacher's reprojection is shown);
     truth: optional (indices into path, images [k, H, W, 3]) ground truth of some novel views.
     """
-    from renderers import Camera  # noqa: F401 - documents the type of `path`
-
     from .. import export as ex
     from ..bake import AtlasSettings, BakeSettings, bake
     from ..geometry import FuseSettings, GeometryError, GridSettings, decimate, fuse_depth, mesh_from_depth
