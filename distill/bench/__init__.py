@@ -1,4 +1,10 @@
-"""`distill bench NAME`: benchmarks that print tables. Each NAME is a module here with add_arguments and run."""
+"""`distill bench NAME`: benchmarks that print tables. Each NAME is a module here with add_arguments and run.
+
+Examples:
+  distill bench render --sizes 128 256 --faces 1000 50000
+  distill bench zoo
+  distill bench tradeoff --quick
+"""
 from __future__ import annotations
 
 import argparse

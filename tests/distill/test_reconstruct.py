@@ -180,3 +180,17 @@ def test_video_frames_and_even_spacing(tmp_path):
     ims, names = read_frames(tmp_path / "clip.gif", max_frames=3)
     assert len(ims) == 3 and ims[0].size == (30, 20) and names[0] == "clip_0000.png"
     assert [int(np.asarray(im)[0, 0, 0]) for im in ims] == [0, 40, 80]
+
+
+def test_mp4_video_through_ffmpeg(tmp_path):
+    """An MP4 (H.264 through imageio-ffmpeg's bundled ffmpeg) gives its frames in order."""
+    import imageio.v3 as iio
+    import numpy as np
+
+    from distill.commands.reconstruct import read_frames
+    frames = np.stack([np.full((32, 48, 3), 25 * i, np.uint8) for i in range(8)])
+    iio.imwrite(tmp_path / "clip.mp4", frames, fps=8, codec="libx264", macro_block_size=16)
+    ims, _ = read_frames(tmp_path / "clip.mp4", max_frames=4)
+    levels = [int(np.asarray(im).mean()) for im in ims]
+    assert len(ims) == 4 and ims[0].size == (48, 32)
+    assert levels == sorted(levels) and levels[-1] - levels[0] > 100
