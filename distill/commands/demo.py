@@ -7,10 +7,10 @@ Examples:
   distill demo --overwrite                       # what `make demo` runs
   distill demo --geometry oracle --seed 3 --size 196 --frames 36 --out out/demo3
   distill demo --quick --out /tmp/demo           # small sizes, a few seconds of rendering (tests)
-Geometry: `auto` uses the tiny VGGT weights shipped under distill/assets/ when there are any (a folder with
-config.json + model.safetensors as `distill train` writes it, or a bare tiny*.safetensors), else the oracle (the
-renderer's ground-truth depth), and says which. Novel views come from the VGGTNVS head when the weights
-have one; otherwise they are the teacher's reprojection of the baked mesh, labelled as such.
+Geometry: `auto` takes the scene's true depth (the oracle) and, when tiny VGGTNVS weights are shipped
+(distill/assets/weights/tiny_nvs, trained for the generative head only: see its README), generates the novel
+views with them; `model` also takes cameras and depth from the weights' VGGT heads. Without a generative head
+the novel views are the teacher's reprojection of the baked mesh, labelled as such.
 """
 from __future__ import annotations
 
@@ -21,11 +21,10 @@ from pathlib import Path
 import torch
 
 from ..errors import DistillError
+from ..weights import shipped_weights
 from .reconstruct import (Progress, add_common, atomic_folder, build_outputs, check_output, check_prediction, finish,
                           generate_views, load_model, predict, resolve_device, save_png)
 
-ASSETS = Path(__file__).resolve().parent.parent / "assets"
-WEIGHT_NAMES = ("model.safetensors", "model.pt")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -45,20 +44,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-spp", type=int, default=64, help="cap on the planner's samples per pixel")
     p.add_argument("--quick", action="store_true", help="small sizes everywhere (for tests and a first look)")
     add_common(p)
-
-
-def shipped_weights(assets: Path = ASSETS) -> tuple[Path, str | None] | None:
-    """(weights, config) shipped under distill/assets/: a folder with config.json and model.safetensors / model.pt
-    (what `distill train` writes as runs/NAME/model), config None; or a bare tiny*.safetensors file, config "tiny".
-    Names with "nvs" first (the generative head); None when nothing is shipped."""
-    if not assets.is_dir():
-        return None
-    found: list[tuple[Path, str | None]] = [
-        (d, None) for d in sorted(assets.iterdir())
-        if d.is_dir() and (d / "config.json").is_file() and any((d / n).is_file() for n in WEIGHT_NAMES)]
-    found += [(f, "tiny") for f in sorted(assets.glob("tiny*.safetensors"))]
-    found.sort(key=lambda wc: "nvs" not in wc[0].name)
-    return found[0] if found else None
 
 
 def _settings(args) -> dict:
@@ -84,17 +69,20 @@ def run(args: argparse.Namespace) -> int:
     torch.manual_seed(args.seed)
 
     weights, config = args.weights, args.config
-    if weights is None and (shipped := shipped_weights()) is not None:
+    if weights is None and args.geometry != "oracle" and (shipped := shipped_weights()) is not None:
         weights, config = shipped[0], config or shipped[1]
     geometry = args.geometry
     if geometry == "model" and weights is None:
-        raise DistillError("--geometry model: no weights shipped under distill/assets/ yet; pass --weights PATH "
-                           "or use --geometry oracle")
+        raise DistillError("--geometry model: no weights shipped under distill/assets/weights/ yet; pass --weights "
+                           "PATH or use --geometry oracle")
+    generate = geometry == "model" or (geometry == "auto" and weights is not None)
     if geometry == "auto":
-        geometry = "model" if weights is not None else "oracle"
+        geometry = "oracle"
     why = ("" if geometry == "model" or args.geometry == "oracle" else
-           "no shipped tiny weights under distill/assets/ yet, so geometry is the oracle (ground-truth depth)")
-    size = s["size"] or (126 if geometry == "model" else 168)
+           "the shipped tiny weights are trained for the generative head, not for geometry, so geometry is the "
+           "oracle (ground-truth depth)" if weights is not None else
+           "no shipped tiny weights under distill/assets/weights/, so geometry is the oracle (ground-truth depth)")
+    size = s["size"] or (126 if generate else 168)
 
     from renderers import plan
     from tqdm import tqdm
@@ -102,14 +90,14 @@ def run(args: argparse.Namespace) -> int:
     from ..data import make_scene
     from ..geometry import GeometrySource
 
-    progress = Progress(8 + 2 * (geometry == "model"), "demo")
+    progress = Progress(8 + generate + (geometry == "model"), "demo")  # + loading weights, + VGGT prediction
     if why:
         print(f"demo: {why}", flush=True)
     model = is_nvs = None
-    if geometry == "model":  # a bad weights file fails before any rendering
+    if generate:  # a bad weights file fails before any rendering
         with progress.stage(f"loading weights {weights}"):
             model, is_nvs = load_model(weights, config, device, 8)
-        progress.total += int(is_nvs)
+        progress.total += int(is_nvs)  # + generating the novel views
     proc = make_scene(args.seed, lights="area")  # an area light: shadows that only Mitsuba simulates
     cams = proc.orbit(s["views"], size, size)
     with progress.stage("planning the render (effect planner probes)"):
@@ -140,6 +128,9 @@ def run(args: argparse.Namespace) -> int:
             generated = lambda: generate_views(model, images.to(device), path)  # noqa: E731
     else:
         src = truth_src
+        if generate and is_nvs:  # the generative head at the true canonical cameras
+            images = rgb.permute(0, 3, 1, 2).contiguous()
+            generated = lambda: generate_views(model, images.to(device), path)  # noqa: E731
     k = s["truth"]
     idx = sorted({round(i * (s["frames"] - 1) / max(k - 1, 1)) for i in range(k)})
     with progress.stage(f"rendering ground truth at {len(idx)} novel cameras"):
@@ -159,7 +150,8 @@ def run(args: argparse.Namespace) -> int:
             generated=generated, truth=(idx, truth), poisson_depth=s["poisson_depth"],
             title=f"vggt-distill demo: procedural scene {args.seed} ({', '.join(proc.shapes)})",
             subtitle=f"{s['views']} Mitsuba views of {size}², geometry: {geometry}"
-                     + (f" ({weights})" if geometry == "model" else "") + f", {s['frames']} novel views",
+                     + f", novel views: {'generated (' + str(weights) + ')' if generated else 'teacher'}"
+                     + f", {s['frames']} novel views",
             view={"eye": [0.0, 0.0, 0.0], "up": (up / up.norm()).tolist(),
                   "target": target[:3].tolist()}, notes=notes)
         for n, j in enumerate(idx):
@@ -170,7 +162,7 @@ def run(args: argparse.Namespace) -> int:
         rep.heading("Render plan (renderers.plan)")
         rep.preformatted(rplan.explain())
         metrics.update(scene_seed=args.seed, shapes=proc.shapes, size=size, geometry_reason=why or geometry,
-                       weights=str(weights) if geometry == "model" else None, device=str(device),
+                       weights=str(weights) if generate else None, device=str(device),
                        plan={"backend": rplan.backend, "integrator": rplan.integrator, "max_depth": rplan.max_depth,
                              "spp": rplan.spp, "reasons": list(rplan.reasons)}, quick=bool(args.quick))
         finish(tmp, rep, metrics, progress)

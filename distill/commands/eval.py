@@ -40,7 +40,10 @@ def run(args: argparse.Namespace) -> int:
 
     if args.out is not None and args.out.exists() and not args.overwrite:
         raise FileExistsError(f"{args.out}: exists; pass --overwrite to replace it")
-    weights = args.weights or shipped_weights()
+    shipped = shipped_weights()
+    weights = args.weights or (shipped[0] if shipped else None)
+    if args.config is None and args.weights is None and shipped:
+        args.config = shipped[1]
     if weights is None:
         raise DistillError("--weights: no weights given and none shipped; train some with `distill train`")
     if not Path(weights).exists():
