@@ -4,15 +4,15 @@
 # Smaller steps than configs/tiny_nvs.yaml (batch 1, 3 sources + 2 targets, no target-depth head) so that a
 # 2-core laptop gets through them; the consistency term uses the GL teacher on the dataset's depth (oracle).
 out: runs/tiny_nvs_cpu
-steps: 300
+steps: 1500
 batch_size: 1
 seed: 0
-checkpoint_every: 25
+checkpoint_every: 100
 log_every: 1
 device: auto
 amp: true
 gradient_checkpointing: false
-threads: 2
+threads: 1           # one torch thread: two oversubscribe a 2-core machine beside GL and Dr.Jit (20x slower)
 data:
   path: data/train
   source_views: 3
