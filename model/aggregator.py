@@ -85,12 +85,20 @@ class Aggregator(nn.Module):
         p = tokens.shape[1]
         rope = self._rope_tables(h // self.patch_size, w // self.patch_size, images.device)
 
+        return self.alternate(tokens.reshape(b, s, p, c), rope, keep, store_dtype)
+
+    def alternate(self, tokens: Tensor, rope, keep: set[int] | None = None,
+                  store_dtype: torch.dtype | None = None) -> list[Tensor | None]:
+        """The alternating frame / global attention over tokens [B, N, P, C] (N frames of P tokens, special
+        tokens first) -> per layer [B, N, P, 2C] (frame and global outputs side by side; None outside `keep`).
+        Shared with model.nvs, whose target frames join the N frames here."""
+        b, n, p, c = tokens.shape
         outputs: list[Tensor | None] = []
         for layer in range(self.depth):
-            tokens = self._run(self.frame_blocks[layer], tokens.reshape(b * s, p, c), rope)
-            frame_out = tokens.reshape(b, s, p, c)
-            tokens = self._run(self.global_blocks[layer], tokens.reshape(b, s * p, c), rope)
-            global_out = tokens.reshape(b, s, p, c)
+            tokens = self._run(self.frame_blocks[layer], tokens.reshape(b * n, p, c), rope)
+            frame_out = tokens.reshape(b, n, p, c)
+            tokens = self._run(self.global_blocks[layer], tokens.reshape(b, n * p, c), rope)
+            global_out = tokens.reshape(b, n, p, c)
             if keep is None or layer in keep:
                 dtype = store_dtype or tokens.dtype
                 outputs.append(torch.cat((frame_out.to(dtype), global_out.to(dtype)), dim=-1))

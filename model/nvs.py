@@ -200,24 +200,11 @@ class VGGTNVS(VGGT):
         if t:
             ray_patches = self.nvs.ray_embed(rays.to(patches.dtype).reshape(b * t, 6, h, w))
             patches = torch.cat((patches, ray_patches.flatten(2).transpose(1, 2).reshape(b, t, -1, c)), dim=1)
-        n = s + t
         tokens = torch.cat((special(agg.camera_token, self.nvs.camera_token).to(patches.dtype),
                             special(agg.register_token, self.nvs.register_token).to(patches.dtype),
-                            patches), dim=2)
-        p = tokens.shape[2]
+                            patches), dim=2)                                  # [B, S+T, P, C]
         rope = agg._rope_tables(h // agg.patch_size, w // agg.patch_size, images.device)
-        outputs: list[Tensor | None] = []
-        for layer in range(agg.depth):
-            tokens = agg._run(agg.frame_blocks[layer], tokens.reshape(b * n, p, c), rope)
-            frame_out = tokens.reshape(b, n, p, c)
-            tokens = agg._run(agg.global_blocks[layer], tokens.reshape(b, n * p, c), rope)
-            global_out = tokens.reshape(b, n, p, c)
-            if layer in keep:
-                dtype = store_dtype or tokens.dtype
-                outputs.append(torch.cat((frame_out.to(dtype), global_out.to(dtype)), dim=-1))
-            else:
-                outputs.append(None)
-        return outputs
+        return agg.alternate(tokens, rope, keep, store_dtype)
 
     def _check_rays(self, images: Tensor, rays: Tensor | None) -> Tensor | None:
         if rays is None:
