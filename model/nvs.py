@@ -41,7 +41,7 @@ def interpolate_cameras(cam_from_world: Tensor, K: Tensor, steps: int) -> tuple[
         b = torch.where((a * b).sum() < 0, -b, b)
         angle = torch.acos((a * b).sum().clamp(-1.0, 1.0))
         sin = torch.sin(angle)
-        if float(sin) < 1e-6:  # (nearly) the same rotation: normalised lerp
+        if float(sin.detach()) < 1e-6:  # (nearly) the same rotation: normalised lerp
             qi = a[None] * (1 - f[:, None]) + b[None] * f[:, None]
         else:
             qi = (torch.sin((1 - f) * angle)[:, None] * a + torch.sin(f * angle)[:, None] * b) / sin
