@@ -18,6 +18,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from . import metrics
 from .errors import DistillError
 
 METHODS = ("model", "teacher", "nearest_warp")
@@ -52,13 +53,8 @@ class EvalTable:
 
 
 def psnr(a: Tensor, b: Tensor, mask: Tensor | None = None) -> float:
-    """a, b [..., 3, H, W] in [0, 1]; mask [..., H, W] bool selects pixels (None: all)."""
-    err = ((a - b) ** 2).mean(-3)
-    if mask is not None:
-        if not mask.any():
-            return float("nan")
-        err = err[mask]
-    return float(-10 * torch.log10(err.mean().clamp_min(1e-10)))
+    """a, b [..., 3, H, W] in [0, 1] (channels first, as model tensors); mask [..., H, W] bool (None: all)."""
+    return metrics.psnr(a.movedim(-3, -1), b.movedim(-3, -1), mask)
 
 
 def ssim(a: Tensor, b: Tensor) -> float:

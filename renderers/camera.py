@@ -2,8 +2,6 @@
 from __future__ import annotations
 
 import math
-from typing import Sequence
-
 import torch
 
 from ._checks import as_tensor, check_finite, check_shape

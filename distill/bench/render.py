@@ -11,8 +11,6 @@ import math
 import statistics
 import time
 
-import torch
-
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sizes", type=int, nargs="+", default=[128, 256, 512], help="square image sizes")
@@ -24,7 +22,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def bench_scene(faces: int):
     """A textured, lit sphere with about `faces` triangles, and a camera framing it."""
-    from renderers import Camera, Light, Material, Mesh, Scene
+    from renderers import Light, Material, Mesh, Scene
     from renderers import primitives as prim
 
     from ..data.textures import checker

@@ -31,6 +31,7 @@ from pathlib import Path
 import torch
 
 from ..errors import DistillError
+from ..metrics import psnr
 
 FULL_DEPTH = 12
 FILES = ("tradeoff.csv", "tradeoff.png", "tradeoff.md")
@@ -181,11 +182,6 @@ def command_for(st: TradeoffSettings) -> str:
 
 
 # ------------------------------------------------------------------------------------------ metrics
-def psnr(a: torch.Tensor, b: torch.Tensor) -> float:
-    """PSNR (dB) of two sRGB images [H, W, 3] in [0, 1]."""
-    return float(-10 * torch.log10(((a.float() - b.float()) ** 2).mean().clamp_min(1e-12)))
-
-
 def ssim(a: torch.Tensor, b: torch.Tensor) -> float:
     """Mean SSIM (kornia.metrics.ssim, 11x11 Gaussian window, or smaller for tiny images) of [H, W, 3] images."""
     import kornia

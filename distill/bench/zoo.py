@@ -12,7 +12,8 @@ import argparse
 import math
 import time
 
-import torch
+
+from ..metrics import psnr
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -21,10 +22,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--noise-target", type=float, default=0.02)
     p.add_argument("--scenes", nargs="+", default=None)
     p.add_argument("--seed", type=int, default=0)
-
-
-def psnr(a: torch.Tensor, b: torch.Tensor) -> float:
-    return float(-10 * torch.log10(((a - b) ** 2).mean().clamp_min(1e-12)))
 
 
 def _timed(fn, warm: bool = True):
@@ -89,7 +86,7 @@ def zoo_rows(size: int, ref_spp: int, noise_target: float, names=None, seed: int
 
 def run(args: argparse.Namespace) -> int:
     rows = zoo_rows(args.size, args.ref_spp, args.noise_target, args.scenes, args.seed)
-    print(f"| scene | plan | effects kept | render s | PSNR | full s (spp) | full PSNR | speed-up | dropped | PSNR dropped |")
+    print("| scene | plan | effects kept | render s | PSNR | full s (spp) | full PSNR | speed-up | dropped | PSNR dropped |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['scene']} | {r['plan']} | {r['effects']} | {r['t_render_s']:.3f} | {r['psnr_planned']:.2f} | "

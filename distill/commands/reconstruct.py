@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from ..errors import DistillError
+from ..metrics import psnr
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".webp", ".tif", ".tiff")
 VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v", ".gif")
@@ -147,15 +148,6 @@ def colorize(x: torch.Tensor, valid: torch.Tensor | None = None, cmap: str = "tu
     t = 1 - t if invert else t
     rgb = torch.from_numpy(colormaps[cmap](t.numpy())[..., :3]).float()
     return torch.where(valid[..., None], rgb, torch.zeros(3))
-
-
-def psnr(a: torch.Tensor, b: torch.Tensor, mask: torch.Tensor | None = None) -> float:
-    d = (a.float() - b.float()) ** 2
-    if mask is not None:
-        if not mask.any():
-            return float("nan")
-        d = d[mask]
-    return float(-10 * torch.log10(d.mean().clamp_min(1e-10)))
 
 
 def write_gif(path: Path, frames: Sequence[torch.Tensor], fps: float = 10.0) -> None:
@@ -408,7 +400,6 @@ def build_outputs(tmp: Path, src, names: Sequence[str], path, progress: Progress
         pick = sorted({round(i * (len(path) - 1) / 7) for i in range(8)}) if len(path) > 8 else list(range(len(path)))
         save_png(tmp / "novel_strip.png", torch.cat([novel[i] for i in pick], 1))
         write_gif(tmp / "flythrough.gif", list(novel))
-        src_rows = []
         for i in range(S):
             save_png(tmp / "views" / f"depth_{i:02d}.png", colorize(src.depth[i], src.valid[i], invert=True))
             save_png(tmp / "views" / f"teacher_{i:02d}.png", t_src.rgb[i])
