@@ -30,13 +30,18 @@ class DataConfig:
 @dataclass
 class ModelConfig:
     """kind: "nvs" (model.nvs.VGGTNVS, trained to generate the target views) or "vggt" (model.VGGT, geometry
-    losses on the source views only). init: a VGGT or VGGTNVS checkpoint to start from ("" = random init)."""
+    losses on the source views only). init: a VGGT or VGGTNVS checkpoint to start from ("" = random init).
+    warp: VGGTNVS blends the source pixels its predicted target depth points at (config nvs_warp, model.warp);
+    warp_cameras: the source cameras the warp uses in training, the data's ("data") or the model's own
+    predictions ("predicted")."""
 
     kind: str = "nvs"
     config: str = "tiny"
     init: str = ""
     freeze_aggregator: bool = False
     enable_track: bool = False
+    warp: bool = False
+    warp_cameras: str = "data"
 
 
 @dataclass
@@ -101,6 +106,10 @@ class TrainConfig:
             problems.append(f"device={self.device!r}: use auto, cpu or cuda")
         if self.model.kind not in ("nvs", "vggt"):
             problems.append(f"model.kind={self.model.kind!r}: use nvs or vggt")
+        if self.model.warp_cameras not in ("data", "predicted"):
+            problems.append(f"model.warp_cameras={self.model.warp_cameras!r}: use data or predicted")
+        if self.model.warp and self.model.kind != "nvs":
+            problems.append("model.warp needs model.kind=nvs")
         if self.data.source_views < 1 or self.data.target_views < 0:
             problems.append("data.source_views must be >= 1 and data.target_views >= 0")
         if self.model.kind == "nvs" and self.data.target_views < 1:

@@ -1,7 +1,8 @@
 """Evaluation of novel views on held-out scenes: PSNR / SSIM to ground truth, consistency with the teacher, TSED.
 
 One table, three methods: the model's generated views, the teacher render alone (the reprojection of the
-geometry), and the nearest source view warped by its depth. Columns:
+geometry), and the nearest source view warped by its depth; for a model that blends warped source pixels
+(config nvs_warp) a fourth row, generator_only, scores its generated colour before the blend. Columns:
 - psnr, ssim: against the true target image, whole image.
 - consistency_psnr: against the teacher render on its valid (visible) pixels.
 - tsed: the fraction of neighbouring views along a camera path that are epipolar-consistent: SIFT matches
@@ -21,7 +22,7 @@ from torch import Tensor
 from . import metrics
 from .errors import DistillError
 
-METHODS = ("model", "teacher", "nearest_warp")
+METHODS = ("model", "generator_only", "teacher", "nearest_warp")
 
 
 @dataclass
@@ -44,8 +45,8 @@ class EvalTable:
     def markdown(self) -> str:
         cols = ("psnr", "ssim", "consistency_psnr", "tsed")
         lines = ["| method | PSNR (dB) | SSIM | consistency PSNR (dB, visible) | TSED |", "|---|---|---|---|---|"]
-        for m in METHODS:
-            r = self.rows.get(m, {})
+        for m in (m for m in METHODS if m in self.rows):
+            r = self.rows[m]
             cells = [("-" if c not in r or not math.isfinite(r[c]) else
                       f"{r[c]:.3f}" if c in ("ssim", "tsed") else f"{r[c]:.2f}") for c in cols]
             lines.append(f"| {m} | " + " | ".join(cells) + " |")
@@ -150,7 +151,6 @@ def evaluate(model, data_path, settings: EvalSettings | None = None, device: str
     """Evaluate `model` (a model.nvs.VGGTNVS) on every scene under `data_path` (distill render-dataset output)."""
     from tqdm import tqdm
 
-    from model import plucker_rays
     from model.nvs import interpolate_cameras
 
     from .teacher import ReprojectionTeacher
@@ -174,10 +174,14 @@ def evaluate(model, data_path, settings: EvalSettings | None = None, device: str
         pE, pK = interpolate_cameras(batch["cam_from_world"][0].cpu(), batch["K"][0].cpu(), st.path_steps)
         tK = torch.cat([batch["target_K"][0].cpu(), pK])
         tE = torch.cat([batch["target_cam_from_world"][0].cpu(), pE])
-        rays = plucker_rays(tK, tE, H, W)[None].to(device)
-        out = model(batch["images"], rays)
+        # the model's warp (nvs_warp) uses the known source cameras with oracle geometry, else its own
+        known = (batch["K"], batch["cam_from_world"]) if st.geometry == "oracle" else None
+        out = model(batch["images"], target_cameras=(tK[None].to(device), tE[None].to(device)), source_cameras=known)
         T = st.target_views
         gen = out["rgb"][0].float().cpu()                                  # [T + P, 3, H, W]
+        methods = [("model", gen)]
+        if "rgb_generated" in out:
+            methods.append(("generator_only", out["rgb_generated"][0].float().cpu()))
         full = dict(batch, target_K=tK[None].to(device), target_cam_from_world=tE[None].to(device),
                     target_images=torch.zeros(1, len(tK), 3, H, W, device=device))
         teach = teacher(full, out)
@@ -185,7 +189,7 @@ def evaluate(model, data_path, settings: EvalSettings | None = None, device: str
         warp = _nearest_warp(batch, out, tK, tE, st.geometry)
         gt = batch["target_images"][0].float().cpu()
         scene_row = {"scene": scene.name}
-        for name, imgs in (("model", gen), ("teacher", t_rgb), ("nearest_warp", warp)):
+        for name, imgs in methods + [("teacher", t_rgb), ("nearest_warp", warp)]:
             r = {"psnr": psnr(imgs[:T], gt), "ssim": ssim(imgs[:T], gt),
                  "consistency_psnr": psnr(imgs[:T], t_rgb[:T], t_valid[:T]) if name != "teacher" else float("nan"),
                  "tsed": tsed(imgs[T:], tK[T:], tE[T:], st.tsed_min_matches, st.tsed_max_sed_px)}
@@ -194,5 +198,5 @@ def evaluate(model, data_path, settings: EvalSettings | None = None, device: str
                 if math.isfinite(v):
                     sums[name].setdefault(k, []).append(v)
         table.per_scene.append(scene_row)
-    table.rows = {m: {k: float(np.mean(v)) for k, v in d.items()} for m, d in sums.items()}
+    table.rows = {m: {k: float(np.mean(v)) for k, v in d.items()} for m, d in sums.items() if d}
     return table

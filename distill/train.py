@@ -169,8 +169,9 @@ def build_model(cfg: TrainConfig) -> nn.Module:
 
     cls = VGGTNVS if cfg.model.kind == "nvs" else VGGT
     try:
+        extra = {"nvs_warp": True} if cfg.model.warp else {}
         model = cls(cfg.model.config, enable_track=cfg.model.enable_track,
-                    gradient_checkpointing=cfg.gradient_checkpointing)
+                    gradient_checkpointing=cfg.gradient_checkpointing, **extra)
     except ValueError as exc:
         raise ConfigError(f"model.config={cfg.model.config!r}: {exc}") from None
     if cfg.model.init:
@@ -207,7 +208,7 @@ def _geometry_terms(out: dict, batch: dict, lc: LossConfig) -> dict[str, Tensor]
 def make_objective(cfg: TrainConfig, teacher: Teacher | None = None) -> Objective:
     """The training objective for cfg.model.kind: nvs = photometric + target depth (+ consistency and teacher
     depth with a `teacher`) (+ VGGT terms), vggt = VGGT terms on the source views. Generic over the model: it
-    only calls model(images[, rays]).
+    only calls model(images[, target_cameras=..., source_cameras=...]).
 
     teacher(batch, out) -> {"rgb": [B, T, 3, H, W], "valid": [B, T, H, W] bool, "depth": [B, T, H, W] (optional)}
     is the teacher render of each target camera (e.g. distill.teacher from the predicted geometry), in the
@@ -221,7 +222,7 @@ def make_objective(cfg: TrainConfig, teacher: Teacher | None = None) -> Objectiv
     # the heads the terms read (VGGTNVS computes only these; VGGT computes all); a teacher may read any
     heads = {"rgb"} | {name for name, w in (("camera", lc.camera), ("point", lc.points),
                                             ("depth", lc.depth or lc.target_depth or lc.teacher_depth)) if w}
-    if teacher is not None:
+    if teacher is not None and getattr(teacher, "geometry", None) != "oracle":  # an oracle teacher reads no output
         heads |= {"camera", "depth", "point"}
     if cfg.model.kind == "vggt" and not (lc.camera or lc.depth or lc.points):
         raise ConfigError("model.kind=vggt: loss.camera, loss.depth and loss.points are all 0; set one above 0")
@@ -236,9 +237,9 @@ def make_objective(cfg: TrainConfig, teacher: Teacher | None = None) -> Objectiv
         h, w = batch["images"].shape[-2:]
         with amp():
             if cfg.model.kind == "nvs":
-                from model.nvs import target_rays
-                out = model(batch["images"], target_rays(batch["target_K"], batch["target_cam_from_world"], h, w),
-                            heads=heads)
+                known = (batch["K"], batch["cam_from_world"]) if cfg.model.warp_cameras == "data" else None
+                out = model(batch["images"], target_cameras=(batch["target_K"], batch["target_cam_from_world"]),
+                            source_cameras=known, heads=heads)
             else:
                 out = model(batch["images"])
         terms = _geometry_terms(out, batch, lc)

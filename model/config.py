@@ -53,6 +53,10 @@ class VGGTConfig:
     enable_track: bool = True
     # training: recompute aggregator blocks in backward instead of storing their activations
     gradient_checkpointing: bool = True
+    # VGGTNVS only (VGGT ignores them): blend the source pixels its own target depth points at with the
+    # generated colour (model.warp); the tolerance of the source-depth visibility test, relative to depth
+    nvs_warp: bool = False
+    nvs_warp_tolerance: float = 0.05
 
     def __post_init__(self) -> None:
         problems = []
@@ -69,6 +73,8 @@ class VGGTConfig:
             problems.append(f"dpt_layers={self.dpt_layers} must index aggregator layers 0..{self.depth - 1}")
         if self.tracker_depth < 1 or self.track_hidden % self.tracker_num_heads:
             problems.append("tracker_depth must be >= 1 and tracker_num_heads must divide track_hidden")
+        if self.nvs_warp_tolerance <= 0:
+            problems.append(f"nvs_warp_tolerance={self.nvs_warp_tolerance} must be > 0")
         if self.dpt_chunk_frames < 1:
             problems.append(f"dpt_chunk_frames={self.dpt_chunk_frames} must be >= 1")
         if problems:

@@ -9,13 +9,16 @@ import torch
 from torch import Tensor, nn
 
 from .aggregator import IMAGE_MEAN, IMAGE_STD
-from .cameras import _quat_to_rotation, _rotation_to_quat, plucker_rays
+from .cameras import _quat_to_rotation, _rotation_to_quat, decode_pose, plucker_rays
 from .config import VGGTConfig
 from .dpt_head import DPTHead
 from .vggt import VGGT
+from .warp import FEATURES as WARP_FEATURES
+from .warp import warp_sources
 from .weights import WeightsError, compare_state_dict, find_weights, read_state_dict
 
 NEW_PREFIX = "nvs."  # every parameter VGGT lacks lives under this prefix
+BLEND_PREFIXES = ("nvs.blend.", "nvs.blend_generated.")  # the nvs_warp blend network
 HEADS = ("camera", "depth", "point", "track", "rgb")  # what `VGGTNVS.forward(heads=...)` can compute
 
 
@@ -111,10 +114,20 @@ class VGGTNVS(VGGT):
     are exactly VGGT's. An RGB head (`nvs.rgb_head`: a DPT feature head, then `nvs.rgb_out`: conv, ReLU, conv,
     sigmoid) reads the target frames; the shared depth head gives their depth and confidence.
 
+    With `config.nvs_warp` the model also shows what its own geometry says each target pixel sees: the target
+    depth it predicts lifts every pixel into the scene, `model.warp` samples each source image where that point
+    lands (with a visibility test against the source depth it predicts), and a small per-pixel blend network
+    (`nvs.blend` per source, shared over sources, and `nvs.blend_generated`) weighs the source samples
+    against the generated colour (softmax). Where no source sees the point the generated colour is all there
+    is. The warp needs the target cameras as matrices (`target_cameras`) and uses the predicted source
+    cameras unless `source_cameras` are given; gradients reach the depth head through the sample positions.
+
     Weights: `load_state_dict` takes a VGGT state dict of the same config (every VGGT key strictly into the
     shared part; the `nvs.*` parameters keep their initialisation and are reported as missing keys) or a full
-    VGGTNVS state dict (strict). New parameters are initialised as: ray_embed and the RGB head with PyTorch's
-    default (Kaiming-uniform) init, the token offsets with zeros.
+    VGGTNVS state dict (strict; one saved without `nvs_warp` loads into an `nvs_warp` model, whose blend
+    network keeps its initialisation). New parameters are initialised as: ray_embed and the RGB head with PyTorch's
+    default (Kaiming-uniform) init, the token offsets with zeros, the blend network's last layers with zeros
+    (every usable candidate weighs the same at first).
     """
 
     def __init__(self, config: VGGTConfig | str | None = None, **overrides) -> None:
@@ -129,6 +142,15 @@ class VGGTNVS(VGGT):
                                     chunk_frames=c.dpt_chunk_frames, feature_only=True)
         f = c.dpt_features
         self.nvs.rgb_out = nn.Sequential(nn.Conv2d(f, f // 2, 3, padding=1), nn.ReLU(), nn.Conv2d(f // 2, 3, 1))
+        if c.nvs_warp:
+            if not (c.enable_depth and c.enable_camera):
+                raise ValueError("nvs_warp needs the depth and camera heads (enable_depth, enable_camera)")
+            self.nvs.blend = nn.Sequential(nn.Conv2d(f + WARP_FEATURES, f // 2, 3, padding=1), nn.ReLU(),
+                                           nn.Conv2d(f // 2, 1, 1))
+            self.nvs.blend_generated = nn.Conv2d(f, 1, 3, padding=1)
+            for layer in (self.nvs.blend[-1], self.nvs.blend_generated):
+                nn.init.zeros_(layer.weight)
+                nn.init.zeros_(layer.bias)
 
     # ------------------------------------------------------------------ weights
 
@@ -167,6 +189,8 @@ class VGGTNVS(VGGT):
         if strict:
             if not any(str(k).startswith(NEW_PREFIX) for k in state_dict):
                 expected = {k: v for k, v in expected.items() if not k.startswith(NEW_PREFIX)}
+            elif not any(str(k).startswith(BLEND_PREFIXES) for k in state_dict):
+                expected = {k: v for k, v in expected.items() if not k.startswith(BLEND_PREFIXES)}
             problem = compare_state_dict(state_dict, expected)
             if problem:
                 raise WeightsError(f"state dict fits neither VGGT nor VGGTNVS of this config: {problem}")
@@ -206,6 +230,45 @@ class VGGTNVS(VGGT):
         rope = agg._rope_tables(h // agg.patch_size, w // agg.patch_size, images.device)
         return agg.alternate(tokens, rope, keep, store_dtype)
 
+    @staticmethod
+    def _check_cameras(name: str, images: Tensor, cameras, count: int | None = None):
+        if cameras is None:
+            return None
+        if not (isinstance(cameras, (tuple, list)) and len(cameras) == 2):
+            raise ValueError(f"{name} must be a pair (K [B, N, 3, 3], cam_from_world [B, N, 3, 4])")
+        K, E = cameras
+        if K.dim() == 3:
+            K, E = K[None], E[None]
+        b = images.shape[0]
+        n = K.shape[1] if K.dim() == 4 else -1
+        if tuple(K.shape) != (b, n, 3, 3) or tuple(E.shape) != (b, n, 3, 4) or (count is not None and n != count):
+            want = "N" if count is None else str(count)
+            raise ValueError(f"{name} must be (K [B={b}, {want}, 3, 3], cam_from_world [B={b}, {want}, 3, 4]), "
+                             f"got {list(K.shape)} and {list(E.shape)}")
+        return K.float(), E.float()
+
+    def _blend(self, out: dict, feats: Tensor, images: Tensor, target_cameras, source_cameras) -> None:
+        """Blend the generated colour out["rgb"] with the source pixels the predicted target depth points at."""
+        h, w = images.shape[-2:]
+        if source_cameras is None:
+            E, K = decode_pose(out["pose_enc"].float(), (h, w))
+        else:
+            K, E = source_cameras
+        tK, tE = target_cameras
+        res = warp_sources(images, K, E, tK, tE, out["target_depth"][..., 0].float(),
+                           out["depth"][..., 0].float(), self.config.nvs_warp_tolerance)
+        b, t, s = res.colour.shape[:3]
+        x = res.features()                                                   # [B, T, S, 5, H, W]
+        f = feats[:, :, None].expand(-1, -1, s, -1, -1, -1)
+        src_logit = self.nvs.blend(torch.cat((f, x), dim=3).flatten(0, 2)).reshape(b, t, s, h, w)
+        src_logit = src_logit.masked_fill(~res.usable, float("-inf"))
+        gen_logit = self.nvs.blend_generated(feats.flatten(0, 1)).reshape(b, t, 1, h, w)
+        weights = torch.softmax(torch.cat((gen_logit, src_logit), dim=2), dim=2)  # generated is always finite
+        colours = torch.cat((out["rgb"][:, :, None], res.colour), dim=2)    # [B, T, 1 + S, 3, H, W]
+        out["rgb_generated"] = out["rgb"]
+        out["rgb"] = (weights[:, :, :, None] * colours).sum(2)
+        out["source_weight"] = 1.0 - weights[:, :, 0]
+
     def _check_rays(self, images: Tensor, rays: Tensor | None) -> Tensor | None:
         if rays is None:
             return None
@@ -218,13 +281,20 @@ class VGGTNVS(VGGT):
         return rays if rays.shape[1] else None
 
     def forward(self, images: Tensor, target_rays: Tensor | None = None, query_points: Tensor | None = None,
-                heads: Collection[str] | None = None) -> dict:
-        """images [S, 3, H, W] or [B, S, 3, H, W] in [0, 1]; target_rays [B, T, 6, H, W] (see `target_rays`).
+                heads: Collection[str] | None = None, target_cameras: tuple[Tensor, Tensor] | None = None,
+                source_cameras: tuple[Tensor, Tensor] | None = None) -> dict:
+        """images [S, 3, H, W] or [B, S, 3, H, W] in [0, 1]; target_rays [B, T, 6, H, W] (see `target_rays`), or
+        target_cameras = (K [B, T, 3, 3], cam_from_world [B, T, 3, 4]) relative to the first source camera at
+        VGGT's scale, from which the rays are built (with `config.nvs_warp` the cameras are required);
+        source_cameras = (K [B, S, 3, 3], cam_from_world [B, S, 3, 4]) in the same frame, for the warp only
+        (None: the model's own predicted cameras).
 
         Returns VGGT's outputs for the source frames (pose_enc [B, S, 9], pose_enc_list, depth [B, S, H, W, 1],
         depth_conf, world_points, world_points_conf, tracks with query_points) and, with targets,
         - rgb [B, T, 3, H, W] in (0, 1) (channels-first, as model tensors are),
-        - target_depth [B, T, H, W, 1] and target_depth_conf [B, T, H, W] in the target cameras' frames.
+        - target_depth [B, T, H, W, 1] and target_depth_conf [B, T, H, W] in the target cameras' frames,
+        - with `config.nvs_warp`: rgb_generated [B, T, 3, H, W] (the generated colour alone) and source_weight
+          [B, T, H, W] (the share of rgb taken from the warped sources).
         Differentiable with respect to images, target_rays and all trainable parameters. Heads run in fp32;
         on CUDA the aggregator runs in bf16 autocast, as VGGT.
 
@@ -235,8 +305,21 @@ class VGGTNVS(VGGT):
         if not heads <= set(HEADS):
             raise ValueError(f"heads={sorted(heads)}: choose from {HEADS}")
         images, query_points = self._check_inputs(images, query_points)
-        rays = self._check_rays(images, target_rays)
         c = self.config
+        target_cameras = self._check_cameras("target_cameras", images, target_cameras)
+        source_cameras = self._check_cameras("source_cameras", images, source_cameras, images.shape[1])
+        if target_rays is None and target_cameras is not None:
+            target_rays = plucker_rays(target_cameras[0], target_cameras[1], *images.shape[-2:])
+        rays = self._check_rays(images, target_rays)
+        warp = c.nvs_warp and rays is not None and "rgb" in heads
+        if warp:
+            if target_cameras is None:
+                raise ValueError("this VGGTNVS blends warped source pixels (config nvs_warp): pass "
+                                 "target_cameras=(K, cam_from_world) instead of (or with) target_rays")
+            if target_cameras[0].shape[1] != rays.shape[1]:
+                raise ValueError(f"target_cameras has {target_cameras[0].shape[1]} cameras, target_rays "
+                                 f"{rays.shape[1]}")
+            heads |= {"depth"} | (set() if source_cameras is not None else {"camera"})
         s = images.shape[1]
         keep = {c.depth - 1} | set(c.dpt_layers)
         if images.device.type == "cuda" and self.cuda_autocast:
@@ -275,6 +358,8 @@ class VGGTNVS(VGGT):
                     b, t = feats.shape[:2]
                     logits = self.nvs.rgb_out(feats.flatten(0, 1))
                     out["rgb"] = torch.sigmoid(logits).reshape(b, t, 3, *logits.shape[-2:])
+                    if warp:
+                        self._blend(out, feats, images32, target_cameras, source_cameras)
         if not self.training:
             out["images"] = images
         return out

@@ -40,7 +40,7 @@ from distill import losses
 from distill.data import make_scene
 from distill.teacher import ReprojectionTeacher
 from distill.train import Scene as TrainScene, ViewSampler, collate, make_sample
-from model.nvs import VGGTNVS, target_rays
+from model.nvs import VGGTNVS
 from renderers import GLRenderer
 
 SEED = 0
@@ -83,8 +83,8 @@ else:
     for step in range(STEPS):
         (i, views), = sampler.draw(1)
         b = collate([make_sample(train_scene, views, source_views=2)], torch.device("cpu"))
-        h, w = b["images"].shape[-2:]
-        out = model(b["images"], target_rays(b["target_K"], b["target_cam_from_world"], h, w), heads={"rgb"})
+        out = model(b["images"], target_cameras=(b["target_K"], b["target_cam_from_world"]),
+                    source_cameras=(b["K"], b["cam_from_world"]), heads={"rgb"})
         loss = losses.photometric(out["rgb"].flatten(0, 1), b["target_images"].flatten(0, 1), 1.0, 5)
         opt.zero_grad()
         loss.backward()
@@ -99,7 +99,8 @@ model.eval()
 # %%
 h, w = batch["images"].shape[-2:]
 with torch.no_grad():
-    out = model(batch["images"], target_rays(batch["target_K"], batch["target_cam_from_world"], h, w))
+    out = model(batch["images"], target_cameras=(batch["target_K"], batch["target_cam_from_world"]),
+                source_cameras=(batch["K"], batch["cam_from_world"]))
     ref = ReprojectionTeacher("oracle")(batch, out)
 gen = out["rgb"][0, 0].permute(1, 2, 0)                 # [H, W, 3]
 gt = batch["target_images"][0, 0].permute(1, 2, 0)      # [H, W, 3]

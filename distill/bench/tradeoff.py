@@ -337,21 +337,21 @@ def sweep_bake(st: TradeoffSettings, bar=None) -> list[dict]:
 
 
 def sweep_model(st: TradeoffSettings, bar=None) -> list[dict]:
-    from model.nvs import VGGTNVS, target_rays
+    from model.nvs import VGGTNVS
     from renderers import Camera
 
     rows = []
     n, s = st.model_size, st.model_frames
     cams = Camera.orbit(s + 1, 3.0, width=n, height=n)
     E = cams.cam_from_world @ torch.linalg.inv(torch.cat([cams.cam_from_world[:1], torch.tensor([[[0.0, 0, 0, 1]]])], 1))
-    rays = target_rays(cams.K[None, s:], E[None, s:], n, n)                     # [1, 1, 6, n, n]
+    target = (cams.K[None, s:], E[None, s:])                                     # one target camera
     g = torch.Generator().manual_seed(st.seed)
     images = torch.rand(1, s, 3, n, n, generator=g)
     for name in st.models:
         torch.manual_seed(st.seed)
         model = VGGTNVS(name).eval()
         with torch.no_grad():
-            _, t = _best_time(lambda: model(images, rays, heads={"rgb", "depth"}), st.repeats)
+            _, t = _best_time(lambda: model(images, target_cameras=target, heads={"rgb", "depth"}), st.repeats)
         params = sum(p.numel() for p in model.parameters())
         rows.append(_row(axis="model", scene="random", setting=f"{name} S={s}+1", renderer="model", model=name,
                          size=n, time_s=t, note=f"{params / 1e6:.2f} M parameters, random weights: time only"))

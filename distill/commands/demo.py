@@ -130,7 +130,8 @@ def run(args: argparse.Namespace) -> int:
         src = truth_src
         if generate and is_nvs:  # the generative head at the true canonical cameras
             images = rgb.permute(0, 3, 1, 2).contiguous()
-            generated = lambda: generate_views(model, images.to(device), path)  # noqa: E731
+            generated = lambda: generate_views(model, images.to(device), path,  # noqa: E731
+                                               source_cameras=truth_src.cameras)
     k = s["truth"]
     idx = sorted({round(i * (s["frames"] - 1) / max(k - 1, 1)) for i in range(k)})
     with progress.stage(f"rendering ground truth at {len(idx)} novel cameras"):

@@ -284,17 +284,18 @@ def check_prediction(out: dict, weights: Path) -> None:
 
 
 @torch.inference_mode()
-def generate_views(model, images: torch.Tensor, path, chunk: int = 8) -> torch.Tensor:
-    """VGGTNVS novel views: images [S, 3, H, W], path: T target cameras (first-camera frame) -> [T, H, W, 3]."""
-    from model.nvs import target_rays
-
+def generate_views(model, images: torch.Tensor, path, chunk: int = 8, source_cameras=None) -> torch.Tensor:
+    """VGGTNVS novel views: images [S, 3, H, W], path: T target cameras (first-camera frame) -> [T, H, W, 3].
+    source_cameras: a renderers.Camera of the S sources in the same frame when they are known (a model with
+    nvs_warp then warps by them); None: the model's own predicted cameras."""
     dev = images.device
-    H, W = images.shape[-2:]
+    src = None if source_cameras is None else (source_cameras.K.to(dev)[None].float(),
+                                               source_cameras.cam_from_world.to(dev)[None].float())
     out = []
     for a in range(0, len(path), chunk):
         K = path.K[a:a + chunk].to(dev)[None].float()
         E = path.cam_from_world[a:a + chunk].to(dev)[None].float()
-        rgb = model(images[None], target_rays=target_rays(K, E, H, W), heads={"rgb"})["rgb"][0]
+        rgb = model(images[None], target_cameras=(K, E), source_cameras=src, heads={"rgb"})["rgb"][0]
         out.append(rgb.float().cpu().permute(0, 2, 3, 1))
     return torch.cat(out)
 

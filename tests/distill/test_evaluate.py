@@ -65,3 +65,21 @@ def test_eval_table_end_to_end(tmp_path):
     # far better than an untrained generator does
     assert oracle.rows["nearest_warp"]["consistency_psnr"] > 20.0, oracle.rows
     assert oracle.rows["nearest_warp"]["consistency_psnr"] > oracle.rows["model"]["consistency_psnr"] + 5
+
+
+def test_eval_table_scores_a_warp_model_before_and_after_its_blend(tmp_path):
+    from model.nvs import VGGTNVS
+
+    proc = make_scene(6)
+    cams = proc.orbit(5, 56, 56)
+    res = GLRenderer().render(proc.scene, cams)
+    write_scene_dataset(tmp_path / "scene_a", res.rgb, cams, res.depth, res.mask)
+    torch.manual_seed(0)
+    model = VGGTNVS("tiny", nvs_warp=True)
+    for geometry in ("oracle", "predicted"):
+        table = evaluate(model, tmp_path, EvalSettings(source_views=2, target_views=2, path_steps=2,
+                                                       geometry=geometry), progress=False)
+        assert set(table.rows) == {"model", "generator_only", "teacher", "nearest_warp"}
+        assert table.markdown().count("\n") == 5
+        if geometry == "oracle":  # known cameras: sources land in the targets and the blend uses them
+            assert table.rows["model"]["psnr"] != table.rows["generator_only"]["psnr"]

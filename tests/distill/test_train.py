@@ -322,3 +322,28 @@ def test_config_wires_the_reprojection_teacher(tmp_path):
     with pytest.raises(ConfigError, match="teacher_geometry"):
         train(_cfg(data, tmp_path / "bad", **{"loss.consistency": 0.5, "loss.teacher_geometry": "magic"}),
               progress=False)
+
+
+def test_warp_training_updates_the_blend_and_saves_a_warp_model(data, tmp_path):
+    """model.warp: the model blends warped source pixels (by the data's cameras), its blend network trains, and
+    the saved weights load back as an nvs_warp model whose outputs match the trained one."""
+    from model.nvs import VGGTNVS
+    from distill.train import build_model, collate, make_sample
+
+    cfg = _cfg(data, tmp_path / "w", **{"model.warp": True, "loss.target_depth": 0.1, "steps": 3})
+    torch.manual_seed(cfg.seed)
+    start = build_model(cfg).nvs.blend[0].weight.detach().clone()
+    record = train(cfg, progress=False)
+    assert math.isfinite(record["loss"])
+    model = VGGTNVS.from_pretrained(tmp_path / "w" / "model")
+    assert model.config.nvs_warp
+    assert not torch.allclose(model.nvs.blend[0].weight, start)
+    scene = load_scenes(data, 14)[0]
+    b = collate([make_sample(scene, [0, 1, 2], 2)], torch.device("cpu"))
+    with torch.no_grad():
+        out = model(b["images"], target_cameras=(b["target_K"], b["target_cam_from_world"]),
+                    source_cameras=(b["K"], b["cam_from_world"]))
+    assert out["rgb"].shape == (1, 1, 3, 28, 28) and torch.isfinite(out["rgb"]).all()
+    assert 0 < float(out["source_weight"].mean()) < 1
+    with pytest.raises(ConfigError, match="warp"):
+        _cfg(data, tmp_path / "v", **{"model.warp_cameras": "given"}).validate()
