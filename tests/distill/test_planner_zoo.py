@@ -1,6 +1,5 @@
 """The effect planner on the zoo: the plan matches a full reference, and every kept effect earns its place."""
 import pytest
-import torch
 
 from distill.bench.zoo import dropped
 from distill.data.zoo import ZOO, zoo_scene

@@ -164,7 +164,6 @@ def test_sphere_depth_mask_normal():
     o, d = o[0].double(), dirs[0].double()
     b = (d * o).sum(-1)
     disc = b ** 2 - (o @ o - r * r)
-    hit = disc > 0
     t = -b - disc.clamp_min(0).sqrt()
     fwd = cam.cam_from_world[0, 2, :3].double()
     z = t * (d @ fwd)
