@@ -57,6 +57,8 @@ class VGGTConfig:
     # generated colour (model.warp); the tolerance of the source-depth visibility test, relative to depth
     nvs_warp: bool = False
     nvs_warp_tolerance: float = 0.05
+    # the depth-scale search before warping (model.warp.fit_depth_scale): +-span in log scale, 0 = off
+    nvs_warp_scale_span: float = 0.2
 
     def __post_init__(self) -> None:
         problems = []
@@ -73,6 +75,8 @@ class VGGTConfig:
             problems.append(f"dpt_layers={self.dpt_layers} must index aggregator layers 0..{self.depth - 1}")
         if self.tracker_depth < 1 or self.track_hidden % self.tracker_num_heads:
             problems.append("tracker_depth must be >= 1 and tracker_num_heads must divide track_hidden")
+        if self.nvs_warp_scale_span < 0:
+            problems.append(f"nvs_warp_scale_span={self.nvs_warp_scale_span} must be >= 0")
         if self.nvs_warp_tolerance <= 0:
             problems.append(f"nvs_warp_tolerance={self.nvs_warp_tolerance} must be > 0")
         if self.dpt_chunk_frames < 1:

@@ -14,7 +14,7 @@ from .config import VGGTConfig
 from .dpt_head import DPTHead
 from .vggt import VGGT
 from .warp import FEATURES as WARP_FEATURES
-from .warp import warp_sources
+from .warp import fit_depth_scale, warp_sources
 from .weights import WeightsError, compare_state_dict, find_weights, read_state_dict
 
 NEW_PREFIX = "nvs."  # every parameter VGGT lacks lives under this prefix
@@ -121,6 +121,9 @@ class VGGTNVS(VGGT):
     against the generated colour (softmax). Where no source sees the point the generated colour is all there
     is. The warp needs the target cameras as matrices (`target_cameras`) and uses the predicted source
     cameras unless `source_cameras` are given; gradients reach the depth head through the sample positions.
+    Before warping, the predicted depths are scaled by the one factor per sample that makes the sources agree
+    best (`model.warp.fit_depth_scale`, +-`nvs_warp_scale_span`): the depth head's estimate of VGGT's scale
+    normalisation is the largest error of a small model, and cameras given from data are at the data's scale.
 
     Weights: `load_state_dict` takes a VGGT state dict of the same config (every VGGT key strictly into the
     shared part; the `nvs.*` parameters keep their initialisation and are reported as missing keys) or a full
@@ -255,8 +258,14 @@ class VGGTNVS(VGGT):
         else:
             K, E = source_cameras
         tK, tE = target_cameras
-        res = warp_sources(images, K, E, tK, tE, out["target_depth"][..., 0].float(),
-                           out["depth"][..., 0].float(), self.config.nvs_warp_tolerance)
+        c = self.config
+        depth, src_depth = out["target_depth"][..., 0].float(), out["depth"][..., 0].float()
+        if c.nvs_warp_scale_span > 0:
+            scale = fit_depth_scale(images, K, E, tK, tE, depth.detach(), src_depth.detach(),
+                                    span=c.nvs_warp_scale_span, tolerance=c.nvs_warp_tolerance)
+            depth, src_depth = depth * scale[:, None, None, None], src_depth * scale[:, None, None, None]
+            out["warp_depth_scale"] = scale
+        res = warp_sources(images, K, E, tK, tE, depth, src_depth, c.nvs_warp_tolerance)
         b, t, s = res.colour.shape[:3]
         x = res.features()                                                   # [B, T, S, 5, H, W]
         f = feats[:, :, None].expand(-1, -1, s, -1, -1, -1)
@@ -293,8 +302,9 @@ class VGGTNVS(VGGT):
         depth_conf, world_points, world_points_conf, tracks with query_points) and, with targets,
         - rgb [B, T, 3, H, W] in (0, 1) (channels-first, as model tensors are),
         - target_depth [B, T, H, W, 1] and target_depth_conf [B, T, H, W] in the target cameras' frames,
-        - with `config.nvs_warp`: rgb_generated [B, T, 3, H, W] (the generated colour alone) and source_weight
-          [B, T, H, W] (the share of rgb taken from the warped sources).
+        - with `config.nvs_warp`: rgb_generated [B, T, 3, H, W] (the generated colour alone), source_weight
+          [B, T, H, W] (the share of rgb taken from the warped sources) and, with the scale search on,
+          warp_depth_scale [B] (the factor applied to the predicted depths before warping).
         Differentiable with respect to images, target_rays and all trainable parameters. Heads run in fp32;
         on CUDA the aggregator runs in bf16 autocast, as VGGT.
 

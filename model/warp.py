@@ -20,7 +20,7 @@ from torch import Tensor
 
 from .cameras import _unit_rays_cam
 
-FEATURES = 5  # per source: colour (3), usable (1), depth agreement (1); see WarpResult.features
+FEATURES = 6  # per source: colour (3), usable (1), depth agreement (1), deviation (1); see WarpResult.features
 
 
 @dataclass(frozen=True)
@@ -35,9 +35,13 @@ class WarpResult:
     agreement: Tensor
 
     def features(self) -> Tensor:
-        """[B, T, S, FEATURES, H, W]: colour (0 where unusable), usable, agreement."""
+        """[B, T, S, FEATURES, H, W]: colour (0 where unusable), usable, agreement, and the source's deviation
+        from the consensus (the mean colour of the sources that see the point, `disagreement`; 0 where fewer
+        than two do), summed over channels."""
         u = self.usable.to(self.colour.dtype)[:, :, :, None]
-        return torch.cat((self.colour * u, u, self.agreement[:, :, :, None] * u), dim=3)
+        _, mean, n = _consensus(self)
+        dev = (self.colour - mean[:, :, None]).abs().sum(3, keepdim=True) * (n >= 2)[:, :, None, None]
+        return torch.cat((self.colour * u, u, self.agreement[:, :, :, None] * u, dev * u), dim=3)
 
 
 def warp_sources(images: Tensor, K: Tensor, cam_from_world: Tensor, target_K: Tensor,
@@ -90,3 +94,57 @@ def warp_sources(images: Tensor, K: Tensor, cam_from_world: Tensor, target_K: Te
         agreement = torch.tanh((zs - z) / (tolerance * safe_z.abs()))
         agreement = torch.where(usable, agreement, torch.zeros_like(agreement))
     return WarpResult(colour, usable, agreement)
+
+
+def _consensus(res: WarpResult) -> tuple[Tensor, Tensor, Tensor]:
+    """vis [B, T, S, H, W] (usable and agreement > -0.5: the source sees the point), the mean colour of those
+    sources [B, T, 3, H, W] and their number [B, T, H, W]."""
+    vis = (res.usable & (res.agreement > -0.5)).to(res.colour.dtype)
+    n = vis.sum(2)
+    return vis, (res.colour * vis[:, :, :, None]).sum(2) / n[:, :, None].clamp_min(1), n
+
+
+def disagreement(res: WarpResult) -> tuple[Tensor, Tensor]:
+    """How much the sources disagree about each target pixel: the mean absolute deviation (summed over colour
+    channels) of the colours of the sources that see it (usable, agreement > -0.5) from their mean, and the
+    number of such sources: ([B, T, H, W], [B, T, H, W])."""
+    vis, mean, n = _consensus(res)
+    dev = (res.colour - mean[:, :, None]).abs().sum(3) * vis
+    return dev.sum(2) / n.clamp_min(1), n
+
+
+@torch.no_grad()
+def fit_depth_scale(images: Tensor, K: Tensor, cam_from_world: Tensor, target_K: Tensor,
+                    target_cam_from_world: Tensor, target_depth: Tensor, source_depth: Tensor | None = None,
+                    span: float = 0.2, steps: int = 17, refine: int = 9, tolerance: float = 0.05) -> Tensor:
+    """The factor s [B] by which to scale the predicted depths (target and source alike) so that the sources
+    agree best about the target pixels: argmin over s of the mean `disagreement` over the pixels two or more
+    sources see, searched over `steps` factors spaced evenly in log between exp(-span) and exp(span), then over
+    `refine` factors across one step around the best. A depth map whose scale disagrees with the cameras'
+    (VGGT's normalisation estimated from the images, against cameras given in the data's) misplaces every
+    sample; one factor per sample is robust where per-pixel photo-consistency is not (textureless sky,
+    periodic textures). Not differentiable (a search); the caller applies s as a constant."""
+    if span <= 0 or steps < 2 or refine < 0:
+        raise ValueError(f"fit_depth_scale: need span > 0, steps >= 2, refine >= 0; got {span}, {steps}, {refine}")
+    b = images.shape[0]
+
+    def cost(log_s: Tensor) -> Tensor:                                   # [B] -> [B]
+        s = log_s.exp()
+        res = warp_sources(images, K, cam_from_world, target_K, target_cam_from_world,
+                           target_depth * s[:, None, None, None],
+                           None if source_depth is None else source_depth * s[:, None, None, None], tolerance)
+        dev, n = disagreement(res)
+        seen = (n >= 2).to(dev.dtype)
+        return torch.where(seen.sum((1, 2, 3)) > 0, (dev * seen).sum((1, 2, 3)) / seen.sum((1, 2, 3)).clamp_min(1),
+                           torch.full_like(s, float("inf")))
+
+    grid = torch.linspace(-span, span, steps, device=images.device)
+    costs = torch.stack([cost(g.expand(b)) for g in grid])               # [steps, B]
+    best = grid[costs.argmin(0)]
+    if refine:
+        step = grid[1] - grid[0]
+        fine = torch.linspace(-1.0, 1.0, refine + 2, device=images.device)[1:-1] * step
+        cand = torch.stack([best] + [best + f for f in fine])            # [1 + refine, B]
+        costs = torch.stack([cost(c) for c in cand])
+        best = cand.gather(0, costs.argmin(0)[None])[0]
+    return best.exp()

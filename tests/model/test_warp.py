@@ -158,3 +158,21 @@ def test_warp_model_needs_cameras_and_loads_plain_nvs_weights():
     missing, _ = model.load_state_dict(plain.state_dict())
     assert sorted(missing) == sorted(k for k in model.state_dict() if k.startswith("nvs.blend"))
     assert torch.equal(model.nvs.rgb_out[0].weight, plain.nvs.rgb_out[0].weight)
+
+
+def test_depth_scale_search_recovers_a_wrong_scale():
+    """Depths 12 % too large (target and sources alike): the factor that makes two sources agree about the
+    target's pixels undoes it to within half a percent."""
+    from model.warp import fit_depth_scale
+
+    cams, res = _views(pick=(0, 2, 1), size=128)
+    images = res.rgb.permute(0, 3, 1, 2)[None]
+    K, E = cams.K[None], cams.cam_from_world[None]
+    src, tgt = slice(0, 2), slice(2, 3)
+    depth = res.depth[None] * 1.12
+    s = fit_depth_scale(images[:, src], K[:, src], E[:, src], K[:, tgt], E[:, tgt], depth[:, tgt], depth[:, src])
+    assert s.shape == (1,)
+    assert abs(float(s[0]) * 1.12 - 1.0) < 5e-3, float(s[0])
+    s = fit_depth_scale(images[:, src], K[:, src], E[:, src], K[:, tgt], E[:, tgt], res.depth[None, tgt],
+                        res.depth[None, src])
+    assert abs(float(s[0]) - 1.0) < 5e-3
