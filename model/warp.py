@@ -64,7 +64,9 @@ def warp_sources(images: Tensor, K: Tensor, cam_from_world: Tensor, target_K: Te
         raise ValueError(f"source_depth must have shape {[b, s, h, w]}, got {list(source_depth.shape)}")
     if tolerance <= 0:
         raise ValueError(f"tolerance must be > 0, got {tolerance}")
-    # world points of the target pixels: [B, T, H, W, 3]
+    # world points of the target pixels: [B, T, H, W, 3]; a non-finite or non-positive depth samples nothing
+    has_depth = torch.isfinite(target_depth) & (target_depth > 0)
+    target_depth = torch.where(has_depth, target_depth, torch.ones_like(target_depth))
     rays = _unit_rays_cam(target_K, h, w) * target_depth[..., None]
     rt, tt = target_cam_from_world[..., :3], target_cam_from_world[..., 3]
     world = torch.einsum("btji,bthwj->bthwi", rt, rays - tt[:, :, None, None])
@@ -78,7 +80,7 @@ def warp_sources(images: Tensor, K: Tensor, cam_from_world: Tensor, target_K: Te
     gx = pix[..., 0] * (2.0 / max(w - 1, 1)) - 1.0
     gy = pix[..., 1] * (2.0 / max(h - 1, 1)) - 1.0
     slack_x, slack_y = 1.0 + 0.01 * 2.0 / max(w - 1, 1), 1.0 + 0.01 * 2.0 / max(h - 1, 1)  # 0.01 px of rounding
-    usable = front & (gx.abs() <= slack_x) & (gy.abs() <= slack_y)
+    usable = front & (gx.abs() <= slack_x) & (gy.abs() <= slack_y) & has_depth[:, :, None]
     grid = torch.stack((gx, gy), dim=-1).clamp(-2.0, 2.0)                  # keep unusable samples finite
     # sample: fold targets into the per-source sampling grid -> [B*S, C, T*H, W]
     g = grid.permute(0, 2, 1, 3, 4, 5).reshape(b * s, t * h, w, 2)
@@ -88,11 +90,15 @@ def warp_sources(images: Tensor, K: Tensor, cam_from_world: Tensor, target_K: Te
     if source_depth is None:
         agreement = torch.zeros_like(z)
     else:
-        zs = F.grid_sample(source_depth.reshape(b * s, 1, h, w).to(g.dtype), g, mode="bilinear",
-                           padding_mode="border", align_corners=True)
-        zs = zs.reshape(b, s, t, h, w).transpose(1, 2)
-        agreement = torch.tanh((zs - z) / (tolerance * safe_z.abs()))
-        agreement = torch.where(usable, agreement, torch.zeros_like(agreement))
+        # non-finite source depth: sampled as 0 and flagged, so that no NaN reaches values or gradients
+        known = torch.isfinite(source_depth)
+        sd = torch.stack((torch.where(known, source_depth, torch.zeros_like(source_depth)), known.to(source_depth.dtype)),
+                         dim=2).reshape(b * s, 2, h, w)
+        zs = F.grid_sample(sd.to(g.dtype), g, mode="bilinear", padding_mode="border", align_corners=True)
+        zs = zs.reshape(b, s, 2, t, h, w).permute(0, 3, 1, 2, 4, 5)             # [B, T, S, 2, H, W]
+        verdict = usable & (zs[:, :, :, 1] > 1.0 - 1e-6)                      # every bilinear tap known
+        agreement = torch.tanh((zs[:, :, :, 0] - z) / (tolerance * safe_z.abs()))
+        agreement = torch.where(verdict, agreement, torch.zeros_like(agreement))
     return WarpResult(colour, usable, agreement)
 
 

@@ -265,3 +265,32 @@ def test_large_logits_through_the_depth_head_and_loss(tiny_vggt):
     for name, p in model.depth_head.named_parameters():
         if p.grad is not None:
             assert_finite(p.grad, names=[name])
+
+
+# ----------------------------------------------------------------------------- warping by a depth map
+@pytest.mark.parametrize("bad", [0.0, -1.0, float("nan"), float("inf"), 1e-30, 1e30])
+def test_warp_by_degenerate_depth(bad):
+    """A target depth of 0, negative, NaN, inf or extreme samples nothing there (unusable) and stays finite,
+    gradients included; a NaN source depth gives no visibility verdict instead of NaN."""
+    from model.warp import disagreement, fit_depth_scale, warp_sources
+
+    g = torch.Generator().manual_seed(0)
+    images = torch.rand(1, 2, 3, 10, 12, generator=g)
+    K = torch.tensor([[10.0, 0, 5.5], [0, 10.0, 4.5], [0, 0, 1]]).expand(1, 2, 3, 3)
+    E = torch.eye(3, 4).repeat(1, 2, 1, 1)
+    E[0, 1, 0, 3] = 0.2
+    depth = torch.full((1, 1, 10, 12), 2.0)
+    depth[0, 0, 3:6, 4:8] = bad
+    depth.requires_grad_()
+    src_depth = torch.full((1, 2, 10, 12), 2.0)
+    src_depth[0, 1, :, :3] = float("nan")
+    res = warp_sources(images, K, E, K[:, :1], E[:, :1], depth, src_depth)
+    assert_finite(res.colour, res.agreement, res.features())
+    if not (math.isfinite(bad) and bad > 0):
+        assert not res.usable[0, 0, :, 3:6, 4:8].any()
+    (res.colour.sum() + res.agreement.sum()).backward()
+    assert_finite(depth.grad)
+    dev, n = disagreement(res)
+    assert_finite(dev, n)
+    s = fit_depth_scale(images, K, E, K[:, :1], E[:, :1], depth.detach(), src_depth)
+    assert_finite(s)
