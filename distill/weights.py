@@ -20,3 +20,39 @@ def shipped_weights(assets: Path = ASSETS) -> tuple[Path, str | None] | None:
     found += [(f, "tiny") for f in sorted(assets.glob("tiny*.safetensors"))]
     found.sort(key=lambda wc: "nvs" not in wc[0].name)
     return found[0] if found else None
+
+
+def pack_weights(src: str | Path, dst: str | Path) -> Path:
+    """Copy a trained model folder (`distill train`'s runs/NAME/model: config.json + model.safetensors) to `dst`
+    with its floating-point tensors in float16, half the size for shipping (the loaders read them back as
+    float32). Files in `dst` are replaced atomically; its other files (a README) stay.
+
+        python -m distill.weights runs/tiny_nvs_cpu_warp/model distill/assets/weights/tiny_nvs
+    """
+    import json
+    import os
+
+    from safetensors.torch import load_file, save_file
+
+    src, dst = Path(src), Path(dst)
+    if not (src / "config.json").is_file() or not (src / "model.safetensors").is_file():
+        raise FileNotFoundError(f"{src}: expected a folder with config.json and model.safetensors "
+                                "(distill train writes one as runs/NAME/model)")
+    config = json.loads((src / "config.json").read_text())
+    tensors = {k: (v.half() if v.is_floating_point() else v).contiguous()
+               for k, v in load_file(str(src / "model.safetensors")).items()}
+    dst.mkdir(parents=True, exist_ok=True)
+    for name, write in (("model.safetensors", lambda p: save_file(tensors, str(p))),
+                        ("config.json", lambda p: Path(p).write_text(json.dumps(config, indent=2) + "\n"))):
+        tmp = dst / f".{name}.tmp"
+        write(tmp)
+        os.replace(tmp, dst / name)
+    return dst
+
+
+if __name__ == "__main__":
+    import sys
+
+    if len(sys.argv) != 3:
+        sys.exit("usage: python -m distill.weights SRC_MODEL_FOLDER DST_FOLDER")
+    print(pack_weights(sys.argv[1], sys.argv[2]))

@@ -1,0 +1,36 @@
+"""distill.weights: the shipped weights load, and pack_weights halves a trained model folder faithfully."""
+import pytest
+import torch
+
+from distill.weights import pack_weights, shipped_weights
+
+
+def test_pack_weights_halves_and_loads_back(tmp_path):
+    from model.nvs import VGGTNVS
+
+    torch.manual_seed(0)
+    model = VGGTNVS("tiny", enable_track=False, nvs_warp=True).eval()
+    model.save_pretrained(tmp_path / "run")
+    (tmp_path / "ship").mkdir()
+    (tmp_path / "ship" / "README.md").write_text("kept")
+    pack_weights(tmp_path / "run", tmp_path / "ship")
+    assert (tmp_path / "ship" / "README.md").read_text() == "kept"
+    assert not list((tmp_path / "ship").glob(".*.tmp"))
+    full = (tmp_path / "run" / "model.safetensors").stat().st_size
+    half = (tmp_path / "ship" / "model.safetensors").stat().st_size
+    assert 0.45 < half / full < 0.55
+    packed = VGGTNVS.from_pretrained(tmp_path / "ship")
+    assert packed.config == model.config
+    for k, v in model.state_dict().items():
+        assert torch.allclose(packed.state_dict()[k], v, rtol=1e-3, atol=1e-4), k
+    with pytest.raises(FileNotFoundError, match="config.json"):
+        pack_weights(tmp_path / "nothing", tmp_path / "x")
+
+
+def test_the_shipped_weights_load_as_vggtnvs():
+    from model.nvs import VGGTNVS
+
+    found = shipped_weights()
+    assert found is not None
+    model = VGGTNVS.from_pretrained(found[0])
+    assert sum(p.numel() for p in model.parameters()) > 1e6
