@@ -1,9 +1,11 @@
 """Evaluate novel views on held-out scenes: one table of PSNR, SSIM, consistency PSNR and TSED against baselines.
 
 Examples:
-  distill eval --weights distill/assets/weights/tiny_nvs.safetensors --data data/eval
+  distill eval --data data/eval --geometry oracle      # the shipped weights
   distill eval --weights runs/tiny_nvs/model --data data/eval --geometry oracle --out out/eval.json
-Methods: the model's generated views, the teacher render alone, the nearest source view warped by its depth.
+Methods: the model's generated views (and, for a model with nvs_warp, its generated colour before the blend:
+generator_only), the teacher render alone, the nearest source view warped by its depth. With --geometry oracle
+the teacher and the model's warp use the dataset's cameras; with predicted, the model's own.
 """
 from __future__ import annotations
 
@@ -24,7 +26,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--source-views", type=int, default=4)
     p.add_argument("--target-views", type=int, default=4)
     p.add_argument("--geometry", choices=("predicted", "oracle"), default="predicted",
-                   help="the teacher's geometry: the model's prediction or the dataset's depth")
+                   help="the teacher's geometry (and the cameras of an nvs_warp model's warp): the model's prediction or the dataset's depth and cameras")
     p.add_argument("--max-scenes", type=int, default=0)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
