@@ -32,8 +32,9 @@ class ModelConfig:
     """kind: "nvs" (model.nvs.VGGTNVS, trained to generate the target views) or "vggt" (model.VGGT, geometry
     losses on the source views only). init: a VGGT or VGGTNVS checkpoint to start from ("" = random init).
     warp: VGGTNVS blends the source pixels its predicted target depth points at (config nvs_warp, model.warp);
-    warp_cameras: the source cameras the warp uses in training, the data's ("data") or the model's own
-    predictions ("predicted")."""
+    warp_cameras: the source cameras the warp uses in training, the data's ("data"), the model's own
+    predictions ("predicted"), or either with even odds per step ("mixed", drawn from torch's seeded RNG, so
+    resumes repeat it), which teaches the blend to distrust sources its own cameras misplace."""
 
     kind: str = "nvs"
     config: str = "tiny"
@@ -106,8 +107,8 @@ class TrainConfig:
             problems.append(f"device={self.device!r}: use auto, cpu or cuda")
         if self.model.kind not in ("nvs", "vggt"):
             problems.append(f"model.kind={self.model.kind!r}: use nvs or vggt")
-        if self.model.warp_cameras not in ("data", "predicted"):
-            problems.append(f"model.warp_cameras={self.model.warp_cameras!r}: use data or predicted")
+        if self.model.warp_cameras not in ("data", "predicted", "mixed"):
+            problems.append(f"model.warp_cameras={self.model.warp_cameras!r}: use data, predicted or mixed")
         if self.model.warp and self.model.kind != "nvs":
             problems.append("model.warp needs model.kind=nvs")
         if self.data.source_views < 1 or self.data.target_views < 0:

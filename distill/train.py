@@ -237,7 +237,9 @@ def make_objective(cfg: TrainConfig, teacher: Teacher | None = None) -> Objectiv
         h, w = batch["images"].shape[-2:]
         with amp():
             if cfg.model.kind == "nvs":
-                known = (batch["K"], batch["cam_from_world"]) if cfg.model.warp_cameras == "data" else None
+                use_data = cfg.model.warp_cameras == "data" or (cfg.model.warp_cameras == "mixed"
+                                                                 and bool(torch.rand(()) < 0.5))
+                known = (batch["K"], batch["cam_from_world"]) if use_data else None
                 out = model(batch["images"], target_cameras=(batch["target_K"], batch["target_cam_from_world"]),
                             source_cameras=known, heads=heads)
             else:

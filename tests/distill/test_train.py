@@ -347,3 +347,7 @@ def test_warp_training_updates_the_blend_and_saves_a_warp_model(data, tmp_path):
     assert 0 < float(out["source_weight"].mean()) < 1
     with pytest.raises(ConfigError, match="warp"):
         _cfg(data, tmp_path / "v", **{"model.warp_cameras": "given"}).validate()
+    # the model's own cameras half of the time: the camera head runs on those steps, and the run is seeded
+    over = {"model.warp": True, "model.warp_cameras": "mixed", "steps": 4, "log_every": 1}
+    runs = [train(_cfg(data, tmp_path / f"m{i}", **over), progress=False) for i in range(2)]
+    assert math.isfinite(runs[0]["loss"]) and _records(tmp_path / "m0") == _records(tmp_path / "m1")
