@@ -2,7 +2,10 @@
 
 One table, three methods: the model's generated views, the teacher render alone (the reprojection of the
 geometry), and the nearest source view warped by its depth; for a model that blends warped source pixels
-(config nvs_warp) a fourth row, generator_only, scores its generated colour before the blend. Columns:
+(config nvs_warp) a row generator_only scores its generated colour before the blend; with oracle geometry a
+row true_depth_warp gives the ceiling of any warp: the source views sampled by the true target depth,
+averaged over the sources whose true depth confirms the point (black where none does; no TSED, the path
+has no true depth). Columns:
 - psnr, ssim: against the true target image, whole image.
 - consistency_psnr: against the teacher render on its valid (visible) pixels.
 - tsed: the fraction of neighbouring views along a camera path that are epipolar-consistent: SIFT matches
@@ -22,7 +25,7 @@ from torch import Tensor
 from . import metrics
 from .errors import DistillError
 
-METHODS = ("model", "generator_only", "teacher", "nearest_warp")
+METHODS = ("model", "generator_only", "teacher", "nearest_warp", "true_depth_warp")
 
 
 @dataclass
@@ -145,6 +148,17 @@ def _nearest_warp(batch: dict, out: dict, target_K: Tensor, target_E: Tensor, ge
     return outs
 
 
+def _true_depth_warp(batch: dict) -> Tensor:
+    """The sources sampled by the true depth of each held-out target, averaged over those whose true depth
+    confirms the point (model.warp): [T, 3, H, W], 0 where no source sees it."""
+    from model.warp import warp_sources
+
+    res = warp_sources(batch["images"].float(), batch["K"], batch["cam_from_world"], batch["target_K"],
+                       batch["target_cam_from_world"], batch["target_depth"].float(), batch["depth"].float())
+    vis = (res.usable & (res.agreement.abs() < 0.5)).float()[:, :, :, None]   # [B, T, S, 1, H, W]
+    return ((res.colour * vis).sum(2) / vis.sum(2).clamp_min(1.0))[0].cpu()
+
+
 @torch.no_grad()
 def evaluate(model, data_path, settings: EvalSettings | None = None, device: str = "cpu",
              progress: bool = True) -> EvalTable:
@@ -189,10 +203,14 @@ def evaluate(model, data_path, settings: EvalSettings | None = None, device: str
         warp = _nearest_warp(batch, out, tK, tE, st.geometry)
         gt = batch["target_images"][0].float().cpu()
         scene_row = {"scene": scene.name}
-        for name, imgs in methods + [("teacher", t_rgb), ("nearest_warp", warp)]:
+        methods += [("teacher", t_rgb), ("nearest_warp", warp)]
+        if st.geometry == "oracle" and bool(batch["has_depth"].all()):
+            methods.append(("true_depth_warp", _true_depth_warp(batch)))
+        for name, imgs in methods:
             r = {"psnr": psnr(imgs[:T], gt), "ssim": ssim(imgs[:T], gt),
                  "consistency_psnr": psnr(imgs[:T], t_rgb[:T], t_valid[:T]) if name != "teacher" else float("nan"),
-                 "tsed": tsed(imgs[T:], tK[T:], tE[T:], st.tsed_min_matches, st.tsed_max_sed_px)}
+                 "tsed": (tsed(imgs[T:], tK[T:], tE[T:], st.tsed_min_matches, st.tsed_max_sed_px)
+                          if imgs.shape[0] > T else float("nan"))}
             scene_row[name] = r
             for k, v in r.items():
                 if math.isfinite(v):

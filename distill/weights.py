@@ -46,6 +46,7 @@ def pack_weights(src: str | Path, dst: str | Path) -> Path:
                         ("config.json", lambda p: Path(p).write_text(json.dumps(config, indent=2) + "\n"))):
         tmp = dst / f".{name}.tmp"
         write(tmp)
+        os.chmod(tmp, 0o644)
         os.replace(tmp, dst / name)
     return dst
 

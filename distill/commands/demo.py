@@ -8,8 +8,8 @@ Examples:
   distill demo --geometry oracle --seed 3 --size 196 --frames 36 --out out/demo3
   distill demo --quick --out /tmp/demo           # small sizes, a few seconds of rendering (tests)
 Geometry: `auto` takes the scene's true depth (the oracle) and, when tiny VGGTNVS weights are shipped
-(distill/assets/weights/tiny_nvs, trained for the generative head only: see its README), generates the novel
-views with them; `model` also takes cameras and depth from the weights' VGGT heads. Without a generative head
+(distill/assets/weights/tiny_nvs, trained on the CPU: see its README), generates the novel views with them
+(their warp by the true source cameras); `model` also takes cameras and depth from the weights' VGGT heads. Without a generative head
 the novel views are the teacher's reprojection of the baked mesh, labelled as such.
 """
 from __future__ import annotations
@@ -79,8 +79,8 @@ def run(args: argparse.Namespace) -> int:
     if geometry == "auto":
         geometry = "oracle"
     why = ("" if geometry == "model" or args.geometry == "oracle" else
-           "the shipped tiny weights are trained for the generative head, not for geometry, so geometry is the "
-           "oracle (ground-truth depth)" if weights is not None else
+           "the shipped tiny weights' geometry heads are small and briefly trained, so geometry is the oracle "
+           "(ground-truth depth and cameras, which the generative head's warp uses too)" if weights is not None else
            "no shipped tiny weights under distill/assets/weights/, so geometry is the oracle (ground-truth depth)")
     size = s["size"] or (126 if generate else 168)
 
@@ -113,8 +113,10 @@ def run(args: argparse.Namespace) -> int:
     depth, mask = torch.stack([r.depth for r in res]), torch.stack([r.mask for r in res])
     truth_src = GeometrySource.oracle(rgb, cams, depth, mask, normalize=True)
 
-    # novel cameras: an orbit in the scene's world, half a step off the source views (every one is held out)
-    path_world = proc.orbit(s["frames"], size, size, elevation_deg=20.0, start_deg=180.0 / s["views"])
+    # novel cameras: the source views' orbit (30 degrees up), offset by half a source step plus half a frame
+    # step so that (for the defaults) none coincides with a source view; the shipped tiny weights saw only such
+    # rings in training (distill render-dataset orbits), no other elevation
+    path_world = proc.orbit(s["frames"], size, size, start_deg=180.0 / s["views"] + 180.0 / s["frames"])
     path = truth_src.to_canonical(path_world)
     generated = None
     if geometry == "model":

@@ -65,6 +65,9 @@ def test_eval_table_end_to_end(tmp_path):
     # far better than an untrained generator does
     assert oracle.rows["nearest_warp"]["consistency_psnr"] > 20.0, oracle.rows
     assert oracle.rows["nearest_warp"]["consistency_psnr"] > oracle.rows["model"]["consistency_psnr"] + 5
+    # the sources sampled by the true target depth: the teacher's picture where it sees, no TSED path
+    assert oracle.rows["true_depth_warp"]["consistency_psnr"] > 25.0, oracle.rows
+    assert "tsed" not in oracle.rows["true_depth_warp"]
 
 
 def test_eval_table_scores_a_warp_model_before_and_after_its_blend(tmp_path):
@@ -79,7 +82,9 @@ def test_eval_table_scores_a_warp_model_before_and_after_its_blend(tmp_path):
     for geometry in ("oracle", "predicted"):
         table = evaluate(model, tmp_path, EvalSettings(source_views=2, target_views=2, path_steps=2,
                                                        geometry=geometry), progress=False)
-        assert set(table.rows) == {"model", "generator_only", "teacher", "nearest_warp"}
-        assert table.markdown().count("\n") == 5
+        expected = {"model", "generator_only", "teacher", "nearest_warp"} | (
+            {"true_depth_warp"} if geometry == "oracle" else set())
+        assert set(table.rows) == expected
+        assert table.markdown().count("\n") == len(expected) + 1
         if geometry == "oracle":  # known cameras: sources land in the targets and the blend uses them
             assert table.rows["model"]["psnr"] != table.rows["generator_only"]["psnr"]
