@@ -44,15 +44,20 @@ def test_tsed_accepts_true_cameras_and_rejects_wrong_ones(textured_path):
     assert tsed(imgs, cams.K, torch.stack(wrong)) == 0.0
 
 
-def test_eval_table_end_to_end(tmp_path):
+def _one_scene_model(root, seed: int, views: int, **model_options):
+    """A GL-rendered procedural scene written under root, and a seeded random tiny VGGTNVS."""
     from model.nvs import VGGTNVS
 
-    proc = make_scene(5)
-    cams = proc.orbit(6, 56, 56)
+    proc = make_scene(seed)
+    cams = proc.orbit(views, 56, 56)
     res = GLRenderer().render(proc.scene, cams)
-    write_scene_dataset(tmp_path / "scene_a", res.rgb, cams, res.depth, res.mask)
+    write_scene_dataset(root / "scene_a", res.rgb, cams, res.depth, res.mask)
     torch.manual_seed(0)
-    model = VGGTNVS("tiny")
+    return VGGTNVS("tiny", **model_options)
+
+
+def test_eval_table_end_to_end(tmp_path):
+    model = _one_scene_model(tmp_path, seed=5, views=6)
     table = evaluate(model, tmp_path, EvalSettings(source_views=2, target_views=2, path_steps=2), progress=False)
     assert set(table.rows) == {"model", "teacher", "nearest_warp"}
     for m, r in table.rows.items():
@@ -71,14 +76,7 @@ def test_eval_table_end_to_end(tmp_path):
 
 
 def test_eval_table_scores_a_warp_model_before_and_after_its_blend(tmp_path):
-    from model.nvs import VGGTNVS
-
-    proc = make_scene(6)
-    cams = proc.orbit(5, 56, 56)
-    res = GLRenderer().render(proc.scene, cams)
-    write_scene_dataset(tmp_path / "scene_a", res.rgb, cams, res.depth, res.mask)
-    torch.manual_seed(0)
-    model = VGGTNVS("tiny", nvs_warp=True)
+    model = _one_scene_model(tmp_path, seed=6, views=5, nvs_warp=True)
     for geometry in ("oracle", "predicted"):
         table = evaluate(model, tmp_path, EvalSettings(source_views=2, target_views=2, path_steps=2,
                                                        geometry=geometry), progress=False)
