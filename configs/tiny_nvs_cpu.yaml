@@ -1,4 +1,5 @@
-# The shipped tiny VGGTNVS weights (distill/assets/weights/tiny_nvs): trained on the CPU in well under an hour.
+# The shipped tiny VGGTNVS weights (distill/assets/weights/tiny_nvs), stage 1 of 4 (its README has the chain):
+# the generator alone, trained on the CPU in 11 minutes.
 #   distill render-dataset --scenes 32 --views 8 --size 126 126 --out data/train --seed 0
 #   distill train configs/tiny_nvs_cpu.yaml
 # Smaller steps than configs/tiny_nvs.yaml (batch 1, 3 sources + 2 targets, no target-depth head) so that a

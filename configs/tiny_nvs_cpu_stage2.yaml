@@ -1,5 +1,6 @@
-# Stage 2 (tried, not shipped: see distill/assets/weights/tiny_nvs/README.md): continue from stage 1 (configs/tiny_nvs_cpu.yaml) with VGGT's
-# camera and depth losses switched on, so the model's own geometry (and a `predicted` teacher) means something.
+# The shipped tiny VGGTNVS weights, stage 2 of 4 (distill/assets/weights/tiny_nvs/README.md): continue from stage 1
+# (configs/tiny_nvs_cpu.yaml) with VGGT's camera and depth losses switched on, so that the model's own geometry
+# (the depth its warp uses in stages 3 and 4, and a `predicted` teacher) means something.
 #   distill train configs/tiny_nvs_cpu.yaml
 #   distill train configs/tiny_nvs_cpu_stage2.yaml
 out: runs/tiny_nvs_cpu_stage2

@@ -1,4 +1,4 @@
-# The shipped tiny VGGTNVS weights (distill/assets/weights/tiny_nvs), stage 3: the stage-2 model
+# The shipped tiny VGGTNVS weights (distill/assets/weights/tiny_nvs), stage 3 of 4: the stage-2 model
 # (configs/tiny_nvs_cpu_stage2.yaml) with the warp blend switched on (model.warp: the source pixels its own target
 # depth points at, weighed per pixel against the generated colour), trained end to end on the CPU.
 #   distill render-dataset --scenes 32 --views 8 --size 126 126 --out data/train --seed 0

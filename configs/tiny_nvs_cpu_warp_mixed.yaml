@@ -1,4 +1,4 @@
-# The shipped tiny VGGTNVS weights (distill/assets/weights/tiny_nvs), stage 4: stage 3
+# The shipped tiny VGGTNVS weights (distill/assets/weights/tiny_nvs), stage 4 of 4: stage 3
 # (configs/tiny_nvs_cpu_warp.yaml) fine-tuned with the warp using the data's source cameras or the model's own
 # predictions with even odds per step (model.warp_cameras: mixed), so that the blend learns to fall back on the
 # generated colour where its own cameras misplace the sources.
