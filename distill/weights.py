@@ -55,5 +55,10 @@ if __name__ == "__main__":
     import sys
 
     if len(sys.argv) != 3:
-        sys.exit("usage: python -m distill.weights SRC_MODEL_FOLDER DST_FOLDER")
-    print(pack_weights(sys.argv[1], sys.argv[2]))
+        print("usage: python -m distill.weights SRC_MODEL_FOLDER DST_FOLDER", file=sys.stderr)
+        sys.exit(2)
+    try:
+        print(pack_weights(sys.argv[1], sys.argv[2]))
+    except (FileNotFoundError, OSError, ValueError) as exc:  # one line, no traceback (as the distill CLI)
+        print(f"error: {exc}", file=sys.stderr)
+        sys.exit(2)

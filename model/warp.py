@@ -92,8 +92,8 @@ def warp_sources(images: Tensor, K: Tensor, cam_from_world: Tensor, target_K: Te
     else:
         # non-finite source depth: sampled as 0 and flagged, so that no NaN reaches values or gradients
         known = torch.isfinite(source_depth)
-        sd = torch.stack((torch.where(known, source_depth, torch.zeros_like(source_depth)), known.to(source_depth.dtype)),
-                         dim=2).reshape(b * s, 2, h, w)
+        sd = torch.stack((torch.where(known, source_depth, torch.zeros_like(source_depth)),
+                          known.to(source_depth.dtype)), dim=2).reshape(b * s, 2, h, w)
         zs = F.grid_sample(sd.to(g.dtype), g, mode="bilinear", padding_mode="border", align_corners=True)
         zs = zs.reshape(b, s, 2, t, h, w).permute(0, 3, 1, 2, 4, 5)             # [B, T, S, 2, H, W]
         verdict = usable & (zs[:, :, :, 1] > 1.0 - 1e-6)                      # every bilinear tap known

@@ -9,8 +9,8 @@ Examples:
   distill demo --quick --out /tmp/demo           # small sizes, a few seconds of rendering (tests)
 Geometry: `auto` takes the scene's true depth (the oracle) and, when tiny VGGTNVS weights are shipped
 (distill/assets/weights/tiny_nvs, trained on the CPU: see its README), generates the novel views with them
-(their warp by the true source cameras); `model` also takes cameras and depth from the weights' VGGT heads. Without a generative head
-the novel views are the teacher's reprojection of the baked mesh, labelled as such.
+(their warp by the true source cameras); `model` also takes cameras and depth from the weights' VGGT heads.
+Without a generative head the novel views are the teacher's reprojection of the baked mesh, labelled as such.
 """
 from __future__ import annotations
 

@@ -26,7 +26,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--source-views", type=int, default=4)
     p.add_argument("--target-views", type=int, default=4)
     p.add_argument("--geometry", choices=("predicted", "oracle"), default="predicted",
-                   help="the teacher's geometry (and the cameras of an nvs_warp model's warp): the model's prediction or the dataset's depth and cameras")
+                   help="the teacher's geometry (and the cameras of an nvs_warp model's warp): the model's "
+                        "prediction or the dataset's depth and cameras")
     p.add_argument("--max-scenes", type=int, default=0)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")

@@ -34,3 +34,14 @@ def test_the_shipped_weights_load_as_vggtnvs():
     assert found is not None
     model = VGGTNVS.from_pretrained(found[0])
     assert sum(p.numel() for p in model.parameters()) > 1e6
+
+
+def test_pack_weights_command_reports_bad_input_in_one_line(tmp_path):
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "distill.weights", str(tmp_path / "missing"), str(tmp_path / "out")],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert r.stderr.strip().count("\n") == 0 and "config.json" in r.stderr
+    assert not (tmp_path / "out").exists()

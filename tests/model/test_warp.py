@@ -2,6 +2,7 @@
 identities; and VGGTNVS's blend of warped source pixels (config nvs_warp)."""
 import pytest
 import torch
+import torch.nn.functional as F
 
 from model.nvs import VGGTNVS
 from model.warp import FEATURES, warp_sources
@@ -59,22 +60,31 @@ def test_warp_agrees_with_gl_renders_and_flags_occlusion(two_views):
     psnr = -10 * torch.log10(diff.pow(2).mean())
     assert psnr > 28, f"warped A vs B on pixels A sees: {psnr:.1f} dB"
 
-    # occlusion truth from an independent render: the ground alone, seen from A
+    # occlusion truth from renderers alone: B's ground points (a render without the box) projected into A by
+    # renderers.Camera.project; hidden where A's full render is much nearer there than A's ground-only render
+    from model import depth_to_world_points
+
     _, ground = _views(with_box=False)
+    pts = depth_to_world_points(ground.depth[1], cams.K[1], cams.cam_from_world[1]).reshape(-1, 3)
+    uv, za = cams[0:1].project(pts)
+    px = uv[0].round().long()
+    size = ground.depth.shape[-1]
+    inside = (za[0] > 0) & (px >= 2).all(-1) & (px < size - 2).all(-1) & (ground.depth[1].reshape(-1) > 0)
+    px = px.clamp(0, size - 1)
+    full_a, ground_a = res.depth[0][px[:, 1], px[:, 0]], ground.depth[0][px[:, 1], px[:, 0]]
+    box_a = (res.depth[0] > 0) & (res.depth[0] < ground.depth[0] - 0.05)       # A's pixels showing the box
+    near_edge = _dilate(box_a[None] ^ F.max_pool2d(box_a[None, None].float(), 3, 1, 1)[0].bool(), 3)[0]
+    calm_b = ~_dilate(depth_edges(ground.depth[1:2], 0.03), 2)[0].reshape(-1)
+    calm_b &= ~near_edge[px[:, 1], px[:, 0]]
+    hidden = (inside & calm_b & (full_a < ground_a - 0.05)).reshape(ground.depth[1].shape)
+    visible = (inside & calm_b & ((full_a - ground_a).abs() < 1e-3)).reshape(ground.depth[1].shape)
+    assert hidden.sum() > 50 and visible.sum() > 1000
+
     w_ground = warp_sources(images[:, a], K[:, a], E[:, a], K[:, b], E[:, b], ground.depth[None, b],
                             res.depth[None, a])
-    w_free = warp_sources(images[:, a], K[:, a], E[:, a], K[:, b], E[:, b], ground.depth[None, b],
-                          ground.depth[None, a])
-    # B's ground points (box removed) whose A-pixel shows the box, i.e. A's full depth is much nearer
-    hidden = w_ground.usable[0, 0, 0] & (w_free.agreement[0, 0, 0].abs() < 0.2) & (ground.depth[1] > 0)
-    hidden &= ~_dilate(depth_edges(ground.depth[1:2], 0.03), 2)[0]
     nearer = w_ground.agreement[0, 0, 0] < -0.5
-    box_in_a = (res.depth[0] > 0) & (res.depth[0] < ground.depth[0] - 0.05)
-    assert box_in_a.any()
-    assert (hidden & nearer).sum() > 50, "the box hides some ground from A"
-    # and nearly no ground point A sees directly is called occluded
-    assert (nearer & hidden).float().sum() <= (hidden & (w_free.agreement[0, 0, 0].abs() < 0.2)).sum()
-    assert (w_free.agreement[0, 0, 0][hidden] < -0.5).float().mean() < 0.02
+    assert nearer[hidden].float().mean() > 0.95, "ground the box hides from A is flagged occluded"
+    assert nearer[visible].float().mean() < 0.01, "ground A sees is not"
 
 
 def test_gradients_match_finite_differences():
