@@ -14,7 +14,7 @@ COMMANDS = {
     "eval": ("distill.commands.eval", "evaluate novel views on held-out scenes (PSNR, SSIM, consistency, TSED)"),
     "export": ("distill.commands.export", "reconstruct a textured mesh and export GLB, OBJ, PLY, COLMAP, transforms.json"),
     "refine": ("distill.commands.refine", "optimise a baked texture against the source views through Mitsuba (prb)"),
-    "bench": ("distill.bench", "print benchmark tables (render, zoo, model, bake, tradeoff)"),
+    "bench": ("distill.bench", "print benchmark tables (render, zoo, model, bake, tradeoff, reproject)"),
 }
 
 

@@ -25,6 +25,7 @@ class DataConfig:
     source_views: int = 2
     target_views: int = 1
     max_scenes: int = 0  # 0 = every scene found
+    min_source_views: int = 0  # > 0: each step draws S uniformly in [min_source_views, source_views] (seeded)
 
 
 @dataclass
@@ -43,6 +44,32 @@ class ModelConfig:
     enable_track: bool = False
     warp: bool = False
     warp_cameras: str = "data"
+    condition: str = "rays"  # rays | reprojection: VGGTNVS config nvs_condition (see ReprojectionConfig)
+
+
+@dataclass
+class ReprojectionConfig:
+    """model.condition=reprojection: how each step builds the reprojection the target frames are given
+    (distill.teacher.reproject), from the same kinds of geometry inference will have.
+
+    geometry: the data's depth and cameras ("data"), the model's own detached predictions ("predicted": one
+    extra no-grad forward of the sources), or per step the model's own with probability predicted_share
+    ("mixed", drawn from torch's seeded RNG, so resumes repeat it). The warp uses the same cameras.
+    Data geometry is perturbed, with probability `augment` per sample, as predicted geometry errs: one depth
+    scale factor in exp(+-scale_error), per-pixel multiplicative depth noise (sigma depth_noise), every source
+    camera but the first rotated by up to rotation_deg about a random axis through the first camera's origin
+    and shifted by up to translation of the scene's unit, and each source but the first left out of the
+    reprojection with probability drop_view. The consistency loss always compares with the clean data
+    geometry's reprojection (oracle teacher), never with the perturbed input."""
+
+    geometry: str = "data"
+    predicted_share: float = 0.25
+    augment: float = 0.5
+    scale_error: float = 0.1
+    depth_noise: float = 0.01
+    rotation_deg: float = 3.0
+    translation: float = 0.03
+    drop_view: float = 0.2
 
 
 @dataclass
@@ -98,6 +125,7 @@ class TrainConfig:
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
+    reprojection: ReprojectionConfig = field(default_factory=ReprojectionConfig)
 
     def validate(self) -> "TrainConfig":
         problems = []
@@ -111,6 +139,20 @@ class TrainConfig:
             problems.append(f"model.warp_cameras={self.model.warp_cameras!r}: use data, predicted or mixed")
         if self.model.warp and self.model.kind != "nvs":
             problems.append("model.warp needs model.kind=nvs")
+        if self.model.condition not in ("rays", "reprojection"):
+            problems.append(f"model.condition={self.model.condition!r}: use rays or reprojection")
+        if self.model.condition == "reprojection" and self.model.kind != "nvs":
+            problems.append("model.condition=reprojection needs model.kind=nvs")
+        r = self.reprojection
+        if r.geometry not in ("data", "predicted", "mixed"):
+            problems.append(f"reprojection.geometry={r.geometry!r}: use data, predicted or mixed")
+        if not (0 <= r.predicted_share <= 1 and 0 <= r.augment <= 1 and 0 <= r.drop_view < 1):
+            problems.append("reprojection: predicted_share and augment in [0, 1], drop_view in [0, 1)")
+        if min(r.scale_error, r.depth_noise, r.rotation_deg, r.translation) < 0:
+            problems.append("reprojection: scale_error, depth_noise, rotation_deg and translation must be >= 0")
+        if self.data.min_source_views < 0 or self.data.min_source_views > self.data.source_views:
+            problems.append(f"data.min_source_views={self.data.min_source_views}: use 0 (always source_views) or "
+                            f"1..source_views ({self.data.source_views})")
         if self.data.source_views < 1 or self.data.target_views < 0:
             problems.append("data.source_views must be >= 1 and data.target_views >= 0")
         if self.model.kind == "nvs" and self.data.target_views < 1:

@@ -1,13 +1,20 @@
 """Evaluation of novel views on held-out scenes: PSNR / SSIM to ground truth, consistency with the teacher, TSED.
 
 One table, three methods: the model's generated views, the teacher render alone (the reprojection of the
-geometry), and the nearest source view warped by its depth; for a model that blends warped source pixels
+geometry into the target camera), and the nearest source view warped by its depth; for a model that blends warped source pixels
 (config nvs_warp) a row generator_only scores its generated colour before the blend; with oracle geometry a
 row true_depth_warp gives the ceiling of any warp: the source views sampled by the true target depth,
 averaged over the sources whose true depth confirms the point (black where none does; no TSED, the path
-has no true depth). Columns:
-- psnr, ssim: against the true target image, whole image.
-- consistency_psnr: against the teacher render on its valid (visible) pixels.
+has no true depth). A model with nvs_condition="reprojection" is given the teacher's reprojection as its
+target-frame input, built from the same geometry (so what it is scored against in consistency is what it saw).
+Columns, all against the true target image unless said otherwise:
+- psnr, ssim: whole image; SSIM with the standard 11x11 Gaussian window (sigma 1.5, kornia).
+- psnr_visible, psnr_disoccluded: on the pixels the reprojection of the geometry covers (the teacher's valid
+  pixels: hit, away from silhouettes and depth edges) and on the rest (what no source view shows, and edges).
+- psnr_object: on the object pixels (the true target depth lifted into the scene's world lies above the ground
+  plane, z > 0.01); for procedural scenes (distill render-dataset) only, where the ground is z = 0.
+- consistency_psnr: against the teacher render on its valid (visible) pixels: agreement with the geometry,
+  not accuracy.
 - tsed: the fraction of neighbouring views along a camera path that are epipolar-consistent: SIFT matches
   between the two views, the fundamental matrix from their known cameras; a pair counts when it has >= 10
   matches and a median symmetric epipolar distance < 2 px (Yu et al., "Long-term photometric consistent NVS").
@@ -26,6 +33,11 @@ from . import metrics
 from .errors import DistillError
 
 METHODS = ("model", "generator_only", "teacher", "nearest_warp", "true_depth_warp")
+COLUMNS = ("psnr", "psnr_visible", "psnr_disoccluded", "psnr_object", "ssim", "consistency_psnr", "tsed")
+_HEADERS = {"psnr": "PSNR (dB)", "psnr_visible": "visible", "psnr_disoccluded": "disoccluded",
+            "psnr_object": "objects", "ssim": "SSIM", "consistency_psnr": "consistency PSNR (dB, visible)",
+            "tsed": "TSED"}
+OBJECT_HEIGHT = 0.01  # procedural scenes: pixels whose true surface point is this far above the ground
 
 
 @dataclass
@@ -46,8 +58,8 @@ class EvalTable:
     per_scene: list = field(default_factory=list)
 
     def markdown(self) -> str:
-        cols = ("psnr", "ssim", "consistency_psnr", "tsed")
-        lines = ["| method | PSNR (dB) | SSIM | consistency PSNR (dB, visible) | TSED |", "|---|---|---|---|---|"]
+        cols = COLUMNS
+        lines = ["| method | " + " | ".join(_HEADERS[c] for c in cols) + " |", "|---" * (len(cols) + 1) + "|"]
         for m in (m for m in METHODS if m in self.rows):
             r = self.rows[m]
             cells = [("-" if c not in r or not math.isfinite(r[c]) else
@@ -62,9 +74,35 @@ def psnr(a: Tensor, b: Tensor, mask: Tensor | None = None) -> float:
 
 
 def ssim(a: Tensor, b: Tensor) -> float:
-    """a, b [N, 3, H, W] in [0, 1]: kornia's SSIM, 7x7 window, mean over the images."""
+    """a, b [N, 3, H, W] in [0, 1]: kornia's SSIM with the standard 11x11 Gaussian window (sigma 1.5), mean
+    over the images."""
     import kornia
-    return float(kornia.metrics.ssim(a.float(), b.float(), 7).mean())
+    return float(kornia.metrics.ssim(a.float(), b.float(), 11).mean())
+
+
+def object_masks(scene, views: list[int]) -> Tensor | None:
+    """[V, H, W] bool: the pixels of `views` of a procedural scene (ground plane z = 0, z up) whose true surface
+    point lies above the ground (objects); None for a scene without depth."""
+    from model import depth_to_world_points
+
+    if scene.depth is None:
+        return None
+    idx = torch.tensor(views)
+    d = scene.depth[idx].double()
+    pts = depth_to_world_points(d, scene.K[idx], scene.cam_from_world[idx][:, :3])
+    return (d > 0) & (pts[..., 2] > OBJECT_HEIGHT)
+
+
+def _is_procedural(data_path: Path, name: str) -> bool:
+    import json
+
+    for p in (data_path / name / "transforms.json", data_path / "transforms.json"):
+        if p.is_file():
+            try:
+                return "shapes" in (json.loads(p.read_text()).get("vggt_distill") or {})
+            except (OSError, ValueError, AttributeError):
+                return False
+    return False
 
 
 def fundamental(K1: Tensor, E1: Tensor, K2: Tensor, E2: Tensor) -> np.ndarray:
@@ -165,9 +203,10 @@ def evaluate(model, data_path, settings: EvalSettings | None = None, device: str
     """Evaluate `model` (a model.nvs.VGGTNVS) on every scene under `data_path` (distill render-dataset output)."""
     from tqdm import tqdm
 
+    from model import decode_pose
     from model.nvs import interpolate_cameras
 
-    from .teacher import ReprojectionTeacher
+    from .teacher import reproject, reproject_outputs
     from .train import ViewSampler, collate, load_scenes, make_sample
 
     st = settings or EvalSettings()
@@ -175,8 +214,8 @@ def evaluate(model, data_path, settings: EvalSettings | None = None, device: str
         raise DistillError(f"geometry: expected 'predicted' or 'oracle', got {st.geometry!r}")
     scenes = load_scenes(Path(data_path), model.config.patch_size, st.max_scenes)
     sampler = ViewSampler([s.images.shape[0] for s in scenes], st.source_views + st.target_views, st.seed)
-    teacher = ReprojectionTeacher(st.geometry)
     model = model.to(device).eval()
+    conditioned = getattr(model.config, "nvs_condition", "rays") == "reprojection"
     sums: dict = {m: {} for m in METHODS}
     table = EvalTable()
     for si, scene in enumerate(tqdm(scenes, desc="eval", unit="scene", disable=not progress)):
@@ -188,29 +227,48 @@ def evaluate(model, data_path, settings: EvalSettings | None = None, device: str
         pE, pK = interpolate_cameras(batch["cam_from_world"][0].cpu(), batch["K"][0].cpu(), st.path_steps)
         tK = torch.cat([batch["target_K"][0].cpu(), pK])
         tE = torch.cat([batch["target_cam_from_world"][0].cpu(), pE])
-        # the model's warp (nvs_warp) uses the known source cameras with oracle geometry, else its own
-        known = (batch["K"], batch["cam_from_world"]) if st.geometry == "oracle" else None
-        out = model(batch["images"], target_cameras=(tK[None].to(device), tE[None].to(device)), source_cameras=known)
+        tK_, tE_ = tK[None].to(device), tE[None].to(device)
+        # the geometry: the dataset's (oracle) or the model's own from its sources alone (targets change nothing
+        # in VGGT's outputs only when there are none); the teacher, the reprojection input and the warp share it
+        if st.geometry == "oracle":
+            known, given_depth = (batch["K"], batch["cam_from_world"]), batch["depth"]
+            rep = reproject(batch["images"], batch["depth"], batch["K"], batch["cam_from_world"], tK_, tE_)
+            geo = None
+        else:
+            geo = model(batch["images"], heads={"camera", "depth"})
+            E_p, K_p = decode_pose(geo["pose_enc"].float(), (H, W))
+            known, given_depth = (K_p, E_p), geo["depth"][..., 0].float()
+            rep = reproject_outputs(geo, batch["images"], tK_, tE_)
+        kwargs = {"target_reprojection": rep.to(device).model_input(), "source_depth": given_depth} \
+            if conditioned else {}
+        # a rays-only nvs_warp model warps by the data's cameras with oracle geometry and by its own otherwise
+        out = model(batch["images"], target_cameras=(tK_, tE_),
+                    source_cameras=known if (conditioned or st.geometry == "oracle") else None, **kwargs)
+        if geo is None:
+            geo = out
         T = st.target_views
         gen = out["rgb"][0].float().cpu()                                  # [T + P, 3, H, W]
         methods = [("model", gen)]
         if "rgb_generated" in out:
             methods.append(("generator_only", out["rgb_generated"][0].float().cpu()))
-        full = dict(batch, target_K=tK[None].to(device), target_cam_from_world=tE[None].to(device),
-                    target_images=torch.zeros(1, len(tK), 3, H, W, device=device))
-        teach = teacher(full, out)
-        t_rgb, t_valid = teach["rgb"][0].float().cpu(), teach["valid"][0].cpu()
-        warp = _nearest_warp(batch, out, tK, tE, st.geometry)
+        t_rgb, t_valid = rep.rgb[0].float().cpu(), rep.valid[0].cpu()
+        warp = _nearest_warp(batch, geo, tK, tE, st.geometry)
         gt = batch["target_images"][0].float().cpu()
+        objects = object_masks(scene, views[st.source_views:]) if _is_procedural(Path(data_path), scene.name) \
+            else None
         scene_row = {"scene": scene.name}
         methods += [("teacher", t_rgb), ("nearest_warp", warp)]
         if st.geometry == "oracle" and bool(batch["has_depth"].all()):
             methods.append(("true_depth_warp", _true_depth_warp(batch)))
+        vis = t_valid[:T]
         for name, imgs in methods:
-            r = {"psnr": psnr(imgs[:T], gt), "ssim": ssim(imgs[:T], gt),
-                 "consistency_psnr": psnr(imgs[:T], t_rgb[:T], t_valid[:T]) if name != "teacher" else float("nan"),
+            r = {"psnr": psnr(imgs[:T], gt), "psnr_visible": psnr(imgs[:T], gt, vis),
+                 "psnr_disoccluded": psnr(imgs[:T], gt, ~vis),
+                 "psnr_object": psnr(imgs[:T], gt, objects) if objects is not None else float("nan"),
+                 "ssim": ssim(imgs[:T], gt),
+                 "consistency_psnr": psnr(imgs[:T], t_rgb[:T], vis) if name != "teacher" else float("nan"),
                  "tsed": (tsed(imgs[T:], tK[T:], tE[T:], st.tsed_min_matches, st.tsed_max_sed_px)
-                          if imgs.shape[0] > T else float("nan"))}
+                          if imgs.shape[0] > T + 1 else float("nan"))}
             scene_row[name] = r
             for k, v in r.items():
                 if math.isfinite(v):

@@ -170,6 +170,8 @@ def build_model(cfg: TrainConfig) -> nn.Module:
     cls = VGGTNVS if cfg.model.kind == "nvs" else VGGT
     try:
         extra = {"nvs_warp": True} if cfg.model.warp else {}
+        if cfg.model.kind == "nvs" and cfg.model.condition != "rays":
+            extra["nvs_condition"] = cfg.model.condition
         model = cls(cfg.model.config, enable_track=cfg.model.enable_track,
                     gradient_checkpointing=cfg.gradient_checkpointing, **extra)
     except ValueError as exc:
@@ -230,13 +232,24 @@ def make_objective(cfg: TrainConfig, teacher: Teacher | None = None) -> Objectiv
         raise ConfigError("loss.consistency / loss.teacher_depth need model.kind=nvs and a teacher render; "
                           "set model.kind=nvs or the two weights to 0")
 
+    conditioned = cfg.model.kind == "nvs" and cfg.model.condition == "reprojection"
+    if conditioned and cfg.reprojection.geometry != "predicted" and not needs_depth:
+        needs_depth = True  # the data's geometry is the reprojection's
+
     def objective(model: nn.Module, batch: dict, amp) -> tuple[Tensor, dict]:
         if needs_depth and not bool(batch["has_depth"].all()):
-            raise DistillError("data: a scene has no depth but a depth loss is on; use rendered data with depth "
-                               "or set loss.target_depth=0 loss.depth=0 loss.points=0")
+            raise DistillError("data: a scene has no depth but a depth loss is on (or the reprojection is built from "
+                               "the data's depth); use rendered data with depth or set loss.target_depth=0 "
+                               "loss.depth=0 loss.points=0 reprojection.geometry=predicted")
         h, w = batch["images"].shape[-2:]
+        clean = None  # the reprojection of the data's unperturbed geometry, when this step built one
         with amp():
-            if cfg.model.kind == "nvs":
+            if conditioned:
+                known, given_depth, rep_in, clean, info = _reprojection_input(model, batch, cfg, amp)
+                metrics_pre = info
+                out = model(batch["images"], target_cameras=(batch["target_K"], batch["target_cam_from_world"]),
+                            source_cameras=known, heads=heads, target_reprojection=rep_in, source_depth=given_depth)
+            elif cfg.model.kind == "nvs":
                 use_data = cfg.model.warp_cameras == "data" or (cfg.model.warp_cameras == "mixed"
                                                                  and bool(torch.rand(()) < 0.5))
                 known = (batch["K"], batch["cam_from_world"]) if use_data else None
@@ -245,7 +258,7 @@ def make_objective(cfg: TrainConfig, teacher: Teacher | None = None) -> Objectiv
             else:
                 out = model(batch["images"])
         terms = _geometry_terms(out, batch, lc)
-        metrics = {}
+        metrics = dict(metrics_pre) if conditioned else {}
         if cfg.model.kind == "nvs":
             rgb = out["rgb"].float().flatten(0, 1)
             gt = batch["target_images"].flatten(0, 1)
@@ -257,7 +270,11 @@ def make_objective(cfg: TrainConfig, teacher: Teacher | None = None) -> Objectiv
             metrics["psnr"] = losses.psnr(rgb, gt)
             if teacher is not None:
                 with torch.no_grad():
-                    ref = teacher(batch, {k: v.detach() if isinstance(v, Tensor) else v for k, v in out.items()})
+                    if clean is not None and getattr(teacher, "geometry", None) == "oracle":
+                        ref = {"rgb": clean.rgb.to(rgb.device), "valid": clean.valid.to(rgb.device),
+                               "depth": clean.depth.to(rgb.device)}
+                    else:
+                        ref = teacher(batch, {k: v.detach() if isinstance(v, Tensor) else v for k, v in out.items()})
                 t_rgb, t_valid = ref["rgb"].flatten(0, 1), ref["valid"].flatten(0, 1)
                 if lc.consistency:
                     terms["consistency"] = losses.consistency(rgb, t_rgb, t_valid, lc.ssim_weight, lc.ssim_window)
@@ -270,6 +287,41 @@ def make_objective(cfg: TrainConfig, teacher: Teacher | None = None) -> Objectiv
         return loss, metrics
 
     return objective
+
+
+def _reprojection_input(model: nn.Module, batch: dict, cfg: TrainConfig, amp):
+    """The geometry a reprojection-conditioned step is given, as inference will give it: (source cameras and
+    source depth for the warp, target_reprojection dict, the clean data reprojection or None, metrics). See
+    ReprojectionConfig."""
+    from model import decode_pose
+
+    from .teacher import perturb_geometry, reproject, reproject_outputs
+
+    rc = cfg.reprojection
+    images, tK, tE = batch["images"], batch["target_K"], batch["target_cam_from_world"]
+    size = tuple(batch["target_images"].shape[-2:])
+    predicted = rc.geometry == "predicted" or (rc.geometry == "mixed" and bool(torch.rand(()) < rc.predicted_share))
+    dev = images.device
+    if predicted:
+        core = getattr(model, "module", model)  # no DDP bookkeeping for a forward without gradients
+        with torch.no_grad():
+            g = core(images, heads={"camera", "depth"})
+        E, K = decode_pose(g["pose_enc"].detach().float(), tuple(images.shape[-2:]))
+        r = reproject_outputs(g, images, tK, tE, size=size)
+        info = {"reprojection_predicted": torch.tensor(1.0)}
+        d = g["depth"].detach().float()[..., 0]
+        return (K, E), d, r.to(dev).model_input(), None, {**info, "reprojection_valid": r.valid.float().mean()}
+    depth, K, E = batch["depth"].float(), batch["K"].float(), batch["cam_from_world"].float()
+    perturbed = torch.rand(images.shape[0]) < rc.augment
+    d2, E2 = depth.clone(), E.clone()
+    for b in torch.nonzero(perturbed)[:, 0].tolist():
+        d2[b], E2[b] = perturb_geometry(depth[b].cpu(), E[b].cpu(), scale_error=rc.scale_error,
+                                        depth_noise=rc.depth_noise, rotation_deg=rc.rotation_deg,
+                                        translation=rc.translation, drop_view=rc.drop_view)
+    r = reproject(images, d2, K, E2, tK, tE, size=size)
+    clean = r if not bool(perturbed.any()) else reproject(images, depth, K, E, tK, tE, size=size)
+    info = {"reprojection_predicted": torch.tensor(0.0), "reprojection_valid": r.valid.float().mean()}
+    return (K, E2.to(dev)), d2.to(dev), r.to(dev).model_input(), clean, info
 
 
 # ------------------------------------------------------------------------------------------ optimisation
@@ -452,6 +504,7 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
         patch = getattr(getattr(model, "config", None), "patch_size", 14)
         scenes = load_scenes(cfg.data.path, patch, cfg.data.max_scenes)
         views = cfg.data.source_views + cfg.data.target_views
+        fewest = cfg.data.min_source_views or cfg.data.source_views
         sampler = ViewSampler([len(s.images) for s in scenes], views, cfg.seed)
         optimizer = make_optimizer(model, cfg)
         o = cfg.optim
@@ -498,7 +551,11 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
             while step < cfg.steps:
                 t0 = time.perf_counter()
                 picks = sampler.draw(cfg.batch_size)[ddp.rank * per_rank:(ddp.rank + 1) * per_rank]
-                batch = collate([make_sample(scenes[i], v, cfg.data.source_views) for i, v in picks], device)
+                S = cfg.data.source_views
+                if fewest < S:  # the same draw on every process (same seed): one S per global batch
+                    S = int(torch.randint(fewest, S + 1, (1,)))
+                batch = collate([make_sample(scenes[i], v[:S] + v[cfg.data.source_views:], S) for i, v in picks],
+                                device)
                 loss, metrics = objective(net, batch, amp)
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()

@@ -59,6 +59,9 @@ class VGGTConfig:
     nvs_warp_tolerance: float = 0.05
     # the depth-scale search before warping (model.warp.fit_depth_scale): +-span in log scale, 0 = off
     nvs_warp_scale_span: float = 0.2
+    # VGGTNVS only: what a target frame is given besides its Plücker rays: "rays" alone, or "reprojection" too
+    # (the geometry rendered into the target camera: rgb, depth, validity, confidence; see model.nvs)
+    nvs_condition: str = "rays"
 
     def __post_init__(self) -> None:
         problems = []
@@ -79,6 +82,8 @@ class VGGTConfig:
             problems.append(f"nvs_warp_scale_span={self.nvs_warp_scale_span} must be >= 0")
         if self.nvs_warp_tolerance <= 0:
             problems.append(f"nvs_warp_tolerance={self.nvs_warp_tolerance} must be > 0")
+        if self.nvs_condition not in ("rays", "reprojection"):
+            problems.append(f"nvs_condition={self.nvs_condition!r} (use 'rays' or 'reprojection')")
         if self.dpt_chunk_frames < 1:
             problems.append(f"dpt_chunk_frames={self.dpt_chunk_frames} must be >= 1")
         if problems:

@@ -2,6 +2,7 @@
 Also target-path helpers (interpolation, orbits, offsets) that take cameras as rotation matrices."""
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Collection
 
@@ -19,6 +20,11 @@ from .weights import WeightsError, compare_state_dict, find_weights, read_state_
 
 NEW_PREFIX = "nvs."  # every parameter VGGT lacks lives under this prefix
 BLEND_PREFIXES = ("nvs.blend.", "nvs.blend_generated.")  # the nvs_warp blend network
+REPROJECTION_PREFIX = "nvs.reprojection_embed."  # nvs_condition="reprojection": its patch embedding
+REPROJECTION_CHANNELS = 6  # what a target frame's reprojection gives per pixel: rgb, depth, valid, confidence
+BLEND_EXTRA = 2  # nvs_condition="reprojection": blend inputs per target pixel (validity, depth disagreement)
+# inputs added by nvs_condition="reprojection" to layers an older checkpoint has: zero columns on load
+_PADDED_INPUTS = ("nvs.blend.0.weight", "nvs.blend_generated.weight")
 HEADS = ("camera", "depth", "point", "track", "rgb")  # what `VGGTNVS.forward(heads=...)` can compute
 
 
@@ -125,6 +131,15 @@ class VGGTNVS(VGGT):
     best (`model.warp.fit_depth_scale`, +-`nvs_warp_scale_span`): the depth head's estimate of VGGT's scale
     normalisation is the largest error of a small model, and cameras given from data are at the data's scale.
 
+    With `config.nvs_condition = "reprojection"` each target frame is also given what the geometry already shows
+    from its camera (`target_reprojection`: the source depth maps rendered into it, e.g. by
+    `distill.teacher.reproject`): its rgb, depth, validity and confidence enter the target's patch tokens through
+    `nvs.reprojection_embed` (a patch convolution beside `nvs.ray_embed`, zero-initialised), and the warp takes
+    the reprojected depth wherever it is valid (the model's own target depth elsewhere, brought to the
+    reprojection's scale by the median ratio over the valid pixels); the blend networks see the validity and
+    the disagreement between the two depths. The generator's job becomes keeping what the geometry shows and
+    filling what it cannot: consistency by construction, not only by a loss.
+
     Weights: `load_state_dict` takes a VGGT state dict of the same config (every VGGT key strictly into the
     shared part; the `nvs.*` parameters keep their initialisation and are reported as missing keys) or a full
     VGGTNVS state dict (strict; one saved without `nvs_warp` loads into an `nvs_warp` model, whose blend
@@ -148,12 +163,21 @@ class VGGTNVS(VGGT):
         if c.nvs_warp:
             if not (c.enable_depth and c.enable_camera):
                 raise ValueError("nvs_warp needs the depth and camera heads (enable_depth, enable_camera)")
-            self.nvs.blend = nn.Sequential(nn.Conv2d(f + WARP_FEATURES, f // 2, 3, padding=1), nn.ReLU(),
+            extra = BLEND_EXTRA if c.nvs_condition == "reprojection" else 0
+            self.nvs.blend = nn.Sequential(nn.Conv2d(f + WARP_FEATURES + extra, f // 2, 3, padding=1), nn.ReLU(),
                                            nn.Conv2d(f // 2, 1, 1))
-            self.nvs.blend_generated = nn.Conv2d(f, 1, 3, padding=1)
+            self.nvs.blend_generated = nn.Conv2d(f + extra, 1, 3, padding=1)
             for layer in (self.nvs.blend[-1], self.nvs.blend_generated):
                 nn.init.zeros_(layer.weight)
                 nn.init.zeros_(layer.bias)
+            if extra:  # the reprojection's columns start at zero: a rays-only blend is this one at init
+                with torch.no_grad():
+                    self.nvs.blend[0].weight[:, f + WARP_FEATURES:] = 0
+        if c.nvs_condition == "reprojection":
+            self.nvs.reprojection_embed = nn.Conv2d(REPROJECTION_CHANNELS, c.embed_dim, c.patch_size,
+                                                    stride=c.patch_size)
+            nn.init.zeros_(self.nvs.reprojection_embed.weight)  # zero: a rays-only checkpoint behaves as before
+            nn.init.zeros_(self.nvs.reprojection_embed.bias)
 
     # ------------------------------------------------------------------ weights
 
@@ -189,6 +213,7 @@ class VGGTNVS(VGGT):
         nn.Module's (missing_keys, unexpected_keys): with a VGGT state dict, missing_keys are the `nvs.*` keys,
         which keep their current values. Raises WeightsError naming the first bad key otherwise."""
         expected = self._expected_shapes()
+        state_dict = self._upgrade(state_dict, expected)
         if strict:
             if not any(str(k).startswith(NEW_PREFIX) for k in state_dict):
                 expected = {k: v for k, v in expected.items() if not k.startswith(NEW_PREFIX)}
@@ -199,6 +224,24 @@ class VGGTNVS(VGGT):
                 raise WeightsError(f"state dict fits neither VGGT nor VGGTNVS of this config: {problem}")
         return nn.Module.load_state_dict(self, state_dict, strict=False, assign=assign)
 
+    def _upgrade(self, state_dict, expected: dict) -> dict:
+        """A rays-only VGGTNVS state dict for a reprojection model: the reprojection embedding keeps its (zero)
+        initialisation and the blend layers' new input columns are zero, so the model computes what the
+        checkpoint did whatever reprojection it is given. Other state dicts pass unchanged."""
+        if self.config.nvs_condition != "reprojection" or not isinstance(state_dict, dict) or \
+                not any(str(k).startswith(NEW_PREFIX) for k in state_dict) or \
+                any(str(k).startswith(REPROJECTION_PREFIX) for k in state_dict):
+            return state_dict
+        own = self.state_dict()
+        sd = dict(state_dict)
+        sd.update({k: own[k] for k in own if k.startswith(REPROJECTION_PREFIX)})
+        for k in _PADDED_INPUTS:
+            v = sd.get(k)
+            if isinstance(v, Tensor) and k in expected and v.dim() == 4 and v.shape[1] < expected[k][1] and \
+                    (v.shape[0], *v.shape[2:]) == (expected[k][0], *expected[k][2:]):
+                sd[k] = torch.cat((v, v.new_zeros(v.shape[0], expected[k][1] - v.shape[1], *v.shape[2:])), dim=1)
+        return sd
+
     def freeze_aggregator(self, frozen: bool = True) -> None:
         """Stop (or restart) gradients to the shared aggregator; the `nvs.*` token parameters stay trainable."""
         for p in self.aggregator.parameters():
@@ -207,7 +250,7 @@ class VGGTNVS(VGGT):
     # ------------------------------------------------------------------ forward
 
     def _aggregate(self, images: Tensor, rays: Tensor | None, keep: set[int],
-                   store_dtype: torch.dtype | None) -> list[Tensor | None]:
+                   store_dtype: torch.dtype | None, reprojection: Tensor | None = None) -> list[Tensor | None]:
         """The aggregator's forward with T ray frames after the S image frames: per layer [B, S+T, P, 2C]."""
         agg = self.aggregator
         b, s, _, h, w = images.shape
@@ -226,6 +269,9 @@ class VGGTNVS(VGGT):
 
         if t:
             ray_patches = self.nvs.ray_embed(rays.to(patches.dtype).reshape(b * t, 6, h, w))
+            if reprojection is not None:
+                ray_patches = ray_patches + self.nvs.reprojection_embed(
+                    reprojection.to(patches.dtype).reshape(b * t, REPROJECTION_CHANNELS, h, w))
             patches = torch.cat((patches, ray_patches.flatten(2).transpose(1, 2).reshape(b, t, -1, c)), dim=1)
         tokens = torch.cat((special(agg.camera_token, self.nvs.camera_token).to(patches.dtype),
                             special(agg.register_token, self.nvs.register_token).to(patches.dtype),
@@ -250,8 +296,47 @@ class VGGTNVS(VGGT):
                              f"got {list(K.shape)} and {list(E.shape)}")
         return K.float(), E.float()
 
-    def _blend(self, out: dict, feats: Tensor, images: Tensor, target_cameras, source_cameras) -> None:
-        """Blend the generated colour out["rgb"] with the source pixels the predicted target depth points at."""
+    def _check_reprojection(self, images: Tensor, rays: Tensor, reprojection) -> dict | None:
+        """The target_reprojection dict, checked, as float tensors with validity cleaned (finite depth > 0)."""
+        if self.config.nvs_condition != "reprojection" or rays is None:
+            return None
+        b, t = rays.shape[:2]
+        h, w = images.shape[-2:]
+        if reprojection is None:  # nothing rendered: every pixel is one the geometry cannot show
+            z = images.new_zeros(b, t, h, w)
+            return {"rgb": images.new_zeros(b, t, 3, h, w), "depth": z, "valid": z.bool(), "confidence": z}
+        if not isinstance(reprojection, dict) or not {"rgb", "depth", "valid"} <= set(reprojection):
+            raise ValueError("target_reprojection must be a dict with rgb [B, T, 3, H, W], depth [B, T, H, W], "
+                             "valid [B, T, H, W] and optionally confidence [B, T, H, W] (distill.teacher.reproject"
+                             "(...).model_input())")
+        rgb, depth, valid = reprojection["rgb"], reprojection["depth"], reprojection["valid"]
+        conf = reprojection.get("confidence")
+        for name, x, shape in (("rgb", rgb, (b, t, 3, h, w)), ("depth", depth, (b, t, h, w)),
+                               ("valid", valid, (b, t, h, w)), ("confidence", conf, (b, t, h, w))):
+            if x is not None and tuple(x.shape) != shape:
+                raise ValueError(f"target_reprojection[{name!r}] must have shape {list(shape)}, got {list(x.shape)}")
+        dev = images.device
+        depth = depth.to(dev).float()
+        valid = valid.to(dev).bool() & torch.isfinite(depth) & (depth > 0)
+        depth = torch.where(valid, depth, torch.zeros_like(depth))
+        conf = valid.float() if conf is None else torch.where(valid, torch.nan_to_num(conf.to(dev).float()), 0.0)
+        rgb = torch.where(valid[:, :, None], torch.nan_to_num(rgb.to(dev).float()), 0.0)
+        return {"rgb": rgb, "depth": depth, "valid": valid, "confidence": conf}
+
+    @staticmethod
+    def _reprojection_channels(rep: dict) -> Tensor:
+        """[B, T, REPROJECTION_CHANNELS, H, W]: rgb normalised as the images are (0 off the valid pixels), depth in
+        the geometry's scale, validity and confidence."""
+        mean = torch.tensor(IMAGE_MEAN, device=rep["rgb"].device).view(1, 1, 3, 1, 1)
+        std = torch.tensor(IMAGE_STD, device=rep["rgb"].device).view(1, 1, 3, 1, 1)
+        v = rep["valid"].float()[:, :, None]
+        return torch.cat(((rep["rgb"] - mean) / std * v, rep["depth"][:, :, None], v,
+                          rep["confidence"][:, :, None]), dim=2)
+
+    def _blend(self, out: dict, feats: Tensor, images: Tensor, target_cameras, source_cameras,
+               rep: dict | None = None, given_depth: Tensor | None = None) -> None:
+        """Blend the generated colour out["rgb"] with the source pixels the target depth points at: the
+        reprojection's depth where it is valid, the model's own elsewhere."""
         h, w = images.shape[-2:]
         if source_cameras is None:
             E, K = decode_pose(out["pose_enc"].float(), (h, w))
@@ -260,23 +345,57 @@ class VGGTNVS(VGGT):
         tK, tE = target_cameras
         c = self.config
         depth, src_depth = out["target_depth"][..., 0].float(), out["depth"][..., 0].float()
-        if c.nvs_warp_scale_span > 0:
-            scale = fit_depth_scale(images, K, E, tK, tE, depth.detach(), src_depth.detach(),
-                                    span=c.nvs_warp_scale_span, tolerance=c.nvs_warp_tolerance)
+        scale = None
+        if rep is not None:
+            scale = self._scale_from_reprojection(depth.detach(), rep)
+        if c.nvs_warp_scale_span > 0 and (scale is None or not bool(torch.isfinite(scale).all())):
+            searched = fit_depth_scale(images, K, E, tK, tE, depth.detach(), src_depth.detach(),
+                                       span=c.nvs_warp_scale_span, tolerance=c.nvs_warp_tolerance)
+            scale = searched if scale is None else torch.where(torch.isfinite(scale), scale, searched)
+        if scale is not None:
+            scale = torch.nan_to_num(scale, nan=1.0, posinf=1.0)
             depth, src_depth = depth * scale[:, None, None, None], src_depth * scale[:, None, None, None]
             out["warp_depth_scale"] = scale
+        if given_depth is not None:  # the given geometry's source depth decides visibility where it has one
+            given_depth = given_depth.to(src_depth.device).float()
+            known = torch.isfinite(given_depth) & (given_depth > 0)
+            src_depth = torch.where(known, given_depth, src_depth)
+        extra = None
+        if rep is not None:
+            rv, rd = rep["valid"], rep["depth"]
+            disagree = torch.tanh((rd - depth) / (c.nvs_warp_tolerance * rd.clamp_min(1e-6))) * rv
+            extra = torch.stack((rv.float(), disagree), dim=2)              # [B, T, BLEND_EXTRA, H, W]
+            depth = torch.where(rv, rd, depth)
         res = warp_sources(images, K, E, tK, tE, depth, src_depth, c.nvs_warp_tolerance)
         b, t, s = res.colour.shape[:3]
-        x = res.features()                                                   # [B, T, S, 5, H, W]
+        x = res.features()                                                   # [B, T, S, FEATURES, H, W]
         f = feats[:, :, None].expand(-1, -1, s, -1, -1, -1)
+        gen_in = feats
+        if extra is not None:
+            x = torch.cat((x, extra[:, :, None].expand(-1, -1, s, -1, -1, -1)), dim=3)
+            gen_in = torch.cat((feats, extra), dim=2)
         src_logit = self.nvs.blend(torch.cat((f, x), dim=3).flatten(0, 2)).reshape(b, t, s, h, w)
         src_logit = src_logit.masked_fill(~res.usable, float("-inf"))
-        gen_logit = self.nvs.blend_generated(feats.flatten(0, 1)).reshape(b, t, 1, h, w)
+        gen_logit = self.nvs.blend_generated(gen_in.flatten(0, 1)).reshape(b, t, 1, h, w)
         weights = torch.softmax(torch.cat((gen_logit, src_logit), dim=2), dim=2)  # generated is always finite
         colours = torch.cat((out["rgb"][:, :, None], res.colour), dim=2)    # [B, T, 1 + S, 3, H, W]
         out["rgb_generated"] = out["rgb"]
         out["rgb"] = (weights[:, :, :, None] * colours).sum(2)
         out["source_weight"] = 1.0 - weights[:, :, 0]
+
+    def _scale_from_reprojection(self, depth: Tensor, rep: dict, min_share: float = 0.01) -> Tensor:
+        """[B]: the median over the reprojection's valid pixels of its depth over the model's target depth, kept
+        within exp(+-nvs_warp_scale_span) when the search is on; nan for a sample where under `min_share` of the
+        pixels are valid (the caller then searches). This puts the model's own depth at the given geometry's
+        scale wherever the reprojection cannot say the depth itself."""
+        ok = rep["valid"] & torch.isfinite(depth) & (depth > 0)
+        ratio = torch.where(ok, rep["depth"] / torch.where(ok, depth, torch.ones_like(depth)), torch.nan)
+        med = ratio.flatten(1).nanmedian(dim=1).values
+        enough = ok.flatten(1).float().mean(1) >= min_share
+        span = self.config.nvs_warp_scale_span
+        if span > 0:
+            med = med.clamp(math.exp(-span), math.exp(span))
+        return torch.where(enough, med, torch.full_like(med, float("nan")))
 
     def _check_rays(self, images: Tensor, rays: Tensor | None) -> Tensor | None:
         if rays is None:
@@ -291,12 +410,19 @@ class VGGTNVS(VGGT):
 
     def forward(self, images: Tensor, target_rays: Tensor | None = None, query_points: Tensor | None = None,
                 heads: Collection[str] | None = None, target_cameras: tuple[Tensor, Tensor] | None = None,
-                source_cameras: tuple[Tensor, Tensor] | None = None) -> dict:
+                source_cameras: tuple[Tensor, Tensor] | None = None, target_reprojection: dict | None = None,
+                source_depth: Tensor | None = None) -> dict:
         """images [S, 3, H, W] or [B, S, 3, H, W] in [0, 1]; target_rays [B, T, 6, H, W] (see `target_rays`), or
         target_cameras = (K [B, T, 3, 3], cam_from_world [B, T, 3, 4]) relative to the first source camera at
         VGGT's scale, from which the rays are built (with `config.nvs_warp` the cameras are required);
         source_cameras = (K [B, S, 3, 3], cam_from_world [B, S, 3, 4]) in the same frame, for the warp only
-        (None: the model's own predicted cameras).
+        (None: the model's own predicted cameras); target_reprojection (config nvs_condition="reprojection"):
+        what the geometry shows from each target camera, {"rgb" [B, T, 3, H, W], "depth" [B, T, H, W] (z in the
+        cameras' frame and scale), "valid" [B, T, H, W] bool, "confidence" [B, T, H, W] in [0, 1] (optional)}, e.g.
+        `distill.teacher.reproject(...).model_input()`; None means nothing is shown (all invalid). It enters the
+        target frames' patch tokens beside the rays, and the warp takes its depth where it is valid;
+        source_depth [B, S, H, W]: the given geometry's z-depth of the sources (same frame and scale as
+        source_cameras), which the warp's visibility test uses where it is > 0 (the model's own elsewhere).
 
         Returns VGGT's outputs for the source frames (pose_enc [B, S, 9], pose_enc_list, depth [B, S, H, W, 1],
         depth_conf, world_points, world_points_conf, tracks with query_points) and, with targets,
@@ -321,6 +447,11 @@ class VGGTNVS(VGGT):
         if target_rays is None and target_cameras is not None:
             target_rays = plucker_rays(target_cameras[0], target_cameras[1], *images.shape[-2:])
         rays = self._check_rays(images, target_rays)
+        want = [images.shape[0], images.shape[1], *images.shape[-2:]]
+        if source_depth is not None and list(source_depth.shape) != want:
+            raise ValueError(f"source_depth must have shape [B, S, H, W] = {want}, got {list(source_depth.shape)}")
+        rep = self._check_reprojection(images, rays, target_reprojection)
+        rep_in = None if rep is None else self._reprojection_channels(rep)
         warp = c.nvs_warp and rays is not None and "rgb" in heads
         if warp:
             if target_cameras is None:
@@ -335,9 +466,9 @@ class VGGTNVS(VGGT):
         if images.device.type == "cuda" and self.cuda_autocast:
             amp = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
             with torch.autocast("cuda", dtype=amp):
-                layers = self._aggregate(images, rays, keep, amp)
+                layers = self._aggregate(images, rays, keep, amp, rep_in)
         else:
-            layers = self._aggregate(images, rays, keep, None)
+            layers = self._aggregate(images, rays, keep, None, rep_in)
         start = self.aggregator.patch_start_idx
         src = [None if x is None else x[:, :s] for x in layers]
         out: dict = {}
@@ -369,7 +500,7 @@ class VGGTNVS(VGGT):
                     logits = self.nvs.rgb_out(feats.flatten(0, 1))
                     out["rgb"] = torch.sigmoid(logits).reshape(b, t, 3, *logits.shape[-2:])
                     if warp:
-                        self._blend(out, feats, images32, target_cameras, source_cameras)
+                        self._blend(out, feats, images32, target_cameras, source_cameras, rep, source_depth)
         if not self.training:
             out["images"] = images
         return out

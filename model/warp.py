@@ -129,7 +129,8 @@ def fit_depth_scale(images: Tensor, K: Tensor, cam_from_world: Tensor, target_K:
     `refine` factors across one step around the best. A depth map whose scale disagrees with the cameras'
     (VGGT's normalisation estimated from the images, against cameras given in the data's) misplaces every
     sample; one factor per sample is robust where per-pixel photo-consistency is not (textureless sky,
-    periodic textures). Not differentiable (a search); the caller applies s as a constant."""
+    periodic textures). Not differentiable (a search); the caller applies s as a constant. Where fewer than
+    two sources see any target pixel (one source view) nothing can be judged and s = 1."""
     if span <= 0 or steps < 2 or refine < 0:
         raise ValueError(f"fit_depth_scale: need span > 0, steps >= 2, refine >= 0; got {span}, {steps}, {refine}")
     b = images.shape[0]
@@ -147,10 +148,11 @@ def fit_depth_scale(images: Tensor, K: Tensor, cam_from_world: Tensor, target_K:
     grid = torch.linspace(-span, span, steps, device=images.device)
     costs = torch.stack([cost(g.expand(b)) for g in grid])               # [steps, B]
     best = grid[costs.argmin(0)]
+    judged = torch.isfinite(costs.min(0).values)  # fewer than two sources see anything (one view): keep 1
     if refine:
         step = grid[1] - grid[0]
         fine = torch.linspace(-1.0, 1.0, refine + 2, device=images.device)[1:-1] * step
         cand = torch.stack([best] + [best + f for f in fine])            # [1 + refine, B]
         costs = torch.stack([cost(c) for c in cand])
         best = cand.gather(0, costs.argmin(0)[None])[0]
-    return best.exp()
+    return torch.where(judged, best, torch.zeros_like(best)).exp()

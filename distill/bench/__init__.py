@@ -4,6 +4,7 @@ Examples:
   distill bench render --sizes 128 256 --faces 1000 50000
   distill bench zoo
   distill bench tradeoff --quick
+  distill bench reproject --sizes 126 --no-model
 """
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ BENCHES = {
     "zoo": "distill.bench.zoo",
     "bake": "distill.bench.bake",
     "tradeoff": "distill.bench.tradeoff",
+    "reproject": "distill.bench.reproject",
 }
 
 

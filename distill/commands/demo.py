@@ -18,6 +18,7 @@ import argparse
 import sys
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from ..errors import DistillError
@@ -127,13 +128,13 @@ def run(args: argparse.Namespace) -> int:
             src = GeometrySource.from_vggt(pred, images)
         path = _rescale_path(path, truth_src, src)
         if is_nvs:
-            generated = lambda: generate_views(model, images.to(device), path)  # noqa: E731
+            generated = lambda: generate_views(model, images.to(device), path, geometry=src)  # noqa: E731
     else:
         src = truth_src
         if generate and is_nvs:  # the generative head at the true canonical cameras
             images = rgb.permute(0, 3, 1, 2).contiguous()
             generated = lambda: generate_views(model, images.to(device), path,  # noqa: E731
-                                               source_cameras=truth_src.cameras)
+                                               source_cameras=truth_src.cameras, geometry=truth_src)
     k = s["truth"]
     idx = sorted({round(i * (s["frames"] - 1) / max(k - 1, 1)) for i in range(k)})
     with progress.stage(f"rendering ground truth at {len(idx)} novel cameras"):
@@ -171,9 +172,15 @@ def run(args: argparse.Namespace) -> int:
         finish(tmp, rep, metrics, progress)
     print(f"demo: scene {args.seed} ({', '.join(proc.shapes)}), geometry {geometry}, "
           f"novel views: {metrics['novel_views_source']} -> {args.out}/report.html ({progress.elapsed:.1f} s)")
-    print(f"demo: mesh {metrics['mesh_faces']} faces; reprojection PSNR {metrics['reprojection_psnr_db_mean']:.1f} dB "
-          f"at the source views; teacher vs truth at novel views: "
-          + ", ".join(f"{r['teacher_psnr_db_valid']:.1f}" for r in metrics["novel_vs_ground_truth"]) + " dB")
+    rows = metrics["novel_vs_ground_truth"]
+    if generated is not None:
+        print("demo: generated novel views vs truth: "
+              + ", ".join(f"{label} {np.nanmean([r[key] for r in rows]):.1f} dB" for key, label in (
+                  ("generated_psnr_db_whole_image", "whole image"), ("generated_psnr_db_visible", "visible"),
+                  ("generated_psnr_db_disoccluded", "disoccluded"))))
+    print(f"demo: teacher (baked mesh, {metrics['mesh_faces']} faces) vs truth at novel views (valid px): "
+          + ", ".join(f"{r['teacher_psnr_db_valid']:.1f}" for r in rows) + " dB; self-consistency (bake vs its "
+          f"own source views): {metrics['reprojection_psnr_db_mean']:.1f} dB")
     return 0
 
 

@@ -284,18 +284,34 @@ def check_prediction(out: dict, weights: Path) -> None:
 
 
 @torch.inference_mode()
-def generate_views(model, images: torch.Tensor, path, chunk: int = 8, source_cameras=None) -> torch.Tensor:
+def generate_views(model, images: torch.Tensor, path, chunk: int = 8, source_cameras=None,
+                   geometry=None) -> torch.Tensor:
     """VGGTNVS novel views: images [S, 3, H, W], path: T target cameras (first-camera frame) -> [T, H, W, 3].
     source_cameras: a renderers.Camera of the S sources in the same frame when they are known (a model with
-    nvs_warp then warps by them); None: the model's own predicted cameras."""
+    nvs_warp then warps by them); None: the model's own predicted cameras.
+    geometry: the GeometrySource the views must agree with; a model with nvs_condition="reprojection" is given
+    its depth maps rendered into every target camera (distill.teacher.reproject) and warps by its cameras."""
+    from ..teacher import reproject
+
     dev = images.device
+    conditioned = getattr(model.config, "nvs_condition", "rays") == "reprojection" and geometry is not None
+    if conditioned and source_cameras is None:
+        source_cameras = geometry.cameras
     src = None if source_cameras is None else (source_cameras.K.to(dev)[None].float(),
                                                source_cameras.cam_from_world.to(dev)[None].float())
     out = []
     for a in range(0, len(path), chunk):
         K = path.K[a:a + chunk].to(dev)[None].float()
         E = path.cam_from_world[a:a + chunk].to(dev)[None].float()
-        rgb = model(images[None], target_cameras=(K, E), source_cameras=src, heads={"rgb"})["rgb"][0]
+        kwargs = {}
+        if conditioned:
+            gc = geometry.cameras
+            conf = geometry.confidence[None] if geometry.kind == "vggt" else None
+            r = reproject(images[None].cpu(), geometry.depth[None], gc.K[None], gc.cam_from_world[None],
+                          K.cpu(), E.cpu(), conf)
+            kwargs["target_reprojection"] = r.to(dev).model_input()
+            kwargs["source_depth"] = geometry.depth[None].to(dev).float()
+        rgb = model(images[None], target_cameras=(K, E), source_cameras=src, heads={"rgb"}, **kwargs)["rgb"][0]
         out.append(rgb.float().cpu().permute(0, 2, 3, 1))
     return torch.cat(out)
 
@@ -391,7 +407,10 @@ def build_outputs(tmp: Path, src, names: Sequence[str], path, progress: Progress
             row = {"novel_view": int(j), "teacher_psnr_db_valid": psnr(t_path.rgb[j], gt[k], hit),
                    "teacher_valid_fraction": float(hit.float().mean())}
             if generated is not None:  # the generator fills what the teacher cannot see: score the whole image
-                row["generated_psnr_db_whole_image"] = psnr(novel[j], gt[k])
+                row = {"novel_view": int(j), "generated_psnr_db_whole_image": psnr(novel[j], gt[k]),
+                       "generated_psnr_db_visible": psnr(novel[j], gt[k], hit),
+                       "generated_psnr_db_disoccluded": psnr(novel[j], gt[k], ~hit),
+                       **{k2: v for k2, v in row.items() if k2 != "novel_view"}}
             rows.append(row)
         metrics["novel_vs_ground_truth"] = rows
 
@@ -420,7 +439,8 @@ def build_outputs(tmp: Path, src, names: Sequence[str], path, progress: Progress
         rep.heading("Metrics")
         rep.table(per_view, "reprojection of the baked mesh into the source views (PSNR on the teacher's valid pixels)")
         if truth is not None:
-            rep.table(metrics["novel_vs_ground_truth"], "novel views against ground truth renders")
+            rep.table(metrics["novel_vs_ground_truth"], "novel views against ground truth renders (visible: the "
+                      "pixels the teacher render of the baked mesh covers; disoccluded: the rest)")
         summary = {k: v for k, v in metrics.items() if not isinstance(v, (list, dict))}
         rep.key_values(summary, "summary")
     return rep, metrics
@@ -429,12 +449,19 @@ def build_outputs(tmp: Path, src, names: Sequence[str], path, progress: Progress
 def finish(tmp: Path, rep, metrics: dict, progress: Progress) -> None:
     metrics["stage_seconds"] = progress.times
     metrics["wall_seconds"] = round(progress.elapsed, 2)
-    rep.summary = {"geometry": metrics["geometry"], "novel views": metrics["novel_views_source"].replace("_", " "),
-                   "mesh faces": metrics["mesh_faces"],
-                   "reprojection PSNR (source views)": f"{metrics['reprojection_psnr_db_mean']:.1f} dB"}
-    if metrics.get("novel_vs_ground_truth"):
-        v = [r["teacher_psnr_db_valid"] for r in metrics["novel_vs_ground_truth"]]
-        rep.summary["teacher PSNR at novel views (valid px)"] = f"{float(np.nanmean(v)):.1f} dB"
+    rows = metrics.get("novel_vs_ground_truth") or []
+    head = {}
+    if rows and "generated_psnr_db_whole_image" in rows[0]:  # what a user came for: the generated views vs truth
+        for key, label in (("generated_psnr_db_whole_image", "generated vs truth (whole image)"),
+                           ("generated_psnr_db_visible", "generated vs truth (visible)"),
+                           ("generated_psnr_db_disoccluded", "generated vs truth (disoccluded)")):
+            head[label] = f"{float(np.nanmean([r[key] for r in rows])):.1f} dB"
+    rep.summary = {**head, "geometry": metrics["geometry"],
+                   "novel views": metrics["novel_views_source"].replace("_", " "), "mesh faces": metrics["mesh_faces"]}
+    if rows:
+        v = [r["teacher_psnr_db_valid"] for r in rows]
+        rep.summary["teacher (baked mesh) vs truth at novel views (valid px)"] = f"{float(np.nanmean(v)):.1f} dB"
+    rep.summary["self-consistency: bake vs its own source views"] = f"{metrics['reprojection_psnr_db_mean']:.1f} dB"
     rep.summary["wall time"] = f"{metrics['wall_seconds']:.0f} s"
     rep.table([{"stage": k, "seconds": v} for k, v in progress.times.items()], "time per stage")
     rep.heading("Files")
@@ -501,7 +528,7 @@ def run(args: argparse.Namespace) -> int:
         check_prediction(out, args.weights)
         src = GeometrySource.from_vggt(out, images)
     path = path_through(src.cameras, args.path_steps)
-    generated = (lambda: generate_views(model, images.to(device), path, args.chunk)) if is_nvs else None
+    generated = (lambda: generate_views(model, images.to(device), path, args.chunk, geometry=src)) if is_nvs else None
     notes = [] if is_nvs else ["Novel views are the teacher's reprojection of the baked mesh: these weights have no "
                                "generative (VGGTNVS) head."]
     if len(sizes) > 1:
@@ -518,5 +545,6 @@ def run(args: argparse.Namespace) -> int:
                        input_sizes=[list(s) for s in sizes], frames=names)
         finish(tmp, rep, metrics, progress)
     print(f"reconstruct: {len(frames)} frame{'s' if len(frames) > 1 else ''} -> {args.out}/report.html ({progress.elapsed:.1f} s); "
-          f"mesh {metrics['mesh_faces']} faces, reprojection PSNR {metrics['reprojection_psnr_db_mean']:.1f} dB")
+          f"mesh {metrics['mesh_faces']} faces; self-consistency (bake vs its own source views, not accuracy) "
+          f"{metrics['reprojection_psnr_db_mean']:.1f} dB")
     return 0

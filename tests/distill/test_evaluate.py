@@ -51,7 +51,7 @@ def _one_scene_model(root, seed: int, views: int, **model_options):
     proc = make_scene(seed)
     cams = proc.orbit(views, 56, 56)
     res = GLRenderer().render(proc.scene, cams)
-    write_scene_dataset(root / "scene_a", res.rgb, cams, res.depth, res.mask)
+    write_scene_dataset(root / "scene_a", res.rgb, cams, res.depth, res.mask, meta={"seed": seed, "shapes": proc.shapes})
     torch.manual_seed(0)
     return VGGTNVS("tiny", **model_options)
 
@@ -86,3 +86,44 @@ def test_eval_table_scores_a_warp_model_before_and_after_its_blend(tmp_path):
         assert table.markdown().count("\n") == len(expected) + 1
         if geometry == "oracle":  # known cameras: sources land in the targets and the blend uses them
             assert table.rows["model"]["psnr"] != table.rows["generator_only"]["psnr"]
+
+
+def test_object_masks_match_a_render_without_the_ground():
+    """The object pixels (true surface above the ground plane) are where a render of the objects alone is the
+    front-most surface: an independent answer from the renderer."""
+    from distill.evaluate import object_masks
+    from distill.train import Scene
+    from renderers import Scene as RScene
+
+    proc = make_scene(4)
+    cams = proc.orbit(3, 48, 48)
+    gl = GLRenderer()
+    full = gl.render(proc.scene, cams)
+    objects = gl.render(RScene([m for m in proc.scene.meshes if m.name != "ground"]), cams)
+    truth = objects.mask & ((objects.depth - full.depth).abs() < 1e-4)
+    c2w = torch.eye(4, dtype=torch.float64).repeat(3, 1, 1)
+    c2w[:, :3] = cams.cam_from_world.double()
+    scene = Scene("s", full.rgb.permute(0, 3, 1, 2), cams.K.double(), c2w, full.depth)
+    got = object_masks(scene, [0, 1, 2])
+    assert truth.any() and (got != truth).float().mean() < 0.01   # disagreement only where objects touch the ground
+
+
+def test_eval_of_a_reprojection_model_with_one_source_view(tmp_path):
+    """nvs_condition=reprojection: the model is given the teacher's reprojection; one source view works; the
+    visible / disoccluded / object columns partition what the whole-image PSNR covers."""
+    model = _one_scene_model(tmp_path, seed=5, views=6, nvs_warp=True, nvs_condition="reprojection")
+    for s in (1, 2):
+        for geometry in ("oracle", "predicted"):
+            table = evaluate(model, tmp_path, EvalSettings(source_views=s, target_views=2, path_steps=2,
+                                                           geometry=geometry), progress=False)
+            r = table.rows["model"]
+            assert math.isfinite(r["psnr"]) and math.isfinite(r["psnr_disoccluded"]) and math.isfinite(r["ssim"])
+            assert math.isfinite(r["psnr_object"])
+            if geometry == "oracle":
+                assert math.isfinite(r["psnr_visible"]) and math.isfinite(r["consistency_psnr"])
+                # teacher: its own pixels where it is valid, black elsewhere -> visible far above disoccluded
+                t = table.rows["teacher"]
+                assert t["psnr_visible"] > t["psnr_disoccluded"] + 5
+            if s == 1:
+                assert "tsed" not in r  # one source: no path between sources to judge
+    assert "disoccluded" in table.markdown() and "objects" in table.markdown()

@@ -351,3 +351,65 @@ def test_warp_training_updates_the_blend_and_saves_a_warp_model(data, tmp_path):
     over = {"model.warp": True, "model.warp_cameras": "mixed", "steps": 4, "log_every": 1}
     runs = [train(_cfg(data, tmp_path / f"m{i}", **over), progress=False) for i in range(2)]
     assert math.isfinite(runs[0]["loss"]) and _records(tmp_path / "m0") == _records(tmp_path / "m1")
+
+
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory):
+    """One procedural scene rendered by GL (real depth, so that the depth meshes have surfaces), 5 views of 42²."""
+    from distill.data import make_scene
+    from renderers import GLRenderer
+
+    proc = make_scene(3)
+    cams = Camera.orbit(12, 3.4, elevation_deg=30, target=proc.center.tolist(), width=42, height=42)[:5]
+    res = GLRenderer().render(proc.scene, cams)
+    root = tmp_path_factory.mktemp("rendered")
+    write_scene_dataset(root / "scene_0000", res.rgb, cams, res.depth, res.mask)
+    return root
+
+
+def test_reprojection_training_gives_the_geometry_inference_will_have(rendered, tmp_path):
+    """model.condition=reprojection: each step renders the geometry into the targets (data or the model's own,
+    perturbed or not), 1 to 2 source views per step; the reprojection embedding trains, the run is seeded,
+    and the saved model is a reprojection model."""
+    from model.nvs import VGGTNVS
+
+    over = {"model.warp": True, "model.condition": "reprojection", "reprojection.geometry": "mixed",
+            "reprojection.predicted_share": 0.5, "reprojection.augment": 0.5, "data.min_source_views": 1,
+            "loss.consistency": 0.5, "loss.teacher_geometry": "oracle", "steps": 6, "log_every": 1,
+            "checkpoint_every": 3, "seed": 1, "data.source_views": 2, "data.target_views": 2}
+    data = rendered
+    record = train(_cfg(data, tmp_path / "r", **over), progress=False)
+    assert math.isfinite(record["loss"])
+    rows = _records(tmp_path / "r")
+    assert {r["reprojection_predicted"] for r in rows} == {0.0, 1.0}    # both kinds of geometry were given
+    assert all(0.0 <= r["reprojection_valid"] <= 1.0 for r in rows)
+    assert max(r["reprojection_valid"] for r in rows if r["reprojection_predicted"] == 0.0) > 0.1
+    model = VGGTNVS.from_pretrained(tmp_path / "r" / "model")
+    assert model.config.nvs_condition == "reprojection"
+    assert model.nvs.reprojection_embed.weight.abs().sum() > 0          # it left its zero initialisation
+    # seeded: the draws of S, of the kind of geometry and of its perturbations repeat
+    train(_cfg(data, tmp_path / "again", **over), progress=False)
+    assert _records(tmp_path / "again") == rows
+    with pytest.raises(ConfigError, match="min_source_views"):
+        _cfg(data, tmp_path / "x", **{"data.min_source_views": 5})
+    with pytest.raises(ConfigError, match="reprojection.geometry"):
+        _cfg(data, tmp_path / "x", **{"reprojection.geometry": "truth"})
+
+
+def test_source_views_per_step_are_drawn_in_range(data, tmp_path):
+    from distill import train as train_module
+
+    seen = []
+    real = train_module.make_sample
+
+    def spy(scene, views, source_views):
+        seen.append((len(views), source_views))
+        return real(scene, views, source_views)
+
+    train_module.make_sample = spy
+    try:
+        train(_cfg(data, tmp_path / "s", **{"data.source_views": 2, "data.min_source_views": 1, "steps": 8,
+                                           "data.target_views": 1}), progress=False)
+    finally:
+        train_module.make_sample = real
+    assert {s for _, s in seen} == {1, 2} and all(n == s + 1 for n, s in seen)
