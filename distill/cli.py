@@ -12,6 +12,8 @@ COMMANDS = {
     "render-dataset": ("distill.commands.render_dataset", "render procedural scenes to a nerfstudio-style dataset"),
     "train": ("distill.commands.train", "train VGGTNVS / VGGT from a YAML config (exact --resume, torchrun DDP)"),
     "eval": ("distill.commands.eval", "evaluate novel views on held-out scenes (PSNR, SSIM, consistency, TSED)"),
+    "eval-geometry": ("distill.commands.eval_geometry",
+                      "evaluate cameras, depth and points on scenes with cameras (RRA/RTA/AUC, AbsRel, Chamfer)"),
     "export": ("distill.commands.export", "reconstruct a textured mesh and export GLB, OBJ, PLY, COLMAP, transforms.json"),
     "refine": ("distill.commands.refine", "optimise a baked texture against the source views through Mitsuba (prb)"),
     "bench": ("distill.bench", "print benchmark tables (render, zoo, model, bake, tradeoff, reproject)"),

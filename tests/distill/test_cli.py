@@ -12,7 +12,7 @@ def _run(*args):
 def test_help_lists_commands():
     r = _run("--help")
     assert r.returncode == 0
-    for cmd in ("demo", "render-dataset", "bench"):
+    for cmd in ("demo", "render-dataset", "bench", "eval-geometry"):
         assert cmd in r.stdout
 
 

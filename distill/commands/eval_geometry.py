@@ -1,0 +1,81 @@
+"""Evaluate geometry on scenes with cameras: RRA / RTA / AUC of the cameras, AbsRel / δ1 of the depth, accuracy /
+completeness / Chamfer of the points, against an identity baseline and the oracle (the truth: the sanity row).
+
+Examples:
+  distill eval-geometry --data data/eval                      # the shipped weights
+  distill eval-geometry --data data/eval --weights runs/tiny_nvs/model --views 8 --out out/geometry.json
+The protocol (VGGT's for the cameras; median-scaled depth; Umeyama-aligned points) is in distill/geometry_eval.py.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import tempfile
+from dataclasses import asdict
+from pathlib import Path
+
+from ..errors import DistillError
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", type=Path, required=True, help="scenes with cameras and depth (distill render-dataset output)")
+    p.add_argument("--weights", type=Path, help="VGGT or VGGTNVS weights (file or folder); default: the shipped weights")
+    p.add_argument("--config", default=None, help="model config name when the weights carry none (e.g. tiny)")
+    p.add_argument("--baselines-only", action="store_true", help="no model: only the identity and oracle rows")
+    p.add_argument("--views", type=int, default=8, help="the first N views of each scene (all when fewer)")
+    p.add_argument("--max-scenes", type=int, default=0, help="0: every scene")
+    p.add_argument("--max-points", type=int, default=20000, help="points per cloud for accuracy / completeness")
+    p.add_argument("--seed", type=int, default=0, help="seed of the point subsample")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--out", type=Path, default=None, help="also write the table as JSON here")
+    p.add_argument("--overwrite", action="store_true")
+
+
+def _finite(x):
+    """NaN / inf (a metric with nothing to measure) as null, so the file is strict JSON."""
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite(v) for v in x]
+    return None if isinstance(x, float) and not math.isfinite(x) else x
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..geometry_eval import GeometrySettings, evaluate_geometry
+    from ..weights import shipped_weights
+
+    if args.out is not None and args.out.exists() and not args.overwrite:
+        raise FileExistsError(f"{args.out}: exists; pass --overwrite to replace it")
+    if not args.data.exists():
+        raise FileNotFoundError(f"--data {args.data}: no such folder; render one with `distill render-dataset`")
+    st = GeometrySettings(views=args.views, max_scenes=args.max_scenes, seed=args.seed, max_points=args.max_points)
+    model, weights = None, None
+    if not args.baselines_only:
+        from model.nvs import VGGTNVS
+
+        shipped = shipped_weights()
+        weights = args.weights or (shipped[0] if shipped else None)
+        if args.config is None and args.weights is None and shipped:
+            args.config = shipped[1]
+        if weights is None:
+            raise DistillError("--weights: no weights given and none shipped; train some with `distill train` "
+                               "or pass --baselines-only")
+        if not Path(weights).exists():
+            raise FileNotFoundError(f"--weights {weights}: no such file or folder")
+        model = VGGTNVS.from_pretrained(weights, config=args.config)
+    table = evaluate_geometry(model, args.data, st, device=args.device)
+    print(table.markdown())
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{args.out.name}.", dir=args.out.parent)
+        try:
+            with os.fdopen(fd, "w") as f:
+                json.dump(_finite({"settings": asdict(st), "weights": None if weights is None else str(weights),
+                                   "table": table.rows, "per_scene": table.per_scene}), f, indent=1)
+            os.replace(tmp, args.out)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+    return 0
