@@ -290,52 +290,23 @@ def _data_lines(path: Path) -> list[str]:
 
 
 def read_colmap_text(folder) -> ColmapModel:
-    """Parse cameras.txt (PINHOLE, SIMPLE_PINHOLE, or OPENCV/RADIAL with zero distortion), images.txt, points3D.txt.
+    """Parse cameras.txt (PINHOLE, SIMPLE_PINHOLE, or OPENCV/RADIAL with zero distortion), images.txt, points3D.txt
+    (cameras through distill.known_cameras, the one COLMAP reader).
 
     All images must share one width and height (renderers.Camera batches do).
     """
+    from .known_cameras import CamerasError, _read_colmap_text
+
     d = Path(folder)
-    intr: dict[int, tuple[int, int, np.ndarray]] = {}
-    for ln in _data_lines(d / "cameras.txt"):
-        if not ln:
-            continue
-        tok = ln.split()
-        cid, model, w, h, params = int(tok[0]), tok[1], int(tok[2]), int(tok[3]), [float(x) for x in tok[4:]]
-        if model == "PINHOLE":
-            fx, fy, cx, cy = params[:4]
-        elif model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL") and all(abs(k) == 0 for k in params[3:]):
-            fx = fy = params[0]
-            cx, cy = params[1:3]
-        elif model == "OPENCV" and all(abs(k) == 0 for k in params[4:]):
-            fx, fy, cx, cy = params[:4]
-        else:
-            raise ExportError(f"{d / 'cameras.txt'}: camera {cid} model {model} with distortion {params} is not "
-                              "supported; undistort the model (colmap image_undistorter) first")
-        intr[cid] = (w, h, np.array([[fx, 0, cx - 0.5], [0, fy, cy - 0.5], [0, 0, 1]]))
-    lines = _data_lines(d / "images.txt")
-    Ks, Es, names, cids, size = [], [], [], [], None
-    i = 0
-    while i < len(lines):
-        if not lines[i]:
-            i += 1
-            continue
-        tok = lines[i].split()
-        if len(tok) < 10:
-            raise ExportError(f"{d / 'images.txt'}: malformed image line {lines[i]!r}")
-        q, t, cid, name = [float(x) for x in tok[1:5]], [float(x) for x in tok[5:8]], int(tok[8]), tok[9]
-        if cid not in intr:
-            raise ExportError(f"{d / 'images.txt'}: image {name} refers to unknown camera {cid}")
-        w, h, K = intr[cid]
-        if size is not None and size != (w, h):
-            raise ExportError(f"{d}: images of different sizes {size} and {(w, h)}; this reader needs one size")
-        size = (w, h)
-        Ks.append(K)
-        Es.append(np.concatenate([quat_wxyz_to_rotation(q), np.array(t)[:, None]], 1))
-        names.append(name)
-        cids.append(cid)
-        i += 2  # the POINTS2D line follows (possibly empty)
-    if not names:
-        raise ExportError(f"{d / 'images.txt'}: lists no images")
+    for f in ("cameras.txt", "images.txt", "points3D.txt"):
+        if not (d / f).exists():
+            raise ExportError(f"{d / f}: missing; a COLMAP text model needs cameras.txt, images.txt and points3D.txt")
+    try:
+        known = _read_colmap_text(d)
+    except CamerasError as exc:
+        raise ExportError(str(exc)) from None
+    if len(set(known.sizes)) > 1:
+        raise ExportError(f"{d}: images of different sizes {sorted(set(known.sizes))[:2]}; this reader needs one size")
     pts, cols = [], []
     for ln in _data_lines(d / "points3D.txt"):
         if not ln:
@@ -343,9 +314,9 @@ def read_colmap_text(folder) -> ColmapModel:
         tok = ln.split()
         pts.append([float(x) for x in tok[1:4]])
         cols.append([int(x) for x in tok[4:7]])
-    cams = Camera(torch.tensor(np.stack(Ks), dtype=torch.float32), torch.tensor(np.stack(Es), dtype=torch.float32),
-                  size[0], size[1])
-    return ColmapModel(cams, names, cids, np.asarray(pts, dtype=np.float64).reshape(-1, 3),
+    h, w = known.sizes[0]
+    cams = Camera(known.K.float(), known.cam_from_world.float(), w, h)
+    return ColmapModel(cams, known.names, list(known.camera_ids), np.asarray(pts, dtype=np.float64).reshape(-1, 3),
                        np.asarray(cols, dtype=np.uint8).reshape(-1, 3))
 
 
@@ -372,20 +343,19 @@ def write_transforms_json(path, cameras: Camera, names: Sequence[str] | None = N
 
 
 def read_transforms_json(path) -> tuple[Camera, list[str]]:
-    """Cameras (OpenCV) and file paths of a transforms.json written by `write_transforms_json` (or nerfstudio)."""
+    """Cameras (OpenCV) and file paths of a transforms.json written by `write_transforms_json` (or nerfstudio), all
+    of one image size (through distill.known_cameras, the one transforms.json camera reader)."""
+    from .known_cameras import CamerasError, _read_transforms
+
     p = Path(path)
     if not p.exists():
         raise ExportError(f"{p}: missing; pass a transforms.json")
-    doc = json.loads(p.read_text())
-    frames = doc.get("frames") or []
-    if not frames:
-        raise ExportError(f"{p}: lists no frames")
-    Ks, Es = [], []
-    for fr in frames:
-        get = lambda k: fr.get(k, doc.get(k))  # noqa: E731 - per-frame value overrides the global one
-        Ks.append([[get("fl_x"), 0, get("cx") - 0.5], [0, get("fl_y"), get("cy") - 0.5], [0, 0, 1]])
-        w2c = np.linalg.inv(np.asarray(fr["transform_matrix"], dtype=np.float64) @ GL_FROM_CV)
-        Es.append(w2c[:3])
-    cams = Camera(torch.tensor(Ks, dtype=torch.float32), torch.tensor(np.stack(Es), dtype=torch.float32),
-                  int(doc["w"]), int(doc["h"]))
-    return cams, [fr["file_path"] for fr in frames]
+    try:
+        known = _read_transforms(p)
+    except CamerasError as exc:
+        raise ExportError(str(exc)) from None
+    if len(set(known.sizes)) > 1:
+        raise ExportError(f"{p}: frames of different sizes {sorted(set(known.sizes))[:2]}; this reader needs one size")
+    h, w = known.sizes[0]
+    cams = Camera(known.K.float(), known.cam_from_world.float(), w, h)
+    return cams, list(known.names)

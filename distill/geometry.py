@@ -199,6 +199,36 @@ class GeometrySource:
         c = torch.where(valid, torch.nan_to_num(conf[batch_index]), torch.zeros_like(depth))
         return cls(imgs[batch_index].permute(0, 2, 3, 1).contiguous(), cams, depth, c, pts, torch.eye(4), "vggt")
 
+    def with_cameras(self, K: torch.Tensor, cam_from_world: torch.Tensor) -> tuple["GeometrySource", float]:
+        """This geometry put into known cameras: K [S, 3, 3] (of these images, as preprocessed) and cam_from_world
+        [S, 3, 4] in any world frame and scale. Returns (source, scale): the world becomes the first given camera
+        and lengths are multiplied by `scale`, chosen so that the given camera centres spread as the predicted
+        ones do (root-mean-square distance from the first camera; rotation-free, so a wrongly rotated prediction
+        still fixes the scale). The predicted depth maps keep their values (z is a distance along each camera's
+        own axis: only the scale of the frame matters) and so stay at VGGT's scale; cameras, points and the
+        exports follow the given cameras. With one view, or given cameras that do not move, the scale is 1.
+        `canonical_from_world` takes the given world into the returned frame (for exports back to it)."""
+        S = len(self)
+        K, E = _tensor(K, "K"), _tensor(cam_from_world, "cam_from_world")
+        _check(K, "K", (S, 3, 3), f"pass one 3x3 intrinsic matrix per source view ({S})")
+        _check(E, "cam_from_world", (S, 3, 4), f"pass one [R | t] per source view ({S})")
+        E4 = torch.eye(4, dtype=torch.float64).repeat(S, 1, 1)
+        E4[:, :3] = E.double()
+        rel = E4 @ torch.linalg.inv(E4[0])                              # cam_i_from_cam_0
+        c_given = -(rel[:, :3, :3].transpose(1, 2) @ rel[:, :3, 3:])[..., 0]
+        c_pred = self.cameras.centers.detach().double()
+        if c_pred.dim() == 1:
+            c_pred = c_pred[None]
+        spread_g = float(c_given.norm(dim=-1).pow(2).mean().sqrt())
+        spread_p = float(c_pred.norm(dim=-1).pow(2).mean().sqrt())
+        scale = spread_p / spread_g if S > 1 and spread_g > 1e-12 and spread_p > 1e-12 else 1.0
+        rel[:, :3, 3] *= scale
+        cams = Camera(K.float(), rel[:, :3].float(), self.cameras.width, self.cameras.height)
+        T = torch.diag(torch.tensor([scale, scale, scale, 1.0], dtype=torch.float64)) @ E4[0]
+        src = GeometrySource(self.images, cams, self.depth, self.confidence, unproject(self.depth, cams),
+                             T.float(), self.kind)
+        return src, scale
+
     def to_canonical(self, cameras: Camera) -> Camera:
         """Cameras of the input world frame → the same cameras in this source's frame."""
         T = self.canonical_from_world.double()

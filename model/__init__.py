@@ -2,7 +2,7 @@
 from .cameras import decode_pose, depth_to_world_points, encode_pose, pixel_grid, plucker_rays, world_from_cam
 from .config import CONFIGS, VGGTConfig, get_config
 from .nvs import VGGTNVS, interpolate_cameras, offset_cameras, orbit_cameras, target_rays
-from .images import preprocess_image, preprocess_images, resize_bicubic_uint8, to_rgb_uint8
+from .images import preprocess_image, preprocess_images, preprocess_intrinsics, resize_bicubic_uint8, to_rgb_uint8
 from .vggt import VGGT
 from .weights import WeightsError
 
@@ -11,5 +11,5 @@ configs = CONFIGS
 __all__ = [
     "VGGT", "VGGTNVS", "interpolate_cameras", "orbit_cameras", "offset_cameras", "target_rays", "VGGTConfig", "CONFIGS", "configs", "get_config", "WeightsError",
     "encode_pose", "decode_pose", "world_from_cam", "depth_to_world_points", "plucker_rays", "pixel_grid",
-    "preprocess_images", "preprocess_image", "to_rgb_uint8", "resize_bicubic_uint8",
+    "preprocess_images", "preprocess_image", "preprocess_intrinsics", "to_rgb_uint8", "resize_bicubic_uint8",
 ]

@@ -123,6 +123,45 @@ def _pad_white(img: Tensor, height: int, width: int) -> Tensor:
     return F.pad(img, (left, dw - left, top, dh - top), value=1.0)
 
 
+def _resized_size(h: int, w: int, mode: str) -> tuple[int, int]:
+    if mode == "pad" and h > w:
+        new_h, new_w = TARGET_SIZE, round(w * (TARGET_SIZE / h) / 14) * 14
+    else:
+        new_w, new_h = TARGET_SIZE, round(h * (TARGET_SIZE / w) / 14) * 14
+    if new_h < 1 or new_w < 1:
+        raise ValueError(f"image of {w}x{h} pixels is too elongated: it would resize to {new_w}x{new_h}")
+    return new_h, new_w
+
+
+def preprocess_intrinsics(K: Tensor, height: int, width: int, mode: str = "crop",
+                          padded: tuple[int, int] | None = None) -> tuple[Tensor, tuple[int, int]]:
+    """Where `preprocess_image` (then `preprocess_images`' padding to `padded` = (H, W)) moves pixels: the
+    intrinsics K [..., 3, 3] of an image of height x width (OpenCV, pixel centres at integers) -> (K of the
+    preprocessed frame, its (H, W) before the padding to `padded`). A resize by s maps u to (u + 0.5) s - 0.5;
+    a crop or pad shifts the principal point."""
+    if mode not in ("crop", "pad"):
+        raise ValueError(f"mode must be 'crop' or 'pad', got {mode!r}")
+    new_h, new_w = _resized_size(height, width, mode)
+    sx, sy = new_w / width, new_h / height
+    K = K.clone().double()
+    K[..., 0, 0] *= sx
+    K[..., 1, 1] *= sy
+    K[..., 0, 2] = (K[..., 0, 2] + 0.5) * sx - 0.5
+    K[..., 1, 2] = (K[..., 1, 2] + 0.5) * sy - 0.5
+    out_h, out_w = new_h, new_w
+    if mode == "crop" and new_h > TARGET_SIZE:
+        K[..., 1, 2] -= (new_h - TARGET_SIZE) // 2
+        out_h = TARGET_SIZE
+    if mode == "pad":
+        K[..., 0, 2] += max(0, TARGET_SIZE - new_w) // 2
+        K[..., 1, 2] += max(0, TARGET_SIZE - new_h) // 2
+        out_h, out_w = max(TARGET_SIZE, new_h), max(TARGET_SIZE, new_w)
+    if padded is not None:
+        K[..., 0, 2] += max(0, padded[1] - out_w) // 2
+        K[..., 1, 2] += max(0, padded[0] - out_h) // 2
+    return K.float(), (out_h, out_w)
+
+
 def preprocess_image(image, mode: str = "crop") -> Tensor:
     """One decoded image -> [3, H, W] float32 in [0, 1], as the release's loader.
 
@@ -134,12 +173,7 @@ def preprocess_image(image, mode: str = "crop") -> Tensor:
         raise ValueError(f"mode must be 'crop' or 'pad', got {mode!r}")
     rgb = to_rgb_uint8(image)
     h, w = rgb.shape[:2]
-    if mode == "pad" and h > w:
-        new_h, new_w = TARGET_SIZE, round(w * (TARGET_SIZE / h) / 14) * 14
-    else:
-        new_w, new_h = TARGET_SIZE, round(h * (TARGET_SIZE / w) / 14) * 14
-    if new_h < 1 or new_w < 1:
-        raise ValueError(f"image of {w}x{h} pixels is too elongated: it would resize to {new_w}x{new_h}")
+    new_h, new_w = _resized_size(h, w, mode)
     out = resize_bicubic_uint8(rgb, new_h, new_w).permute(2, 0, 1).float() / 255.0
     if mode == "crop" and new_h > TARGET_SIZE:
         top = (new_h - TARGET_SIZE) // 2

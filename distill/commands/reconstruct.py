@@ -52,6 +52,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--faces", type=int, default=30_000, help="face budget of the mesh")
     p.add_argument("--texture", type=int, default=1024, help="texture size (texels a side)")
     p.add_argument("--path-steps", type=int, default=6, help="novel views between consecutive predicted cameras")
+    p.add_argument("--cameras", type=Path, default=None,
+                   help="known cameras of the frames: a transforms.json or a COLMAP model folder (text or binary), "
+                        "matched by file name; the predicted depth is brought to their frame and scale, and fusion, "
+                        "bake, teacher and warp use them (the report says how far the predicted ones were)")
     add_common(p)
 
 
@@ -270,12 +274,13 @@ def downscale(images: torch.Tensor, width: int) -> torch.Tensor:
                                            align_corners=False).clamp(0, 1)
 
 
-def check_prediction(out: dict, weights: Path) -> None:
-    """Refuse predictions no geometry can come from (an untrained or foreign checkpoint), with a clear error."""
+def check_prediction(out: dict, weights: Path, cameras_given: bool = False) -> None:
+    """Refuse predictions no geometry can come from (an untrained or foreign checkpoint), with a clear error.
+    cameras_given: known cameras replace the predicted ones, so only the depth must be usable."""
     pose, depth = out["pose_enc"][0], out["depth"][0]
     fov = pose[:, 7:]
     bad = int((~torch.isfinite(pose)).any(-1).sum()) + int(((fov < 0.05) | (fov > 3.0)).any(-1).sum())
-    if bad:
+    if bad and not cameras_given:
         raise DistillError(f"{weights}: the model predicted invalid cameras for {bad} of {pose.shape[0]} frames "
                            "(non-finite, or a field of view outside 3..170 degrees); the checkpoint is untrained or "
                            "not a VGGT for photos like these")
@@ -471,6 +476,31 @@ def finish(tmp: Path, rep, metrics: dict, progress: Progress) -> None:
     rep.write(tmp / "report.html")
 
 
+def use_known_cameras(src, known, names: Sequence[str], frames, mode: str, padded: tuple[int, int]):
+    """(source in the given cameras, a one-line note, rows of how far the predicted cameras were from them)."""
+    from ..geometry_eval import pose_metrics, relative_pose_errors
+
+    H, W = src.depth.shape[-2:]
+    K, E = known.for_frames(names, [(im.size[1], im.size[0]) for im in frames], mode, padded, (H, W))
+    predicted = src.cameras
+    given, scale = src.with_cameras(K, E)
+    kind = "transforms.json" if known.source.endswith(".json") else "COLMAP"
+    rows = None
+    note = (f"Cameras: given ({kind}, {known.source}), moved to the first one as the world and scaled by {scale:.4g} "
+            "to the predicted depth's (VGGT's) scale; fusion, bake, teacher and warp use them.")
+    if len(names) > 1:
+        rot, trans = relative_pose_errors(predicted.cam_from_world, given.cameras.cam_from_world)
+        m = pose_metrics(rot, trans)
+        fp = (predicted.K[:, 0, 0] / given.cameras.K[:, 0, 0].clamp_min(1e-9) - 1).abs()
+        rows = [{"pairs": int(rot.numel()), "rotation error median (deg)": float(rot.median()),
+                 "translation direction error median (deg)": float(trans.median()),
+                 "RRA@15": m["rra15"], "RTA@15": m["rta15"], "AUC@5": m["auc5"], "AUC@15": m["auc15"],
+                 "AUC@30": m["auc30"], "focal length error median (%)": float(fp.median()) * 100}]
+        note += (f" Predicted cameras against them: AUC@30 {m['auc30']:.1f}, median rotation error "
+                 f"{float(rot.median()):.1f} deg, median focal error {float(fp.median()) * 100:.1f} %.")
+    return given, note, rows
+
+
 def safe_names(names: Sequence[str]) -> list[str]:
     """Unique PNG names without whitespace or URL-special characters (COLMAP splits on spaces; the page links them)."""
     import re
@@ -515,6 +545,11 @@ def run(args: argparse.Namespace) -> int:
     device = resolve_device(args.device)
     torch.manual_seed(args.seed)
     frames, names = read_frames(args.input, args.max_frames)          # bad input fails before any work
+    known = None
+    if args.cameras is not None:
+        from ..known_cameras import read_known_cameras
+        known = read_known_cameras(args.cameras)                     # a bad camera file fails before any work too
+        known.for_frames(names, [(im.size[1], im.size[0]) for im in frames], args.mode)
     sizes = sorted({im.size for im in frames})
     progress = Progress(8, "reconstruct")
     with progress.stage(f"loading weights {args.weights}"):
@@ -522,17 +557,27 @@ def run(args: argparse.Namespace) -> int:
     progress.total += int(is_nvs)
     with progress.stage(f"preprocessing {len(frames)} frames ({args.mode}, as upstream)"):
         images = preprocess_images(frames, mode=args.mode)            # [S, 3, H, W]; mixed sizes padded
+        padded = tuple(images.shape[-2:])
         images = downscale(images, args.resolution)
     with progress.stage(f"VGGT on {images.shape[0]} frames of {images.shape[3]}x{images.shape[2]} ({device})"):
         out = predict(model, images.to(device))
-        check_prediction(out, args.weights)
+        check_prediction(out, args.weights, cameras_given=known is not None)
+        if known is not None:  # the predicted cameras only feed the comparison: keep them decodable
+            out["pose_enc"] = torch.nan_to_num(out["pose_enc"])
+            out["pose_enc"][..., 7:] = out["pose_enc"][..., 7:].clamp(0.05, 3.0)
         src = GeometrySource.from_vggt(out, images)
+    camera_note, camera_rows = None, None
+    if known is not None:
+        src, camera_note, camera_rows = use_known_cameras(src, known, names, frames, args.mode, padded)
     path = path_through(src.cameras, args.path_steps)
     generated = (lambda: generate_views(model, images.to(device), path, args.chunk, geometry=src)) if is_nvs else None
     notes = [] if is_nvs else ["Novel views are the teacher's reprojection of the baked mesh: these weights have no "
                                "generative (VGGTNVS) head."]
     if len(sizes) > 1:
         notes.append(f"Input frames had {len(sizes)} different sizes; they were padded to one size as upstream does.")
+    if camera_note:
+        notes.append(camera_note)
+        print(f"reconstruct: {camera_note}", flush=True)
     with atomic_folder(args.out) as tmp:
         rep, metrics = build_outputs(
             tmp, src, names, path, progress, faces=args.faces, texture=args.texture, seed=args.seed,
@@ -542,7 +587,13 @@ def run(args: argparse.Namespace) -> int:
                      f"({type(model).__name__}, embed_dim {model.config.embed_dim}, depth {model.config.depth})",
             view={"eye": [0, 0, 0], "up": [0, -1, 0]}, notes=notes, mesh_mode=args.mesh)
         metrics.update(input=str(args.input), weights=str(args.weights), device=str(device), seed=args.seed,
-                       input_sizes=[list(s) for s in sizes], frames=names)
+                       input_sizes=[list(s) for s in sizes], frames=names,
+                       cameras="given" if known is not None else "predicted")
+        if known is not None:
+            metrics.update(cameras_file=str(args.cameras), predicted_vs_given_cameras=camera_rows)
+            if camera_rows:
+                rep.table(camera_rows, "the model's predicted cameras against the given ones (all pairs; AUC as "
+                          "VGGT's protocol, distill.geometry_eval)")
         finish(tmp, rep, metrics, progress)
     print(f"reconstruct: {len(frames)} frame{'s' if len(frames) > 1 else ''} -> {args.out}/report.html ({progress.elapsed:.1f} s); "
           f"mesh {metrics['mesh_faces']} faces; self-consistency (bake vs its own source views, not accuracy) "
