@@ -15,12 +15,12 @@ from .config import VGGTConfig
 from .dpt_head import DPTHead
 from .vggt import VGGT
 from .warp import FEATURES as WARP_FEATURES
-from .warp import fit_depth_scale, warp_sources
+from .warp import consensus, fit_depth_scale, warp_sources
 from .weights import WeightsError, compare_state_dict, find_weights, read_state_dict
 
 NEW_PREFIX = "nvs."  # every parameter VGGT lacks lives under this prefix
 BLEND_PREFIXES = ("nvs.blend.", "nvs.blend_generated.")  # the nvs_warp blend network
-REPROJECTION_PREFIX = "nvs.reprojection_embed."  # nvs_condition="reprojection": its patch embedding
+REPROJECTION_PREFIXES = ("nvs.reprojection_embed.", "nvs.blend_consensus.")  # new with nvs_condition="reprojection"
 REPROJECTION_CHANNELS = 6  # what a target frame's reprojection gives per pixel: rgb, depth, valid, confidence
 BLEND_EXTRA = 2  # nvs_condition="reprojection": blend inputs per target pixel (validity, depth disagreement)
 # inputs added by nvs_condition="reprojection" to layers an older checkpoint has: zero columns on load
@@ -173,6 +173,11 @@ class VGGTNVS(VGGT):
             if extra:  # the reprojection's columns start at zero: a rays-only blend is this one at init
                 with torch.no_grad():
                     self.nvs.blend[0].weight[:, f + WARP_FEATURES:] = 0
+                # one more candidate where the reprojection is valid: the mean of the sources that see the point
+                self.nvs.blend_consensus = nn.Sequential(nn.Conv2d(f + 4 + extra, f // 2, 3, padding=1), nn.ReLU(),
+                                                         nn.Conv2d(f // 2, 1, 1))
+                nn.init.zeros_(self.nvs.blend_consensus[-1].weight)
+                nn.init.zeros_(self.nvs.blend_consensus[-1].bias)
         if c.nvs_condition == "reprojection":
             self.nvs.reprojection_embed = nn.Conv2d(REPROJECTION_CHANNELS, c.embed_dim, c.patch_size,
                                                     stride=c.patch_size)
@@ -230,11 +235,11 @@ class VGGTNVS(VGGT):
         checkpoint did whatever reprojection it is given. Other state dicts pass unchanged."""
         if self.config.nvs_condition != "reprojection" or not isinstance(state_dict, dict) or \
                 not any(str(k).startswith(NEW_PREFIX) for k in state_dict) or \
-                any(str(k).startswith(REPROJECTION_PREFIX) for k in state_dict):
+                any(str(k).startswith(REPROJECTION_PREFIXES) for k in state_dict):
             return state_dict
         own = self.state_dict()
         sd = dict(state_dict)
-        sd.update({k: own[k] for k in own if k.startswith(REPROJECTION_PREFIX)})
+        sd.update({k: own[k] for k in own if k.startswith(REPROJECTION_PREFIXES)})
         for k in _PADDED_INPUTS:
             v = sd.get(k)
             if isinstance(v, Tensor) and k in expected and v.dim() == 4 and v.shape[1] < expected[k][1] and \
@@ -377,8 +382,17 @@ class VGGTNVS(VGGT):
         src_logit = self.nvs.blend(torch.cat((f, x), dim=3).flatten(0, 2)).reshape(b, t, s, h, w)
         src_logit = src_logit.masked_fill(~res.usable, float("-inf"))
         gen_logit = self.nvs.blend_generated(gen_in.flatten(0, 1)).reshape(b, t, 1, h, w)
-        weights = torch.softmax(torch.cat((gen_logit, src_logit), dim=2), dim=2)  # generated is always finite
-        colours = torch.cat((out["rgb"][:, :, None], res.colour), dim=2)    # [B, T, 1 + S, 3, H, W]
+        logits, colours = [gen_logit, src_logit], [out["rgb"][:, :, None], res.colour]
+        if extra is not None:  # the consensus of the sources that see the point, where the reprojection is valid
+            _, mean, n = consensus(res)
+            ok = rep["valid"] & (n >= 1)
+            okf = ok[:, :, None].to(mean.dtype)
+            c_in = torch.cat((feats, mean * okf, (n[:, :, None] / s) * okf, extra), dim=2)
+            c_logit = self.nvs.blend_consensus(c_in.flatten(0, 1)).reshape(b, t, 1, h, w)
+            logits.append(c_logit.masked_fill(~ok[:, :, None], float("-inf")))
+            colours.append(mean[:, :, None])
+        weights = torch.softmax(torch.cat(logits, dim=2), dim=2)           # generated is always finite
+        colours = torch.cat(colours, dim=2)                                 # [B, T, 1 + S (+ 1), 3, H, W]
         out["rgb_generated"] = out["rgb"]
         out["rgb"] = (weights[:, :, :, None] * colours).sum(2)
         out["source_weight"] = 1.0 - weights[:, :, 0]

@@ -39,7 +39,7 @@ class WarpResult:
         from the consensus (the mean colour of the sources that see the point, `disagreement`; 0 where fewer
         than two do), summed over channels."""
         u = self.usable.to(self.colour.dtype)[:, :, :, None]
-        _, mean, n = _consensus(self)
+        _, mean, n = consensus(self)
         dev = (self.colour - mean[:, :, None]).abs().sum(3, keepdim=True) * (n >= 2)[:, :, None, None]
         return torch.cat((self.colour * u, u, self.agreement[:, :, :, None] * u, dev * u), dim=3)
 
@@ -102,7 +102,7 @@ def warp_sources(images: Tensor, K: Tensor, cam_from_world: Tensor, target_K: Te
     return WarpResult(colour, usable, agreement)
 
 
-def _consensus(res: WarpResult) -> tuple[Tensor, Tensor, Tensor]:
+def consensus(res: WarpResult) -> tuple[Tensor, Tensor, Tensor]:
     """vis [B, T, S, H, W] (usable and agreement > -0.5: the source sees the point), the mean colour of those
     sources [B, T, 3, H, W] and their number [B, T, H, W]."""
     vis = (res.usable & (res.agreement > -0.5)).to(res.colour.dtype)
@@ -114,7 +114,7 @@ def disagreement(res: WarpResult) -> tuple[Tensor, Tensor]:
     """How much the sources disagree about each target pixel: the mean absolute deviation (summed over colour
     channels) of the colours of the sources that see it (usable, agreement > -0.5) from their mean, and the
     number of such sources: ([B, T, H, W], [B, T, H, W])."""
-    vis, mean, n = _consensus(res)
+    vis, mean, n = consensus(res)
     dev = (res.colour - mean[:, :, None]).abs().sum(3) * vis
     return dev.sum(2) / n.clamp_min(1), n
 

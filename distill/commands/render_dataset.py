@@ -2,7 +2,19 @@
 
 Example:
   distill render-dataset --scenes 4 --views 8 --size 128 128 --out data/train
+  distill render-dataset --rig varied --min-views 2 --views 8 --scenes 64 --out data/train_varied
 Re-running skips scenes already written; --overwrite renders them again.
+
+Rigs (--rig): orbit (default) puts the views evenly on one 30-degree ring; forward is an LLFF-style
+disc; varied teaches real pose: per scene, from a generator seeded by the scene seed (plus a constant
+offset), every camera draws an elevation in --elevation MIN MAX (default 5 60 degrees), an azimuth
+anywhere (no two viewing directions closer than 10 degrees), a horizontal fov in --fov MIN MAX (default
+40 65 degrees), a distance of 0.85-1.4 x the distance orbit frames the objects from at that fov
+(raised where the objects would leave the image), and a look-at point within 0.3 x the scene radius
+of the objects' centre; cameras stay upright (z up) and the views are written in random order.
+--min-views N draws each scene's number of views uniformly in [N, --views] (default: always --views).
+The rig and its parameters are recorded in transforms.json ("vggt_distill" -> "rig").
+Seeds: training data uses seeds from 0 (--seed 0), the held-out split seeds from 1000 (--seed 1000).
 """
 from __future__ import annotations
 
@@ -16,10 +28,18 @@ from ..errors import DistillError
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenes", type=int, default=4, help="number of scenes (seeds seed .. seed+N-1)")
-    p.add_argument("--views", type=int, default=8, help="views per scene")
+    p.add_argument("--views", type=int, default=8, help="views per scene (the most, with --min-views)")
+    p.add_argument("--min-views", type=int, default=None, metavar="N",
+                   help="draw each scene's view count uniformly in [N, --views] (default: --views, fixed)")
     p.add_argument("--size", type=int, nargs=2, default=(128, 128), metavar=("H", "W"))
     p.add_argument("--out", type=Path, required=True, help="output folder (one sub-folder per scene)")
-    p.add_argument("--rig", choices=("orbit", "forward"), default="orbit")
+    p.add_argument("--rig", choices=("orbit", "forward", "varied"), default="orbit",
+                   help="orbit: one 30-degree ring (default); forward: LLFF-style; varied: random elevation, "
+                        "azimuth, distance, fov and look-at per camera, random order")
+    p.add_argument("--elevation", type=float, nargs=2, default=None, metavar=("MIN", "MAX"),
+                   help="--rig varied: elevation range in degrees (default 5 60)")
+    p.add_argument("--fov", type=float, nargs=2, default=None, metavar=("MIN", "MAX"),
+                   help="--rig varied: horizontal field of view range in degrees (default 40 65)")
     p.add_argument("--renderer", choices=("plan", "mitsuba", "gl"), default="plan",
                    help="plan: the effect planner picks backend, integrator, max_depth and spp per scene (default)")
     p.add_argument("--effects", choices=("auto", "full"), default="auto",
@@ -35,11 +55,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.scenes < 1 or args.views < 1:
         raise DistillError("--scenes and --views must be at least 1")
+    min_views = args.views if args.min_views is None else args.min_views
+    if not 1 <= min_views <= args.views:
+        raise DistillError(f"--min-views: {min_views} is not in [1, --views = {args.views}]; pass 1 to --views")
+    if args.rig != "varied" and (args.elevation is not None or args.fov is not None):
+        raise DistillError("--elevation and --fov apply to --rig varied; add --rig varied or drop them")
+    elevation = tuple(args.elevation) if args.elevation is not None else (5.0, 60.0)
+    fov = tuple(args.fov) if args.fov is not None else (40.0, 65.0)
+    if not -90 < elevation[0] <= elevation[1] < 90:
+        raise DistillError(f"--elevation: {elevation} is not MIN <= MAX inside (-90, 90) degrees; e.g. 5 60")
+    if not 0 < fov[0] <= fov[1] < 180:
+        raise DistillError(f"--fov: {fov} is not MIN <= MAX inside (0, 180) degrees; e.g. 40 65")
     if min(args.size) < 8:
         raise DistillError(f"--size: {args.size} is too small; use at least 8 x 8 pixels")
     from renderers import GLRenderer, MitsubaRenderer
 
     from ..data import make_scene, write_scene_dataset
+    from ..data.scenes import RIG_SEED_OFFSET, draw_view_count, rig_generator
 
     from renderers import plan
 
@@ -56,7 +88,18 @@ def run(args: argparse.Namespace) -> int:
             continue
         proc = make_scene(seed, glossy=args.glossy, glass=args.glass)
         H, W = args.size
-        cams = proc.orbit(args.views, W, H) if args.rig == "orbit" else proc.forward_facing(args.views, W, H)
+        g = rig_generator(seed)
+        n = draw_view_count(g, min_views, args.views)
+        if args.rig == "orbit":
+            cams, rig = proc.orbit(n, W, H), {"name": "orbit", "elevation_deg": 30.0, "fov_x_deg": 50.0}
+        elif args.rig == "forward":
+            cams, rig = proc.forward_facing(n, W, H), {"name": "forward", "fov_x_deg": 55.0}
+        else:
+            cams = proc.varied(n, W, H, g, elevation_deg=elevation, fov_x_deg=fov)
+            rig = {"name": "varied", "elevation_deg": list(elevation), "fov_x_deg": list(fov),
+                   "distance_factor": [0.85, 1.4], "look_at_jitter": 0.3, "min_separation_deg": 10.0,
+                   "margin": 0.02, "seed": seed + RIG_SEED_OFFSET}
+        rig.update(views=n, min_views=min_views, max_views=args.views)
         if fixed is None:
             p = plan(proc.scene, cams[0], noise_target=args.noise_target, effects=args.effects, seed=seed)
             renderer, how = p.renderer(seed=seed), p.explain()
@@ -65,7 +108,7 @@ def run(args: argparse.Namespace) -> int:
         res = renderer.render(proc.scene, cams)
         write_scene_dataset(out, res.rgb, cams, res.depth, res.mask,
                             meta={"seed": seed, "shapes": proc.shapes, "renderer": how,
-                                  "world": "z-up, metres"}, overwrite=True)
+                                  "world": "z-up, metres", "rig": rig}, overwrite=True)
         done += 1
     print(f"render-dataset: {done} scenes written, {skipped} already there, in {args.out}")
     return 0

@@ -7,7 +7,7 @@ from typing import Literal
 
 import torch
 
-from renderers import Camera, Light, Material, Mesh, Scene
+from renderers import Camera, Light, Material, Mesh, Scene, look_at_matrix
 from renderers import primitives as prim
 
 from ..errors import DistillError
@@ -33,12 +33,134 @@ class ProceduralScene:
         return Camera.orbit(n, d, elevation_deg=elevation_deg, target=self.center.tolist(), start_deg=start_deg,
                             fov_x_deg=fov_x_deg, width=width, height=height)
 
+    def framing_distance(self, fov_x_deg, width: int = 128, height: int = 128) -> torch.Tensor:
+        """The distance `orbit` frames the objects' bounding sphere from, for one fov or a tensor of fovs
+        (degrees); with a non-square image the narrower of the horizontal and vertical fields of view decides."""
+        half = torch.deg2rad(torch.as_tensor(fov_x_deg, dtype=torch.float32)) / 2
+        half = torch.minimum(half, torch.atan(torch.tan(half) * height / width))
+        return self.radius / torch.sin(half) * 1.1
+
+    def varied(self, n: int, width: int = 128, height: int = 128, generator: torch.Generator | None = None, *,
+               elevation_deg: tuple[float, float] = (5.0, 60.0), fov_x_deg: tuple[float, float] = (40.0, 65.0),
+               distance_factor: tuple[float, float] = (0.85, 1.4), jitter: float = 0.3,
+               min_separation_deg: float = 10.0, margin: float = 0.02) -> Camera:
+        """A random object-centric rig that teaches pose: `n` upright (z-up) cameras in random order.
+
+        Per camera, from `generator` (default `rig_generator(self.seed)`): elevation uniform in `elevation_deg`
+        and azimuth uniform in [0, 360) (rejection-sampled so no two viewing directions from the centre are
+        closer than `min_separation_deg`), horizontal fov uniform in `fov_x_deg` (K per camera, square pixels),
+        a look-at point uniform in a ball of `jitter` x radius around `center`, and a distance from `center`
+        uniform in `distance_factor` x `framing_distance(fov)`, raised at the near end where needed so every
+        object vertex stays inside the image by `margin` x its size (the near end of 0.85 is below what
+        fits the whole bounding sphere, 1/1.1 of the framing distance, but usually fits the objects).
+        The views come out in a seeded random permutation.
+        """
+        if n < 1:
+            raise DistillError(f"varied: n is {n}; pass at least 1 view")
+        for name, (lo, hi), lim, eg in (("elevation_deg", elevation_deg, (-90.0, 90.0), (5, 60)),
+                                        ("fov_x_deg", fov_x_deg, (0.0, 180.0), (40, 65)),
+                                        ("distance_factor", distance_factor, (0.0, math.inf), (0.85, 1.4))):
+            if not lim[0] < lo <= hi < lim[1]:
+                raise DistillError(f"{name}: ({lo}, {hi}) is not a range MIN <= MAX inside the open interval "
+                                   f"{lim}; pass e.g. {name}={eg}")
+        if not 0 <= jitter < 1:
+            raise DistillError(f"jitter: {jitter} is outside [0, 1); pass a fraction of the scene radius such as 0.3")
+        g = rig_generator(self.seed) if generator is None else generator
+        # viewing directions (centre -> camera): the first candidate of 64 that keeps its distance, else the best
+        el_lo, el_hi = math.radians(elevation_deg[0]), math.radians(elevation_deg[1])
+        max_cos = math.cos(math.radians(min_separation_deg))
+        dirs: list[torch.Tensor] = []
+        for _ in range(n):
+            az = torch.rand(64, generator=g) * (2 * math.pi)
+            el = el_lo + (el_hi - el_lo) * torch.rand(64, generator=g)
+            cand = torch.stack([el.cos() * az.cos(), el.cos() * az.sin(), el.sin()], dim=-1)
+            if dirs:
+                cos = (cand @ torch.stack(dirs).T).amax(dim=1)
+                ok = (cos <= max_cos).nonzero()
+                k = int(ok[0]) if len(ok) else int(cos.argmin())
+            else:
+                k = 0
+            dirs.append(cand[k])
+        u = torch.stack(dirs)                                                          # [n, 3]
+        fov = fov_x_deg[0] + (fov_x_deg[1] - fov_x_deg[0]) * torch.rand(n, generator=g)  # [n] degrees
+        K = torch.stack([Camera.intrinsics(float(f), width, height) for f in fov])      # [n, 3, 3]
+        v = torch.randn(n, 3, generator=g)
+        j = v / v.norm(dim=-1, keepdim=True).clamp_min(1e-12) * (
+            jitter * self.radius * torch.rand(n, 1, generator=g) ** (1 / 3))            # [n, 3] in the ball
+        target = self.center + j
+        frame = self.framing_distance(fov, width, height)                              # [n]
+        half = torch.minimum(torch.deg2rad(fov) / 2, torch.atan(torch.tan(torch.deg2rad(fov) / 2) * height / width))
+        # from this distance on, the bounding sphere seen around the jittered axis fits inside the narrower
+        # fov less the margin: asin(r/d) + asin(|j|/d) <= asin((r + |j|)/d) <= that half-angle
+        inner = torch.atan(torch.tan(half) * (1 - 2 * margin))
+        sphere_fit = (self.radius + j.norm(dim=-1)) / torch.sin(inner)
+        near = self._objects_fit(u, target, K, width, height, margin, sphere_fit)
+        lo = torch.maximum(distance_factor[0] * frame, near)
+        hi = torch.maximum(distance_factor[1] * frame, lo)
+        dist = lo + (hi - lo) * torch.rand(n, generator=g)
+        eye = self.center + dist[:, None] * u
+        cams = Camera.look_at(eye, target, (0.0, 0.0, 1.0), width=width, height=height, K=K)
+        perm = torch.randperm(n, generator=g)
+        return Camera(cams.K[perm], cams.cam_from_world[perm], width, height)
+
+    def _objects_fit(self, u, target, K, width, height, margin, far, steps: int = 24) -> torch.Tensor:
+        """Per camera, about the smallest distance along `u` [n, 3] from `center` at which every object vertex
+        projects inside the image by `margin`, looking at `target` [n, 3]; `far` [n] must fit (it is returned
+        where nothing nearer does)."""
+        objs = [m.vertices for m in self.scene.meshes if m.name != "ground"]
+        if not objs:
+            return far
+        pts = torch.cat(objs)
+        try:  # a convex set is inside the frustum (an intersection of half-spaces) iff its hull's vertices are
+            from scipy.spatial import ConvexHull
+            pts = pts[torch.as_tensor(ConvexHull(pts.double().numpy()).vertices)]
+        except Exception:  # degenerate (flat) point sets: test every vertex
+            pass
+        mx, my = margin * width, margin * height
+        up = torch.tensor([0.0, 0.0, 1.0]).expand_as(u)
+
+        def fits(d):  # Camera.look_at + Camera.project, written out elementwise (small ops stay single-threaded)
+            E = look_at_matrix(self.center + d[:, None] * u, target, up)                     # [n, 3, 4]
+            x, y, z = (E[:, k, 0, None] * pts[:, 0] + E[:, k, 1, None] * pts[:, 1] + E[:, k, 2, None] * pts[:, 2]
+                       + E[:, k, 3, None] for k in range(3))                                # [n, P] each
+            zs = z.clamp_min(1e-9)
+            px = K[:, 0, 0, None] * x / zs + K[:, 0, 1, None] * y / zs + K[:, 0, 2, None]
+            py = K[:, 1, 1, None] * y / zs + K[:, 1, 2, None]
+            return ((z > 0) & (px >= -0.5 + mx) & (px <= width - 0.5 - mx)
+                    & (py >= -0.5 + my) & (py <= height - 0.5 - my)).all(dim=1)
+
+        lo, hi = torch.full_like(far, self.radius), far.clone()  # inside the bounding sphere never fits
+        for _ in range(steps):
+            mid = (lo + hi) / 2
+            ok = fits(mid)
+            hi, lo = torch.where(ok, mid, hi), torch.where(ok, lo, mid)
+        return hi
+
     def forward_facing(self, n: int, width: int = 128, height: int = 128, fov_x_deg: float = 55.0) -> Camera:
         """LLFF-style rig: cameras on a small disc in front of the objects, all looking at them."""
         d = self.radius / math.sin(math.radians(fov_x_deg) / 2) * 1.2
         c = self.center + torch.tensor([d * 0.8, 0.0, d * 0.6])
         return Camera.forward_facing(n, c.tolist(), self.center.tolist(), spread=0.15 * d, fov_x_deg=fov_x_deg,
                                      width=width, height=height)
+
+
+RIG_SEED_OFFSET = 1_000_003  # rig_generator(seed) draws independently of make_scene(seed)'s own generator
+
+
+def rig_generator(seed: int) -> torch.Generator:
+    """The generator a scene's random camera rig (and its view count) draws from: seeded by the scene seed
+    plus RIG_SEED_OFFSET, so it does not repeat make_scene's draws."""
+    return torch.Generator().manual_seed(int(seed) + RIG_SEED_OFFSET)
+
+
+def draw_view_count(generator: torch.Generator, min_views: int, max_views: int) -> int:
+    """A scene's number of views, uniform in [min_views, max_views]; no draw when they are equal."""
+    if not 1 <= min_views <= max_views:
+        raise DistillError(f"min_views, max_views: ({min_views}, {max_views}) is not 1 <= MIN <= MAX; "
+                           "pass e.g. --min-views 2 --views 8")
+    if min_views == max_views:
+        return max_views
+    return int(torch.randint(min_views, max_views + 1, (1,), generator=generator))
 
 
 def _texture(kind: str, g: torch.Generator, size: int) -> torch.Tensor:
