@@ -45,6 +45,10 @@ class ModelConfig:
     warp: bool = False
     warp_cameras: str = "data"
     condition: str = "rays"  # rays | reprojection: VGGTNVS config nvs_condition (see ReprojectionConfig)
+    # comma-separated parameter-name prefixes that train (e.g. "camera_head"); everything else is frozen.
+    # "" trains all (less freeze_aggregator). With no generative loss term an nvs model trains as VGGT alone
+    # (no target frames), so a head can be trained without touching the generator.
+    train_only: str = ""
 
 
 @dataclass
@@ -155,8 +159,11 @@ class TrainConfig:
                             f"1..source_views ({self.data.source_views})")
         if self.data.source_views < 1 or self.data.target_views < 0:
             problems.append("data.source_views must be >= 1 and data.target_views >= 0")
-        if self.model.kind == "nvs" and self.data.target_views < 1:
-            problems.append("model.kind=nvs needs data.target_views >= 1")
+        lc = self.loss
+        generative = lc.photometric or lc.consistency or lc.target_depth or lc.teacher_depth
+        if self.model.kind == "nvs" and generative and self.data.target_views < 1:
+            problems.append("model.kind=nvs with a generative loss (photometric, consistency, target_depth, "
+                            "teacher_depth) needs data.target_views >= 1")
         if not 0 <= self.optim.min_lr_ratio <= 1 or self.optim.lr <= 0 or self.optim.warmup_steps < 0:
             problems.append("optim: lr > 0, warmup_steps >= 0 and 0 <= min_lr_ratio <= 1")
         if not self.data.path:

@@ -186,6 +186,15 @@ def build_model(cfg: TrainConfig) -> nn.Module:
     if cfg.model.freeze_aggregator:
         for p in model.aggregator.parameters():
             p.requires_grad_(False)
+    if cfg.model.train_only:
+        prefixes = tuple(x.strip() for x in cfg.model.train_only.split(",") if x.strip())
+        names = [n for n, _ in model.named_parameters()]
+        unmatched = [x for x in prefixes if not any(n.startswith(x) for n in names)]
+        if unmatched:
+            raise ConfigError(f"model.train_only: {unmatched[0]!r} names no parameter; parameter names start with "
+                              f"{', '.join(sorted({n.split('.')[0] for n in names}))}")
+        for n, p in model.named_parameters():
+            p.requires_grad_(n.startswith(prefixes))
     return model
 
 
@@ -232,7 +241,9 @@ def make_objective(cfg: TrainConfig, teacher: Teacher | None = None) -> Objectiv
         raise ConfigError("loss.consistency / loss.teacher_depth need model.kind=nvs and a teacher render; "
                           "set model.kind=nvs or the two weights to 0")
 
-    conditioned = cfg.model.kind == "nvs" and cfg.model.condition == "reprojection"
+    generative = cfg.model.kind == "nvs" and bool(lc.photometric or lc.consistency or lc.target_depth
+                                                  or lc.teacher_depth)
+    conditioned = generative and cfg.model.condition == "reprojection"
     if conditioned and cfg.reprojection.geometry != "predicted" and not needs_depth:
         needs_depth = True  # the data's geometry is the reprojection's
 
@@ -249,6 +260,8 @@ def make_objective(cfg: TrainConfig, teacher: Teacher | None = None) -> Objectiv
                 metrics_pre = info
                 out = model(batch["images"], target_cameras=(batch["target_K"], batch["target_cam_from_world"]),
                             source_cameras=known, heads=heads, target_reprojection=rep_in, source_depth=given_depth)
+            elif cfg.model.kind == "nvs" and not generative:  # VGGT alone: no target frames
+                out = model(batch["images"], heads=heads - {"rgb"})
             elif cfg.model.kind == "nvs":
                 use_data = cfg.model.warp_cameras == "data" or (cfg.model.warp_cameras == "mixed"
                                                                  and bool(torch.rand(()) < 0.5))
@@ -259,7 +272,7 @@ def make_objective(cfg: TrainConfig, teacher: Teacher | None = None) -> Objectiv
                 out = model(batch["images"])
         terms = _geometry_terms(out, batch, lc)
         metrics = dict(metrics_pre) if conditioned else {}
-        if cfg.model.kind == "nvs":
+        if generative:
             rgb = out["rgb"].float().flatten(0, 1)
             gt = batch["target_images"].flatten(0, 1)
             if lc.photometric:
