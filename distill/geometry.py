@@ -229,6 +229,47 @@ class GeometrySource:
                              T.float(), self.kind)
         return src, scale
 
+    def trust_warnings(self) -> list[str]:
+        """Signs that this geometry cannot be trusted, one sentence each (empty when none is found): a depth
+        confidence nearly constant over every image (a head that learned nothing per pixel), cameras collapsed
+        onto one pose, depth with no structure (nearly constant in every view). Cheap; for the CLI's warnings."""
+        out = []
+        S = len(self)
+        valid = self.valid
+        if self.kind == "vggt" and valid.any():
+            c = torch.stack([self.confidence[i][valid[i]].float().std() / self.confidence[i][valid[i]].float().mean()
+                             .clamp_min(1e-12) if valid[i].any() else torch.tensor(0.0) for i in range(S)])
+            if float(c.max()) < 0.02:
+                out.append(f"the depth confidence is nearly constant over every image (relative spread "
+                           f"{float(c.max()):.3f}): the confidence head carries no per-pixel information")
+        d = torch.stack([self.depth[i][valid[i]].float().std() / self.depth[i][valid[i]].float().mean().clamp_min(1e-12)
+                         if valid[i].sum() > 1 else torch.tensor(0.0) for i in range(S)])
+        if float(d.max()) < 0.01:
+            out.append(f"the depth has no structure (relative spread under 1 % in every view, at most "
+                       f"{float(d.max()):.4f}): the depth head sees no scene")
+        if S > 1:
+            R = self.cameras.cam_from_world[:, :, :3].double()
+            rel = R[1:] @ R[0].T
+            angle = torch.rad2deg(torch.arccos(((rel.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)))
+            c = self.cameras.centers.double()
+            z = self.depth[valid].double().median() if valid.any() else torch.tensor(1.0, dtype=torch.float64)
+            spread = float((c - c.mean(0)).norm(dim=-1).max() / z.clamp_min(1e-12))
+            if float(angle.max()) < 1.0 and spread < 0.01:
+                out.append(f"the cameras have collapsed onto one pose (all within {float(angle.max()):.2f} deg and "
+                           f"{spread:.3f} of the scene depth): the camera head does not tell the views apart")
+            elif S > 2:  # the first camera apart, every other one on one pose: a head that learned a mean pose
+                Ro = R[1:]
+                i, j = torch.combinations(torch.arange(S - 1), 2).unbind(-1)
+                rij = Ro[i] @ Ro[j].transpose(1, 2)
+                among = torch.rad2deg(torch.arccos(((rij.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)))
+                co = c[1:]
+                spread_o = float((co - co.mean(0)).norm(dim=-1).max() / z.clamp_min(1e-12))
+                if float(among.max()) < 3.0 and spread_o < 0.05 and float(angle.min()) > 10.0:
+                    out.append(f"the cameras have collapsed: all {S - 1} views after the first share one pose (within "
+                               f"{float(among.max()):.1f} deg), {float(angle.min()):.0f} deg from the first; the camera "
+                               "head does not tell the views apart")
+        return out
+
     def to_canonical(self, cameras: Camera) -> Camera:
         """Cameras of the input world frame → the same cameras in this source's frame."""
         T = self.canonical_from_world.double()

@@ -24,7 +24,7 @@ import torch
 from ..errors import DistillError
 from ..weights import shipped_weights
 from .reconstruct import (Progress, add_common, atomic_folder, build_outputs, check_output, check_prediction, finish,
-                          generate_views, load_model, predict, resolve_device, save_png)
+                          generate_views, load_model, predict, resolve_device, save_png, warn_untrusted)
 
 
 
@@ -144,6 +144,8 @@ def run(args: argparse.Namespace) -> int:
     if geometry == "model":
         target = target * _scale(truth_src, src)
     notes = [f"Geometry: oracle — {why}." if why else f"Geometry: {geometry}."]
+    distrust = warn_untrusted(src, "demo") if geometry == "model" else []
+    notes[:0] = [f"Untrusted geometry: {w}." for w in distrust]
     if generated is None:
         notes.append("Novel views: the teacher's reprojection of the baked mesh (no generative-head weights "
                      "shipped yet), not the generative head.")
@@ -165,7 +167,7 @@ def run(args: argparse.Namespace) -> int:
         rep.images([(f"views/novel_{j:03d}.png", f"shown, novel {j}") for j in idx])
         rep.heading("Render plan (renderers.plan)")
         rep.preformatted(rplan.explain())
-        metrics.update(scene_seed=args.seed, shapes=proc.shapes, size=size, geometry_reason=why or geometry,
+        metrics.update(geometry_warnings=distrust, scene_seed=args.seed, shapes=proc.shapes, size=size, geometry_reason=why or geometry,
                        weights=str(weights) if generate else None, device=str(device),
                        plan={"backend": rplan.backend, "integrator": rplan.integrator, "max_depth": rplan.max_depth,
                              "spp": rplan.spp, "reasons": list(rplan.reasons)}, quick=bool(args.quick))

@@ -16,6 +16,7 @@ import argparse
 import json
 import os
 import shutil
+import sys
 import tempfile
 import time
 from contextlib import contextmanager
@@ -467,6 +468,9 @@ def finish(tmp: Path, rep, metrics: dict, progress: Progress) -> None:
         v = [r["teacher_psnr_db_valid"] for r in rows]
         rep.summary["teacher (baked mesh) vs truth at novel views (valid px)"] = f"{float(np.nanmean(v)):.1f} dB"
     rep.summary["self-consistency: bake vs its own source views"] = f"{metrics['reprojection_psnr_db_mean']:.1f} dB"
+    if metrics.get("geometry_warnings"):
+        rep.summary = {"untrusted geometry": f"{len(metrics['geometry_warnings'])} warning(s), see the notes",
+                       **rep.summary}
     rep.summary["wall time"] = f"{metrics['wall_seconds']:.0f} s"
     rep.table([{"stage": k, "seconds": v} for k, v in progress.times.items()], "time per stage")
     rep.heading("Files")
@@ -474,6 +478,15 @@ def finish(tmp: Path, rep, metrics: dict, progress: Progress) -> None:
     rep.files(files + ["metrics.json", "report.html"])
     (tmp / "metrics.json").write_text(json.dumps(metrics, indent=1, default=float))
     rep.write(tmp / "report.html")
+
+
+def warn_untrusted(src, command: str) -> list[str]:
+    """GeometrySource.trust_warnings, each printed as one line on stderr; the caller shows them in the report
+    (headline and notes) and goes on: what the user asked for is still made."""
+    found = src.trust_warnings()
+    for w in found:
+        print(f"{command}: warning: untrusted geometry: {w}", file=sys.stderr, flush=True)
+    return found
 
 
 def use_known_cameras(src, known, names: Sequence[str], frames, mode: str, padded: tuple[int, int]):
@@ -578,6 +591,8 @@ def run(args: argparse.Namespace) -> int:
     if camera_note:
         notes.append(camera_note)
         print(f"reconstruct: {camera_note}", flush=True)
+    distrust = warn_untrusted(src, "reconstruct")
+    notes[:0] = [f"Untrusted geometry: {w}." for w in distrust]
     with atomic_folder(args.out) as tmp:
         rep, metrics = build_outputs(
             tmp, src, names, path, progress, faces=args.faces, texture=args.texture, seed=args.seed,
@@ -588,7 +603,7 @@ def run(args: argparse.Namespace) -> int:
             view={"eye": [0, 0, 0], "up": [0, -1, 0]}, notes=notes, mesh_mode=args.mesh)
         metrics.update(input=str(args.input), weights=str(args.weights), device=str(device), seed=args.seed,
                        input_sizes=[list(s) for s in sizes], frames=names,
-                       cameras="given" if known is not None else "predicted")
+                       cameras="given" if known is not None else "predicted", geometry_warnings=distrust)
         if known is not None:
             metrics.update(cameras_file=str(args.cameras), predicted_vs_given_cameras=camera_rows)
             if camera_rows:

@@ -4,7 +4,7 @@ import sys
 import pytest
 import torch
 
-from renderers import GLRenderer
+from renderers import Camera, GLRenderer
 
 from distill._synthetic import box_over_ground, orbit_cameras
 from distill.errors import DistillError
@@ -132,3 +132,24 @@ def test_fuse_and_decimate_to_budget(views, method, capfd):
         fuse_depth(res.depth, cams, settings=FuseSettings(method="marching"))
     small = decimate(mesh, 1000)
     assert small.num_faces <= 1000 and small.vertex_colors is not None
+
+
+def test_trust_warnings_name_untrained_geometry():
+    """Geometry no one should trust is named (collapsed cameras, constant confidence, structureless depth);
+    the true geometry of a rendered scene raises none."""
+    from distill.data import make_scene
+    from distill.geometry import GeometrySource
+    from renderers import GLRenderer
+
+    proc = make_scene(1, unlit=True)
+    cams = proc.orbit(4, 42, 42)
+    res = GLRenderer().render(proc.scene, cams)
+    truth = GeometrySource.oracle(res.rgb, cams, res.depth, res.mask)
+    assert truth.trust_warnings() == []
+    S = 4
+    E = torch.eye(3, 4).repeat(S, 1, 1)
+    E[1:] = truth.cameras.cam_from_world[1]                  # every view after the first on one pose
+    flat = GeometrySource(truth.images, Camera(truth.cameras.K, E, 42, 42), torch.full((S, 42, 42), 2.0),
+                          torch.full((S, 42, 42), 1.5), torch.zeros(0), torch.eye(4), "vggt")
+    w = " ".join(flat.trust_warnings())
+    assert "collapsed" in w and "confidence is nearly constant" in w and "no structure" in w

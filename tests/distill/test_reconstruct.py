@@ -62,6 +62,9 @@ def test_reconstruct_tiny_checkpoint_cpu(inputs):
     m = json.loads((out / "metrics.json").read_text())
     assert m["views"] == 3 and len(m["input_sizes"]) == 3 and m["geometry"] == "vggt"
     assert m["novel_views_source"] == "teacher_reprojection"  # a plain VGGT checkpoint has no generative head
+    # an untrained checkpoint goes through, but is named untrustworthy on stderr and in the report's headline
+    assert m["geometry_warnings"] and "reconstruct: warning: untrusted geometry" in r.stderr
+    assert "untrusted geometry" in (out / "report.html").read_text()
     from distill.export import read_colmap_text, read_transforms_json
     assert len(read_colmap_text(out / "colmap").names) == 3
     cams, files = read_transforms_json(out / "transforms.json")
