@@ -1,11 +1,20 @@
-"""Evaluate novel views on held-out scenes: one table of PSNR, SSIM, consistency PSNR and TSED against baselines.
+"""Evaluate novel views on held-out scenes: one table of PSNR (whole image, visible, disoccluded, objects), SSIM,
+consistency PSNR and TSED against baselines.
 
 Examples:
-  distill eval --data data/eval --geometry oracle      # the shipped weights
+  distill eval --data data/eval --geometry oracle      # the shipped weights, the dataset's depth and cameras
+  distill eval --data data/eval --geometry predicted   # the model's own geometry
+  distill eval --data data/eval --geometry oracle --source-views 1   # one photo in
   distill eval --weights runs/tiny_nvs/model --data data/eval --geometry oracle --out out/eval.json
 Methods: the model's generated views (and, for a model with nvs_warp, its generated colour before the blend:
-generator_only), the teacher render alone, the nearest source view warped by its depth. With --geometry oracle
-the teacher and the model's warp use the dataset's cameras; with predicted, the model's own.
+generator_only), the teacher render alone (the reprojection of the geometry into the target camera), the nearest
+source view warped by its depth, and with oracle geometry the sources sampled by the true target depth
+(true_depth_warp, the ceiling of any warp). A model with nvs_condition=reprojection is given the teacher's
+reprojection as input. visible / disoccluded: PSNR against the truth on the pixels the reprojection shows and
+on the rest; objects: on the pixels of objects (procedural scenes: above the ground plane); SSIM: 11x11 Gaussian
+window; consistency: against the teacher on its visible pixels (agreement with the geometry, not accuracy).
+With --geometry oracle the teacher, the reprojection and the model's warp use the dataset's depth and cameras;
+with predicted, the model's own (from the source views alone).
 """
 from __future__ import annotations
 
