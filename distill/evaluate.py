@@ -207,19 +207,30 @@ def evaluate(model, data_path, settings: EvalSettings | None = None, device: str
     from model.nvs import interpolate_cameras
 
     from .teacher import reproject, reproject_outputs
-    from .train import ViewSampler, collate, load_scenes, make_sample
+    from .train import collate, load_scenes, make_sample
 
     st = settings or EvalSettings()
     if st.geometry not in ("predicted", "oracle"):
         raise DistillError(f"geometry: expected 'predicted' or 'oracle', got {st.geometry!r}")
     scenes = load_scenes(Path(data_path), model.config.patch_size, st.max_scenes)
-    sampler = ViewSampler([s.images.shape[0] for s in scenes], st.source_views + st.target_views, st.seed)
+    need = st.source_views + st.target_views
+    short = [s.name for s in scenes if s.images.shape[0] < need]
+    if len(short) == len(scenes):
+        raise DistillError(f"data: no scene has the {need} views a sample needs (source_views + target_views); "
+                           "ask for fewer or render more")
+    if short and progress:
+        print(f"eval: {len(short)} scene(s) with fewer than {need} views left out ({', '.join(short[:3])}...)")
+    g = torch.Generator().manual_seed(st.seed)
     model = model.to(device).eval()
     conditioned = getattr(model.config, "nvs_condition", "rays") == "reprojection"
     sums: dict = {m: {} for m in METHODS}
     table = EvalTable()
     for si, scene in enumerate(tqdm(scenes, desc="eval", unit="scene", disable=not progress)):
-        _, views = sampler.draw(1)[0]
+        if scene.images.shape[0] < need:
+            continue
+        # each scene's own views, drawn as distill.train.ViewSampler draws them (one scene index, then an order)
+        torch.randint(len(scenes), (1,), generator=g)
+        views = torch.randperm(scene.images.shape[0], generator=g)[:need].tolist()
         sample = make_sample(scene, views, st.source_views)
         batch = collate([sample], torch.device(device))
         H, W = batch["images"].shape[-2:]

@@ -86,30 +86,37 @@ def load_scenes(path: str | Path, patch_size: int, max_scenes: int = 0) -> list[
         images = ds.images[:, top:top + hc, left:left + wc].permute(0, 3, 1, 2).contiguous()
         depth = None if ds.depths is None else ds.depths[:, top:top + hc, left:left + wc].contiguous()
         scenes.append(Scene(d.name, images, K, c2w, depth))
-    sizes = {tuple(s.images.shape[2:]) for s in scenes}
-    if len(sizes) > 1:
-        raise DistillError(f"data.path={path}: scenes have different image sizes {sorted(sizes)}; render them at one "
-                           "size")
-    return scenes
+    return scenes  # sizes may differ between scenes: ViewSampler batches scenes of one size
 
 
 class ViewSampler:
-    """Seeded draws of (scene, S + T distinct views); its state is the generator and the number of draws."""
+    """Seeded draws of (scene, S + T distinct views); its state is the generator and the number of draws.
 
-    def __init__(self, views_per_scene: list[int], views: int, seed: int) -> None:
-        too_small = [i for i, n in enumerate(views_per_scene) if n < views]
-        if too_small:
-            raise DistillError(f"data: scene #{too_small[0]} has {views_per_scene[too_small[0]]} views but each sample "
-                               f"needs {views} (source_views + target_views); render more views or ask for fewer")
+    Scenes with fewer than `views` views are left out (`left_out` lists them; none left is an error). With
+    `sizes` (one image size per scene), the first scene of a draw picks the size and the others of the same
+    draw (one batch) come from scenes of that size."""
+
+    def __init__(self, views_per_scene: list[int], views: int, seed: int, sizes: list | None = None) -> None:
+        self.eligible = [i for i, n in enumerate(views_per_scene) if n >= views]
+        self.left_out = [i for i, n in enumerate(views_per_scene) if n < views]
+        if not self.eligible:
+            i = self.left_out[0]
+            raise DistillError(f"data: scene #{i} has {views_per_scene[i]} views but each sample needs {views} "
+                               "(source_views + target_views), and no scene has that many; render more views or "
+                               "ask for fewer")
         self.views_per_scene = views_per_scene
         self.views = views
+        self.sizes = None if sizes is None or len(set(sizes)) < 2 else [tuple(x) for x in sizes]
         self.generator = torch.Generator().manual_seed(seed)
         self.position = 0
 
     def draw(self, n: int) -> list[tuple[int, list[int]]]:
         picks = []
-        for _ in range(n):
-            scene = int(torch.randint(len(self.views_per_scene), (1,), generator=self.generator))
+        pool = self.eligible
+        for k in range(n):
+            scene = pool[int(torch.randint(len(pool), (1,), generator=self.generator))]
+            if k == 0 and self.sizes is not None:
+                pool = [i for i in self.eligible if self.sizes[i] == self.sizes[scene]]
             order = torch.randperm(self.views_per_scene[scene], generator=self.generator)[:self.views]
             picks.append((scene, order.tolist()))
         self.position += n
@@ -518,7 +525,11 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
         scenes = load_scenes(cfg.data.path, patch, cfg.data.max_scenes)
         views = cfg.data.source_views + cfg.data.target_views
         fewest = cfg.data.min_source_views or cfg.data.source_views
-        sampler = ViewSampler([len(s.images) for s in scenes], views, cfg.seed)
+        sampler = ViewSampler([len(s.images) for s in scenes], views, cfg.seed,
+                              [tuple(s.images.shape[2:]) for s in scenes])
+        if sampler.left_out and ddp.rank == 0:
+            print(f"train: {len(sampler.left_out)} of {len(scenes)} scenes have fewer than {views} views "
+                  "(source_views + target_views) and are left out", file=sys.stderr)
         optimizer = make_optimizer(model, cfg)
         o = cfg.optim
         scheduler = torch.optim.lr_scheduler.LambdaLR(

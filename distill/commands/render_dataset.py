@@ -13,6 +13,7 @@ anywhere (no two viewing directions closer than 10 degrees), a horizontal fov in
 (raised where the objects would leave the image), and a look-at point within 0.3 x the scene radius
 of the objects' centre; cameras stay upright (z up) and the views are written in random order.
 --min-views N draws each scene's number of views uniformly in [N, --views] (default: always --views).
+--sizes HxW ... gives each scene one of these image sizes (seeded); training batches scenes of one size.
 The rig and its parameters are recorded in transforms.json ("vggt_distill" -> "rig").
 Seeds: training data uses seeds from 0 (--seed 0), the held-out split seeds from 1000 (--seed 1000).
 """
@@ -21,9 +22,12 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+import torch
 from tqdm import tqdm
 
 from ..errors import DistillError
+
+SIZE_SEED_OFFSET = 2_000_029  # the per-scene size draw: a generator apart from the scene's and the rig's
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -32,6 +36,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--min-views", type=int, default=None, metavar="N",
                    help="draw each scene's view count uniformly in [N, --views] (default: --views, fixed)")
     p.add_argument("--size", type=int, nargs=2, default=(128, 128), metavar=("H", "W"))
+    p.add_argument("--sizes", nargs="+", default=None, metavar="HxW",
+                   help="image sizes to choose from, one per scene (seeded), e.g. 126x126 112x168 168x112 "
+                        "(multiples of the model's patch, 14, need no crop); replaces --size")
     p.add_argument("--out", type=Path, required=True, help="output folder (one sub-folder per scene)")
     p.add_argument("--rig", choices=("orbit", "forward", "varied"), default="orbit",
                    help="orbit: one 30-degree ring (default); forward: LLFF-style; varied: random elevation, "
@@ -66,8 +73,16 @@ def run(args: argparse.Namespace) -> int:
         raise DistillError(f"--elevation: {elevation} is not MIN <= MAX inside (-90, 90) degrees; e.g. 5 60")
     if not 0 < fov[0] <= fov[1] < 180:
         raise DistillError(f"--fov: {fov} is not MIN <= MAX inside (0, 180) degrees; e.g. 40 65")
-    if min(args.size) < 8:
-        raise DistillError(f"--size: {args.size} is too small; use at least 8 x 8 pixels")
+    sizes = [tuple(args.size)]
+    if args.sizes:
+        try:
+            sizes = [tuple(int(x) for x in t.lower().split("x")) for t in args.sizes]
+        except ValueError:
+            sizes = []
+        if not sizes or any(len(t) != 2 for t in sizes):
+            raise DistillError(f"--sizes: {' '.join(args.sizes)} is not a list of HxW sizes; e.g. 126x126 112x168")
+    if min(min(t) for t in sizes) < 8:
+        raise DistillError(f"--size / --sizes: {sizes} has a size under 8 pixels; use at least 8 x 8")
     from renderers import GLRenderer, MitsubaRenderer
 
     from ..data import make_scene, write_scene_dataset
@@ -87,7 +102,8 @@ def run(args: argparse.Namespace) -> int:
             skipped += 1
             continue
         proc = make_scene(seed, glossy=args.glossy, glass=args.glass)
-        H, W = args.size
+        H, W = sizes[0] if len(sizes) == 1 else sizes[int(torch.randint(
+            len(sizes), (1,), generator=torch.Generator().manual_seed(seed + SIZE_SEED_OFFSET)))]
         g = rig_generator(seed)
         n = draw_view_count(g, min_views, args.views)
         if args.rig == "orbit":
@@ -99,7 +115,7 @@ def run(args: argparse.Namespace) -> int:
             rig = {"name": "varied", "elevation_deg": list(elevation), "fov_x_deg": list(fov),
                    "distance_factor": [0.85, 1.4], "look_at_jitter": 0.3, "min_separation_deg": 10.0,
                    "margin": 0.02, "seed": seed + RIG_SEED_OFFSET}
-        rig.update(views=n, min_views=min_views, max_views=args.views)
+        rig.update(views=n, min_views=min_views, max_views=args.views, size=[H, W])
         if fixed is None:
             p = plan(proc.scene, cams[0], noise_target=args.noise_target, effects=args.effects, seed=seed)
             renderer, how = p.renderer(seed=seed), p.explain()

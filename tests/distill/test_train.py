@@ -110,6 +110,23 @@ def test_sampler_is_seeded_and_resumable():
     assert all(len(set(v)) == 3 for _, v in nxt)
     with pytest.raises(DistillError, match="needs 6"):
         ViewSampler([4, 5], 6, seed=0)
+    # too few views: left out, not an error while another scene has enough
+    d = ViewSampler([4, 5, 2], 5, seed=1)
+    assert d.left_out == [0, 2] and {s for s, _ in d.draw(20)} == {1}
+
+
+def test_sampler_batches_scenes_of_one_size():
+    """Scenes of several sizes: every draw (a batch) holds one size; all sizes appear over draws."""
+    sizes = [(28, 28), (28, 42), (28, 28), (42, 28), (28, 42)]
+    s = ViewSampler([4] * 5, 2, seed=3, sizes=sizes)
+    seen = set()
+    for _ in range(30):
+        batch = s.draw(3)
+        assert len({sizes[i] for i, _ in batch}) == 1
+        seen.add(sizes[batch[0][0]])
+    assert seen == set(sizes)
+    one = ViewSampler([4] * 3, 2, seed=3, sizes=[(28, 28)] * 3)       # one size: the draws of no sizes
+    assert one.draw(5) == ViewSampler([4] * 3, 2, seed=3).draw(5)
 
 
 def test_samples_are_in_the_first_camera_frame_at_vggt_scale(data):
