@@ -289,24 +289,33 @@ def _data_lines(path: Path) -> list[str]:
     return [ln.strip() for ln in path.read_text().splitlines() if not ln.lstrip().startswith("#")]
 
 
+def _one_size(read, path: Path):
+    """distill.known_cameras' reader `read` at `path`, its errors as ExportError, refusing mixed image sizes."""
+    from .known_cameras import CamerasError
+
+    try:
+        known = read(path)
+    except CamerasError as exc:
+        raise ExportError(str(exc)) from None
+    if len(set(known.sizes)) > 1:
+        raise ExportError(f"{path}: images of different sizes {sorted(set(known.sizes))[:2]}; this reader needs one "
+                          "size")
+    return known
+
+
 def read_colmap_text(folder) -> ColmapModel:
     """Parse cameras.txt (PINHOLE, SIMPLE_PINHOLE, or OPENCV/RADIAL with zero distortion), images.txt, points3D.txt
     (cameras through distill.known_cameras, the one COLMAP reader).
 
     All images must share one width and height (renderers.Camera batches do).
     """
-    from .known_cameras import CamerasError, _read_colmap_text
+    from .known_cameras import _read_colmap_text
 
     d = Path(folder)
     for f in ("cameras.txt", "images.txt", "points3D.txt"):
         if not (d / f).exists():
             raise ExportError(f"{d / f}: missing; a COLMAP text model needs cameras.txt, images.txt and points3D.txt")
-    try:
-        known = _read_colmap_text(d)
-    except CamerasError as exc:
-        raise ExportError(str(exc)) from None
-    if len(set(known.sizes)) > 1:
-        raise ExportError(f"{d}: images of different sizes {sorted(set(known.sizes))[:2]}; this reader needs one size")
+    known = _one_size(_read_colmap_text, d)
     pts, cols = [], []
     for ln in _data_lines(d / "points3D.txt"):
         if not ln:
@@ -345,17 +354,12 @@ def write_transforms_json(path, cameras: Camera, names: Sequence[str] | None = N
 def read_transforms_json(path) -> tuple[Camera, list[str]]:
     """Cameras (OpenCV) and file paths of a transforms.json written by `write_transforms_json` (or nerfstudio), all
     of one image size (through distill.known_cameras, the one transforms.json camera reader)."""
-    from .known_cameras import CamerasError, _read_transforms
+    from .known_cameras import _read_transforms
 
     p = Path(path)
     if not p.exists():
         raise ExportError(f"{p}: missing; pass a transforms.json")
-    try:
-        known = _read_transforms(p)
-    except CamerasError as exc:
-        raise ExportError(str(exc)) from None
-    if len(set(known.sizes)) > 1:
-        raise ExportError(f"{p}: frames of different sizes {sorted(set(known.sizes))[:2]}; this reader needs one size")
+    known = _one_size(_read_transforms, p)
     h, w = known.sizes[0]
     cams = Camera(known.K.float(), known.cam_from_world.float(), w, h)
     return cams, list(known.names)

@@ -15,8 +15,8 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
-import time
+
+from .render import _time  # median of `repeats` calls after one warm-up
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -30,14 +30,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
-def _time(fn, repeats: int) -> float:
-    fn()  # warm-up: GL context, shader compilation, allocator
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts)
 
 
 def inputs(size: int, sources: int, targets: int, seed: int = 0) -> dict:

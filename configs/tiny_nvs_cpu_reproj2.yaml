@@ -1,0 +1,51 @@
+# Stage 6 of the shipped tiny VGGTNVS weights: stage 5 (configs/tiny_nvs_cpu_reproj.yaml) continued with the same
+# objective at half the learning rate.
+#   distill train configs/tiny_nvs_cpu_reproj.yaml    # stage 5
+#   distill train configs/tiny_nvs_cpu_reproj2.yaml   # stage 6
+out: runs/tiny_nvs_cpu_reproj2
+steps: 2500
+batch_size: 2
+seed: 6
+checkpoint_every: 100
+log_every: 1
+device: auto
+amp: true
+gradient_checkpointing: false
+threads: 1           # one torch thread: two oversubscribe a 2-core machine beside GL and Dr.Jit
+data:
+  path: data/train
+  source_views: 4
+  min_source_views: 1   # one photo in, novel views out: S drawn in 1..4 each step
+  target_views: 2
+model:
+  kind: nvs
+  config: tiny
+  init: runs/tiny_nvs_cpu_reproj/model
+  freeze_aggregator: false
+  warp: true
+  condition: reprojection
+reprojection:
+  geometry: mixed
+  predicted_share: 0.25
+  augment: 0.5
+  scale_error: 0.1
+  depth_noise: 0.01
+  rotation_deg: 3.0
+  translation: 0.03
+  drop_view: 0.2
+loss:
+  photometric: 1.0
+  ssim_weight: 1.0
+  target_depth: 0.1
+  consistency: 0.5
+  teacher_geometry: oracle
+  teacher_depth: 0.0
+  camera: 1.0
+  depth: 1.0
+  points: 0.0
+optim:
+  lr: 1.5e-4
+  weight_decay: 0.05
+  warmup_steps: 20
+  min_lr_ratio: 0.05
+  grad_clip: 1.0
