@@ -80,8 +80,9 @@ def run(args: argparse.Namespace) -> int:
     if geometry == "auto":
         geometry = "oracle"
     why = ("" if geometry == "model" or args.geometry == "oracle" else
-           "the shipped tiny weights' geometry heads are small and briefly trained, so geometry is the oracle "
-           "(ground-truth depth and cameras, which the generative head's warp uses too)" if weights is not None else
+           "the shipped tiny weights' camera head has collapsed (distill eval-geometry: AUC@30 0), so geometry is "
+           "the oracle (ground-truth depth and cameras: the generative head is given their reprojection and warps "
+           "by them)" if weights is not None else
            "no shipped tiny weights under distill/assets/weights/, so geometry is the oracle (ground-truth depth)")
     size = s["size"] or (126 if generate else 168)
 

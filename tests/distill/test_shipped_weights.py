@@ -45,3 +45,37 @@ def test_pack_weights_command_reports_bad_input_in_one_line(tmp_path):
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert r.stderr.strip().count("\n") == 0 and "config.json" in r.stderr
     assert not (tmp_path / "out").exists()
+
+
+def test_the_shipped_weights_keep_what_the_geometry_shows():
+    """Consistency by construction: given the true geometry's reprojection, the shipped model's views agree
+    with it where it is valid far better than its generator alone, and than its own rays-only behaviour."""
+    from distill.data import make_scene
+    from distill.teacher import reproject
+    from model.nvs import VGGTNVS
+    from renderers import GLRenderer
+
+    model = VGGTNVS.from_pretrained(shipped_weights()[0])
+    assert model.config.nvs_condition == "reprojection" and model.config.nvs_warp
+    proc = make_scene(1003)
+    ring = proc.orbit(8, 126, 126)
+    res = GLRenderer().render(proc.scene, ring)
+    # the first camera is the world, scaled so that the source points lie at mean distance 1 (VGGT's frame)
+    from distill.geometry import GeometrySource
+    src = GeometrySource.oracle(res.rgb[[0, 2, 4, 6]], ring[[0, 2, 4, 6]], res.depth[[0, 2, 4, 6]])
+    tgt = src.to_canonical(ring[[1, 5]])
+    images = src.images.permute(0, 3, 1, 2)[None]
+    K, E, tK, tE = src.cameras.K[None], src.cameras.cam_from_world[None], tgt.K[None], tgt.cam_from_world[None]
+    rep = reproject(images, src.depth[None], K, E, tK, tE)
+    with torch.no_grad():
+        out = model(images, target_cameras=(tK, tE), source_cameras=(K, E), source_depth=src.depth[None],
+                    target_reprojection=rep.model_input())
+        rays_only = model(images, target_cameras=(tK, tE), source_cameras=(K, E))
+
+    def psnr(x):
+        return float(-10 * torch.log10(((x - rep.rgb) ** 2).mean(2)[rep.valid].mean()))
+
+    assert rep.valid.float().mean() > 0.3
+    assert psnr(out["rgb"]) > 27.0
+    assert psnr(out["rgb"]) > psnr(out["rgb_generated"]) + 8.0
+    assert psnr(out["rgb"]) > psnr(rays_only["rgb"]) + 3.0
