@@ -1,7 +1,10 @@
-# Stage 6 of the shipped tiny VGGTNVS weights: stage 5 (configs/tiny_nvs_cpu_reproj.yaml) continued with the same
-# objective at half the learning rate.
+# A stage-6 experiment, NOT shipped: stage 5 (configs/tiny_nvs_cpu_reproj.yaml) continued with the same objective
+# at half the learning rate, 2,500 steps, 46 min on the CPU. Held-out (`distill eval --data data/eval`): oracle
+# 23.23 dB whole / 32.81 consistency / TSED 0.528 (stage 5: 23.19 / 33.17 / 0.528), own geometry 16.75 / 18.57 /
+# 0.500 (stage 5: 17.88 / 24.75 / 0.528): no better with the data's geometry and worse with its own, so stage 5
+# ships. Kept as the recipe of that result.
 #   distill train configs/tiny_nvs_cpu_reproj.yaml    # stage 5
-#   distill train configs/tiny_nvs_cpu_reproj2.yaml   # stage 6
+#   distill train configs/tiny_nvs_cpu_reproj2.yaml   # this experiment
 out: runs/tiny_nvs_cpu_reproj2
 steps: 2500
 batch_size: 2
