@@ -58,12 +58,12 @@ class ReprojectionConfig:
 
     geometry: the data's depth and cameras ("data"), the model's own detached predictions ("predicted": one
     extra no-grad forward of the sources), or per step the model's own with probability predicted_share
-    ("mixed", drawn from torch's seeded RNG, so resumes repeat it). The warp uses the same cameras.
-    Data geometry is perturbed, with probability `augment` per sample, as predicted geometry errs: one depth
-    scale factor in exp(+-scale_error), per-pixel multiplicative depth noise (sigma depth_noise), every source
-    camera but the first rotated by up to rotation_deg about a random axis through the first camera's origin
-    and shifted by up to translation of the scene's unit, and each source but the first left out of the
-    reprojection with probability drop_view. The consistency loss always compares with the clean data
+    ("mixed", drawn from torch's seeded RNG, so resumes repeat it). The warp uses the same cameras and depth.
+    Data geometry is perturbed, with probability `augment` per sample, as predicted geometry errs
+    (distill.teacher.perturb_geometry): one depth scale factor in exp(+-scale_error), per-pixel multiplicative
+    depth noise (sigma depth_noise), every source camera but the first turned about its own centre by up to
+    rotation_deg (random axis) and its centre moved by up to `translation` (the sample's units: VGGT's scale),
+    and each source but the first left out of the reprojection with probability drop_view. The consistency loss always compares with the clean data
     geometry's reprojection (oracle teacher), never with the perturbed input."""
 
     geometry: str = "data"
