@@ -1,8 +1,8 @@
 """Evaluation of novel views on held-out scenes: PSNR / SSIM to ground truth, consistency with the teacher, TSED.
 
 One table, three methods: the model's generated views, the teacher render alone (the reprojection of the
-geometry into the target camera), and the nearest source view warped by its depth; for a model that blends warped source pixels
-(config nvs_warp) a row generator_only scores its generated colour before the blend; with oracle geometry a
+geometry into the target camera), and the nearest source view warped by its depth; for a model that blends
+warped source pixels (config nvs_warp) a row generator_only scores its generated colour before the blend; with oracle geometry a
 row true_depth_warp gives the ceiling of any warp: the source views sampled by the true target depth,
 averaged over the sources whose true depth confirms the point (black where none does; no TSED, the path
 has no true depth). A model with nvs_condition="reprojection" is given the teacher's reprojection as its
@@ -239,8 +239,8 @@ def evaluate(model, data_path, settings: EvalSettings | None = None, device: str
         tK = torch.cat([batch["target_K"][0].cpu(), pK])
         tE = torch.cat([batch["target_cam_from_world"][0].cpu(), pE])
         tK_, tE_ = tK[None].to(device), tE[None].to(device)
-        # the geometry: the dataset's (oracle) or the model's own from its sources alone (targets change nothing
-        # in VGGT's outputs only when there are none); the teacher, the reprojection input and the warp share it
+        # the geometry: the dataset's (oracle) or the model's own from a pass over the sources alone (with targets
+        # the joint attention changes the source outputs); teacher, reprojection input and warp share it
         if st.geometry == "oracle":
             known, given_depth = (batch["K"], batch["cam_from_world"]), batch["depth"]
             rep = reproject(batch["images"], batch["depth"], batch["K"], batch["cam_from_world"], tK_, tE_)

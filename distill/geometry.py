@@ -100,6 +100,16 @@ def _orthonormalise(R: torch.Tensor) -> torch.Tensor:
     return (U @ Vh).float()
 
 
+def rotation_angle_deg(A: torch.Tensor, B: torch.Tensor) -> torch.Tensor:
+    """Geodesic angle between rotations A, B [..., 3, 3] in degrees: atan2 of the sine and cosine of A^T B's
+    angle (accurate near 0, unlike acos of the trace)."""
+    M = A.transpose(-1, -2) @ B
+    cos = (M.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) / 2.0
+    axis = torch.stack((M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0], M[..., 1, 0] - M[..., 0, 1]), -1)
+    sin = axis.norm(dim=-1) / 2.0
+    return torch.rad2deg(torch.atan2(sin, cos))
+
+
 # ----------------------------------------------------------------------------- sources
 
 @dataclass(frozen=True)
@@ -249,8 +259,7 @@ class GeometrySource:
                        f"{float(d.max()):.4f}): the depth head sees no scene")
         if S > 1:
             R = self.cameras.cam_from_world[:, :, :3].double()
-            rel = R[1:] @ R[0].T
-            angle = torch.rad2deg(torch.arccos(((rel.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)))
+            angle = rotation_angle_deg(R[:1], R[1:])                   # each view against the first
             c = self.cameras.centers.double()
             z = self.depth[valid].double().median() if valid.any() else torch.tensor(1.0, dtype=torch.float64)
             spread = float((c - c.mean(0)).norm(dim=-1).max() / z.clamp_min(1e-12))
@@ -260,8 +269,7 @@ class GeometrySource:
             elif S > 2:  # the first camera apart, every other one on one pose: a head that learned a mean pose
                 Ro = R[1:]
                 i, j = torch.combinations(torch.arange(S - 1), 2).unbind(-1)
-                rij = Ro[i] @ Ro[j].transpose(1, 2)
-                among = torch.rad2deg(torch.arccos(((rij.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)))
+                among = rotation_angle_deg(Ro[i], Ro[j])
                 co = c[1:]
                 spread_o = float((co - co.mean(0)).norm(dim=-1).max() / z.clamp_min(1e-12))
                 if float(among.max()) < 3.0 and spread_o < 0.05 and float(angle.min()) > 10.0:

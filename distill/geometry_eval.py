@@ -43,6 +43,7 @@ import torch
 from torch import Tensor
 
 from .errors import DistillError
+from .geometry import rotation_angle_deg as _rotation_angle_deg
 
 METHODS = ("model", "identity", "oracle")
 THRESHOLDS = (5, 15, 30)
@@ -68,16 +69,6 @@ def _check(name: str, x: Tensor, shape: tuple) -> None:
 
 
 # ------------------------------------------------------------------------------------------------- cameras
-def _rotation_angle_deg(A: Tensor, B: Tensor) -> Tensor:
-    """Geodesic angle between rotations A, B [..., 3, 3] in degrees: atan2 of the sine and cosine of A^T B's
-    angle (accurate near 0, unlike acos of the trace)."""
-    M = A.transpose(-1, -2) @ B
-    cos = (M.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) / 2.0
-    axis = torch.stack((M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0], M[..., 1, 0] - M[..., 0, 1]), -1)
-    sin = axis.norm(dim=-1) / 2.0
-    return torch.rad2deg(torch.atan2(sin, cos))
-
-
 def _direction_angle_deg(u: Tensor, v: Tensor) -> Tensor:
     """Angle between the directions of u, v [P, 3], folded to [0, 90] (sign-free, as VGGT's release): 0 when
     both are zero-length, 90 when only one is (zero-length: norm <= 1e-9 of the largest norm in u or v)."""

@@ -52,7 +52,7 @@ class KnownCameras:
         """(K [S, 3, 3], cam_from_world [S, 3, 4]) of the frames `names` (matched by file name without folder,
         then without extension) whose decoded sizes are `frame_sizes` (height, width), through VGGT's
         preprocessing (`mode`, the padding of mixed sizes to `padded`, then a resize to `final`, both (H, W))."""
-        from model import preprocess_intrinsics
+        from model.images import preprocess_intrinsics, scale_intrinsics
 
         index = {}
         for i, n in enumerate(self.names):
@@ -65,21 +65,16 @@ class KnownCameras:
                 raise CamerasError(f"--cameras {self.source}: no camera for frame {name!r}; the file lists "
                                    f"{len(self.names)} images (e.g. {self.names[0]!r}); name the frames as the "
                                    "camera file does")
-            K = self.K[i].clone().double()
+            K = self.K[i].double()
             kh, kw = self.sizes[i]
             if (kh, kw) != (h, w):  # cameras calibrated at another resolution of the same image
                 if abs(kh / h - kw / w) > 0.02 * kw / w:
                     raise CamerasError(f"--cameras {self.source}: image {name!r} is {w}x{h} px but its camera is "
                                        f"for {kw}x{kh} px, another aspect ratio; pass the cameras of these images")
-                sx, sy = w / kw, h / kh
-                K[0, 0], K[1, 1] = K[0, 0] * sx, K[1, 1] * sy
-                K[0, 2], K[1, 2] = (K[0, 2] + 0.5) * sx - 0.5, (K[1, 2] + 0.5) * sy - 0.5
-            K, (ph, pw) = preprocess_intrinsics(K, h, w, mode, padded)
+                K = scale_intrinsics(K, w / kw, h / kh)
+            K, _ = preprocess_intrinsics(K, h, w, mode, padded)
             if final is not None and padded is not None and tuple(final) != tuple(padded):
-                sx, sy = final[1] / padded[1], final[0] / padded[0]
-                K = K.double()
-                K[0, 0], K[1, 1] = K[0, 0] * sx, K[1, 1] * sy
-                K[0, 2], K[1, 2] = (K[0, 2] + 0.5) * sx - 0.5, (K[1, 2] + 0.5) * sy - 0.5
+                K = scale_intrinsics(K, final[1] / padded[1], final[0] / padded[0])
             Ks.append(K.float())
             Es.append(self.cam_from_world[i].float())
         return torch.stack(Ks), torch.stack(Es)
@@ -193,9 +188,7 @@ def _read_transforms(p: Path) -> KnownCameras:
             if abs(float(fr.get(k, doc.get(k, 0.0)))) > 0:
                 raise CamerasError(f"{p}: distortion {k} is not supported; undistort the images first")
         if "fl_x" not in fr and "fl_x" not in doc and "camera_angle_x" in doc:  # Blender synthetic
-            w = float(get("w")) if ("w" in fr or "w" in doc) else None
-            if w is None:
-                raise CamerasError(f"{p}: camera_angle_x without w (image width) is ambiguous; add w and h")
+            w = float(get("w"))
             fx = fy = 0.5 * w / np.tan(0.5 * float(doc["camera_angle_x"]))
             cx, cy = w / 2, float(get("h")) / 2
         else:

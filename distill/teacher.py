@@ -120,10 +120,12 @@ class Reprojection:
         return {"rgb": self.rgb, "depth": self.depth, "valid": self.valid, "confidence": self.confidence}
 
     def to(self, device) -> "Reprojection":
+        """The same tensors on `device`."""
         return Reprojection(*(t.to(device) for t in (self.rgb, self.depth, self.hit, self.valid, self.confidence)))
 
 
-def _batched(x: torch.Tensor, name: str, dims: int) -> torch.Tensor:
+def _cpu(x: torch.Tensor, name: str) -> torch.Tensor:
+    """A detached float32 CPU copy of a tensor input (GLRenderer's side)."""
     if not isinstance(x, torch.Tensor):
         raise TeacherError(f"{name}: expected a torch.Tensor, got {type(x).__name__}")
     return x.detach().float().cpu()
@@ -166,10 +168,10 @@ def reproject(images: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, cam_fr
     rgb, d_out = torch.zeros(B, T, h, w, 3), torch.zeros(B, T, h, w)
     hit, valid = torch.zeros(B, T, h, w, dtype=torch.bool), torch.zeros(B, T, h, w, dtype=torch.bool)
     conf_out = torch.zeros(B, T, h, w)
-    imgs_all = _batched(images, "images", 5).permute(0, 1, 3, 4, 2)
-    depth, K, E = (_batched(x, n, 4) for x, n in ((depth, "depth"), (K, "K"), (cam_from_world, "cam_from_world")))
-    tK, tE = _batched(target_K, "target_K", 4), _batched(target_cam_from_world, "target_cam_from_world", 4)
-    conf = None if confidence is None else _batched(confidence, "confidence", 4)
+    imgs_all = _cpu(images, "images").permute(0, 1, 3, 4, 2)
+    depth, K, E = (_cpu(x, n) for x, n in ((depth, "depth"), (K, "K"), (cam_from_world, "cam_from_world")))
+    tK, tE = _cpu(target_K, "target_K"), _cpu(target_cam_from_world, "target_cam_from_world")
+    conf = None if confidence is None else _cpu(confidence, "confidence")
     for b in range(B):
         target = Camera(tK[b], tE[b], w, h)
         given = None if meshes is None else meshes[b]
@@ -235,7 +237,7 @@ class ReprojectionTeacher:
             r = reproject(images, batch["depth"], batch["K"], batch["cam_from_world"], tK, tE, size=size,
                           grid=self.grid, settings=self.settings)
         dev = images.device
-        return {"rgb": r.rgb.to(dev), "valid": r.valid.to(dev), "depth": r.depth.to(dev), "reprojection": r}
+        return {"rgb": r.rgb.to(dev), "valid": r.valid.to(dev), "depth": r.depth.to(dev)}
 
 
 def _small_rotation(n: int, max_deg: float) -> torch.Tensor:

@@ -260,11 +260,10 @@ def make_objective(cfg: TrainConfig, teacher: Teacher | None = None) -> Objectiv
                                "the data's depth); use rendered data with depth or set loss.target_depth=0 "
                                "loss.depth=0 loss.points=0 reprojection.geometry=predicted")
         h, w = batch["images"].shape[-2:]
-        clean = None  # the reprojection of the data's unperturbed geometry, when this step built one
+        clean, info = None, {}  # the clean data reprojection when this step built one; reprojection metrics
         with amp():
             if conditioned:
-                known, given_depth, rep_in, clean, info = _reprojection_input(model, batch, cfg, amp)
-                metrics_pre = info
+                known, given_depth, rep_in, clean, info = _reprojection_input(model, batch, cfg)
                 out = model(batch["images"], target_cameras=(batch["target_K"], batch["target_cam_from_world"]),
                             source_cameras=known, heads=heads, target_reprojection=rep_in, source_depth=given_depth)
             elif cfg.model.kind == "nvs" and not generative:  # VGGT alone: no target frames
@@ -278,7 +277,7 @@ def make_objective(cfg: TrainConfig, teacher: Teacher | None = None) -> Objectiv
             else:
                 out = model(batch["images"])
         terms = _geometry_terms(out, batch, lc)
-        metrics = dict(metrics_pre) if conditioned else {}
+        metrics = dict(info)
         if generative:
             rgb = out["rgb"].float().flatten(0, 1)
             gt = batch["target_images"].flatten(0, 1)
@@ -309,7 +308,7 @@ def make_objective(cfg: TrainConfig, teacher: Teacher | None = None) -> Objectiv
     return objective
 
 
-def _reprojection_input(model: nn.Module, batch: dict, cfg: TrainConfig, amp):
+def _reprojection_input(model: nn.Module, batch: dict, cfg: TrainConfig):
     """The geometry a reprojection-conditioned step is given, as inference will give it: (source cameras and
     source depth for the warp, target_reprojection dict, the clean data reprojection or None, metrics). See
     ReprojectionConfig."""

@@ -133,6 +133,17 @@ def _resized_size(h: int, w: int, mode: str) -> tuple[int, int]:
     return new_h, new_w
 
 
+def scale_intrinsics(K: Tensor, sx: float, sy: float) -> Tensor:
+    """K [..., 3, 3] (OpenCV, pixel centres at integers) of an image resized by sx, sy: a pixel u maps to
+    (u + 0.5) s - 0.5. Returns a float64 copy."""
+    K = K.clone().double()
+    K[..., 0, 0] *= sx
+    K[..., 1, 1] *= sy
+    K[..., 0, 2] = (K[..., 0, 2] + 0.5) * sx - 0.5
+    K[..., 1, 2] = (K[..., 1, 2] + 0.5) * sy - 0.5
+    return K
+
+
 def preprocess_intrinsics(K: Tensor, height: int, width: int, mode: str = "crop",
                           padded: tuple[int, int] | None = None) -> tuple[Tensor, tuple[int, int]]:
     """Where `preprocess_image` (then `preprocess_images`' padding to `padded` = (H, W)) moves pixels: the
@@ -142,12 +153,7 @@ def preprocess_intrinsics(K: Tensor, height: int, width: int, mode: str = "crop"
     if mode not in ("crop", "pad"):
         raise ValueError(f"mode must be 'crop' or 'pad', got {mode!r}")
     new_h, new_w = _resized_size(height, width, mode)
-    sx, sy = new_w / width, new_h / height
-    K = K.clone().double()
-    K[..., 0, 0] *= sx
-    K[..., 1, 1] *= sy
-    K[..., 0, 2] = (K[..., 0, 2] + 0.5) * sx - 0.5
-    K[..., 1, 2] = (K[..., 1, 2] + 0.5) * sy - 0.5
+    K = scale_intrinsics(K, new_w / width, new_h / height)
     out_h, out_w = new_h, new_w
     if mode == "crop" and new_h > TARGET_SIZE:
         K[..., 1, 2] -= (new_h - TARGET_SIZE) // 2

@@ -136,8 +136,10 @@ class VGGTNVS(VGGT):
     `distill.teacher.reproject`): its rgb, depth, validity and confidence enter the target's patch tokens through
     `nvs.reprojection_embed` (a patch convolution beside `nvs.ray_embed`, zero-initialised), and the warp takes
     the reprojected depth wherever it is valid (the model's own target depth elsewhere, brought to the
-    reprojection's scale by the median ratio over the valid pixels); the blend networks see the validity and
-    the disagreement between the two depths. The generator's job becomes keeping what the geometry shows and
+    reprojection's scale by the median ratio over the valid pixels) and the given `source_depth` for visibility;
+    the blend networks see the validity and the disagreement between the two depths, and where the
+    reprojection is valid the consensus of the sources that see the point is one more candidate
+    (`nvs.blend_consensus`). The generator's job becomes keeping what the geometry shows and
     filling what it cannot: consistency by construction, not only by a loss.
 
     Weights: `load_state_dict` takes a VGGT state dict of the same config (every VGGT key strictly into the
@@ -230,9 +232,10 @@ class VGGTNVS(VGGT):
         return nn.Module.load_state_dict(self, state_dict, strict=False, assign=assign)
 
     def _upgrade(self, state_dict, expected: dict) -> dict:
-        """A rays-only VGGTNVS state dict for a reprojection model: the reprojection embedding keeps its (zero)
-        initialisation and the blend layers' new input columns are zero, so the model computes what the
-        checkpoint did whatever reprojection it is given. Other state dicts pass unchanged."""
+        """A rays-only VGGTNVS state dict for a reprojection model: the reprojection embedding and the consensus
+        blend keep their initialisation and the blend layers' new input columns are zero, so without a
+        reprojection the model computes what the checkpoint did, and with one nothing before the blend changes
+        (the warp then takes the reprojected depth). Other state dicts pass unchanged."""
         if self.config.nvs_condition != "reprojection" or not isinstance(state_dict, dict) or \
                 not any(str(k).startswith(NEW_PREFIX) for k in state_dict) or \
                 any(str(k).startswith(REPROJECTION_PREFIXES) for k in state_dict):

@@ -410,13 +410,13 @@ def build_outputs(tmp: Path, src, names: Sequence[str], path, progress: Progress
         rows = []
         for k, j in enumerate(idx):
             hit = t_path.valid[j]
-            row = {"novel_view": int(j), "teacher_psnr_db_valid": psnr(t_path.rgb[j], gt[k], hit),
-                   "teacher_valid_fraction": float(hit.float().mean())}
-            if generated is not None:  # the generator fills what the teacher cannot see: score the whole image
-                row = {"novel_view": int(j), "generated_psnr_db_whole_image": psnr(novel[j], gt[k]),
-                       "generated_psnr_db_visible": psnr(novel[j], gt[k], hit),
-                       "generated_psnr_db_disoccluded": psnr(novel[j], gt[k], ~hit),
-                       **{k2: v for k2, v in row.items() if k2 != "novel_view"}}
+            row = {"novel_view": int(j)}
+            if generated is not None:  # the generated views first: the whole image, what the teacher sees, the rest
+                row.update(generated_psnr_db_whole_image=psnr(novel[j], gt[k]),
+                           generated_psnr_db_visible=psnr(novel[j], gt[k], hit),
+                           generated_psnr_db_disoccluded=psnr(novel[j], gt[k], ~hit))
+            row.update(teacher_psnr_db_valid=psnr(t_path.rgb[j], gt[k], hit),
+                       teacher_valid_fraction=float(hit.float().mean()))
             rows.append(row)
         metrics["novel_vs_ground_truth"] = rows
 
