@@ -477,8 +477,13 @@ def _device(cfg: TrainConfig, local_rank: int) -> torch.device:
 
 def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progress: bool = True,
           objective: Objective | None = None, model: nn.Module | None = None,
-          teacher: Teacher | None = None) -> dict:
+          teacher: Teacher | None = None, extend: bool = False) -> dict:
     """Run (or continue, with `resume`) the training `cfg` describes; returns the last step's metrics.
+
+    `extend` (implies `resume`): continue a run, finished or not, to a larger `cfg.steps` than its checkpoint's
+    config names; every other setting must match. The learning-rate schedule becomes that of a run planned for
+    the new number of steps (a warm restart: the rate rises from where the old schedule left it to the new
+    schedule's value at the current step); data order and random state continue exactly.
 
     Writes into cfg.out: checkpoint.pt (every checkpoint_every steps and at the end), metrics.jsonl (one JSON
     line per logged step: step, loss, the loss terms, lr, grad_norm, seconds), config.yaml, and model/
@@ -492,6 +497,7 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
     ckpt_path, metrics_path = out / CHECKPOINT, out / METRICS
     device_kind = "cuda" if (cfg.device == "cuda" or (cfg.device == "auto" and torch.cuda.is_available())) else "cpu"
     ddp = _Dist(device_kind)
+    resume = resume or extend
     try:
         device = _device(cfg, ddp.local_rank)
         if cfg.batch_size % ddp.world:
@@ -538,15 +544,28 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
         if resume and ckpt_path.exists():
             state = load_checkpoint(ckpt_path)
             diff = _config_diff(to_dict(cfg), state["config"])
+            if extend:
+                diff = [d for d in diff if not d.startswith("steps ")]
+                if cfg.steps <= int(state["step"]):
+                    raise ConfigError(f"--extend: steps={cfg.steps} does not go past the checkpoint's step "
+                                      f"{int(state['step'])}; pass a larger steps=N")
             if diff:
                 raise ConfigError(f"--resume: the config differs from the checkpoint's in {'; '.join(diff[:3])}; "
-                                  "resume with the same config or train into another out=FOLDER")
+                                  "resume with the same config (only steps=N may grow, with --extend) or train "
+                                  "into another out=FOLDER")
             model.load_state_dict(state["model"])
             optimizer.load_state_dict(state["optimizer"])
             scheduler.load_state_dict(state["scheduler"])
             sampler.load_state_dict(state["sampler"])
             _set_rng_state(state["rng"])
             step = int(state["step"])
+            if extend:  # the saved rates are the old schedule's: put this step on the new one
+                factor = lr_factor(step, cfg.steps, o.warmup_steps, o.min_lr_ratio)
+                for group, base in zip(optimizer.param_groups, scheduler.base_lrs):
+                    group["lr"] = base * factor
+                scheduler._last_lr = [g["lr"] for g in optimizer.param_groups]
+        elif extend:
+            raise DistillError(f"--extend: no checkpoint in {out} to extend; train it first (or drop --extend)")
         elif resume and ddp.rank == 0:
             print(f"train: no checkpoint in {out}; starting from step 0", file=sys.stderr)
         if ddp.rank == 0:

@@ -3,6 +3,7 @@
 Examples:
   distill train configs/tiny_nvs.yaml data.path=data/train steps=2000
   distill train configs/tiny_nvs.yaml data.path=data/train --resume      # continue after a crash or kill
+  distill train configs/tiny_nvs.yaml data.path=data/train steps=4000 --extend   # a finished run, longer
   python -m torch.distributed.run --standalone --nproc_per_node=2 -m distill.train configs/tiny_nvs.yaml
 Writes checkpoint.pt, metrics.jsonl, config.yaml and model/ (the final weights) into `out`.
 """
@@ -16,16 +17,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("overrides", nargs="*", metavar="KEY=VALUE",
                    help="settings that replace the file's, e.g. optim.lr=1e-4 data.path=data/train steps=500")
     p.add_argument("--resume", action="store_true", help="continue from out/checkpoint.pt exactly")
+    p.add_argument("--extend", action="store_true",
+                   help="continue the checkpoint to a larger steps=N (only steps may differ; a warm restart of "
+                        "the learning-rate schedule)")
     p.add_argument("--overwrite", action="store_true", help="start over, replacing a run already in out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..config import load_config
+    from ..config import ConfigError, load_config
     from ..train import train
 
     cfg = load_config(args.config, args.overrides)
-    record = train(cfg, resume=args.resume, overwrite=args.overwrite, progress=not args.no_progress)
+    if args.extend and args.overwrite:
+        raise ConfigError("--extend and --overwrite: pick one (extend continues the run, overwrite starts over)")
+    record = train(cfg, resume=args.resume, overwrite=args.overwrite, progress=not args.no_progress,
+                   extend=args.extend)
     if record:
         print(f"train: step {record['step']} loss {record['loss']:.5f}; checkpoint and model in {cfg.out}")
     return 0

@@ -170,6 +170,33 @@ def test_vggt_depth_training_resumes_exactly_in_process(data, tmp_path):
         train(_cfg(data, tmp_path / "crash", **over, **{"optim.lr": 0.5}), resume=True, progress=False)
 
 
+def test_extend_continues_a_finished_run_with_the_longer_schedule(data, tmp_path):
+    """--extend: a finished 4-step run continued to 6 steps draws the same data and random numbers as a run
+    planned for 6 steps (the first 4 logged losses equal the 4-step run's, the learning rate of steps 5-6 is the
+    6-step schedule's); any other change, or no growth, is refused."""
+    over = {"model.kind": "vggt", "data.target_views": 0, "loss.depth": 1.0, "loss.camera": 1.0,
+            "log_every": 1}
+    out = tmp_path / "run"
+    train(_cfg(data, out, **over), progress=False)
+    with pytest.raises(ConfigError, match="steps"):
+        train(_cfg(data, out, **over, steps=6), resume=True, progress=False)  # plain resume refuses
+    with pytest.raises(ConfigError, match="does not go past"):
+        train(_cfg(data, out, **over, steps=4), extend=True, progress=False)
+    with pytest.raises(ConfigError, match="optim.lr"):
+        train(_cfg(data, out, **over, steps=6, **{"optim.lr": 0.5}), extend=True, progress=False)
+    last = train(_cfg(data, out, **over, steps=6), extend=True, progress=False)
+    assert last["step"] == 6
+    rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2, 3, 4, 5, 6]
+    cfg6 = _cfg(data, out, **over, steps=6)
+    for r in rows[4:]:
+        want = cfg6.optim.lr * lr_factor(r["step"] - 1, 6, cfg6.optim.warmup_steps, cfg6.optim.min_lr_ratio)
+        assert r["lr"] == pytest.approx(want, rel=1e-6)
+    assert all(math.isfinite(r["loss"]) for r in rows)
+    with pytest.raises(DistillError, match="no checkpoint"):
+        train(_cfg(data, tmp_path / "empty", **over, steps=6), extend=True, progress=False)
+
+
 def test_depth_loss_without_depth_is_refused(tmp_path):
     root = _write_scenes(tmp_path / "nodepth", n_scenes=1, depth=False)
     with pytest.raises(DistillError, match="no depth"):
