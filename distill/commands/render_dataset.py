@@ -1,8 +1,14 @@
-"""Render procedural scenes to nerfstudio-style datasets (transforms.json, PNG images, float32 depth, masks).
+"""Render procedural scenes, or your own mesh, to nerfstudio-style datasets (transforms.json, PNG images, float32
+depth, masks).
 
 Example:
   distill render-dataset --scenes 4 --views 8 --size 128 128 --out data/train
   distill render-dataset --rig varied --min-views 2 --views 8 --scenes 64 --out data/train_varied
+  distill render-dataset --mesh bunny.obj --mesh-up y --rig varied --scenes 4 --out data/bunny
+--mesh FILE renders that mesh (OBJ with MTL and textures, glTF / GLB, PLY with vertex colours; through trimesh)
+instead of procedural objects: turned to z up from --mesh-up (glTF is y up by its spec), scaled by --mesh-units
+metres per file unit or, by default, to a bounding sphere of 1 m, set on a textured ground (--no-ground: none)
+and lit as procedural scenes are; each scene (seed) is a new draw of the cameras and the light.
 Re-running skips scenes already written; --overwrite renders them again.
 
 Rigs (--rig): orbit (default) puts the views evenly on one 30-degree ring; forward is an LLFF-style
@@ -55,6 +61,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--spp", type=int, default=64, help="samples per pixel with --renderer mitsuba")
     p.add_argument("--glossy", action="store_true", help="one glossy metal object per scene")
     p.add_argument("--glass", action="store_true", help="one glass object per scene")
+    p.add_argument("--mesh", type=Path, default=None, metavar="FILE",
+                   help="render this mesh (.obj/.glb/.gltf/.ply) instead of procedural objects")
+    p.add_argument("--mesh-up", choices=("y", "z"), default="y", help="--mesh: the file's up axis (default y)")
+    p.add_argument("--mesh-units", type=float, default=None, metavar="M",
+                   help="--mesh: metres per file unit (default: scale to a 1 m bounding sphere)")
+    p.add_argument("--no-ground", action="store_true", help="--mesh: no ground plane under the mesh")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--overwrite", action="store_true")
 
@@ -81,11 +93,15 @@ def run(args: argparse.Namespace) -> int:
             sizes = []
         if not sizes or any(len(t) != 2 for t in sizes):
             raise DistillError(f"--sizes: {' '.join(args.sizes)} is not a list of HxW sizes; e.g. 126x126 112x168")
+    if args.mesh is None and (args.no_ground or args.mesh_units is not None):
+        raise DistillError("--mesh-units and --no-ground apply to --mesh; add --mesh FILE or drop them")
+    if args.mesh is not None and (args.glossy or args.glass):
+        raise DistillError("--glossy / --glass apply to procedural scenes; drop them with --mesh")
     if min(min(t) for t in sizes) < 8:
         raise DistillError(f"--size / --sizes: {sizes} has a size under 8 pixels; use at least 8 x 8")
     from renderers import GLRenderer, MitsubaRenderer
 
-    from ..data import make_scene, write_scene_dataset
+    from ..data import load_mesh, make_scene, mesh_scene, write_scene_dataset
     from ..data.scenes import RIG_SEED_OFFSET, draw_view_count, rig_generator
 
     from renderers import plan
@@ -93,6 +109,7 @@ def run(args: argparse.Namespace) -> int:
     fixed = {"mitsuba": lambda: MitsubaRenderer(spp=args.spp, seed=args.seed), "gl": GLRenderer}.get(args.renderer)
     if fixed is not None and args.effects == "full":
         raise DistillError("--effects full applies to --renderer plan; drop one of them")
+    user_mesh = None if args.mesh is None else load_mesh(args.mesh, up=args.mesh_up, units=args.mesh_units)
     args.out.mkdir(parents=True, exist_ok=True)
     done = skipped = 0
     for i in tqdm(range(args.scenes), desc="render-dataset", unit="scene"):
@@ -101,7 +118,10 @@ def run(args: argparse.Namespace) -> int:
         if out.exists() and (out / "transforms.json").exists() and not args.overwrite:
             skipped += 1
             continue
-        proc = make_scene(seed, glossy=args.glossy, glass=args.glass)
+        if user_mesh is None:
+            proc = make_scene(seed, glossy=args.glossy, glass=args.glass)
+        else:
+            proc = mesh_scene(user_mesh, seed, ground=not args.no_ground)
         H, W = sizes[0] if len(sizes) == 1 else sizes[int(torch.randint(
             len(sizes), (1,), generator=torch.Generator().manual_seed(seed + SIZE_SEED_OFFSET)))]
         g = rig_generator(seed)
@@ -124,7 +144,10 @@ def run(args: argparse.Namespace) -> int:
         res = renderer.render(proc.scene, cams)
         write_scene_dataset(out, res.rgb, cams, res.depth, res.mask,
                             meta={"seed": seed, "shapes": proc.shapes, "renderer": how,
-                                  "world": "z-up, metres", "rig": rig}, overwrite=True)
+                                  "world": "z-up, metres", "rig": rig,
+                                  **({} if args.mesh is None else {"mesh": {
+                                      "file": str(args.mesh), "up": args.mesh_up, "units": args.mesh_units,
+                                      "ground": not args.no_ground}})}, overwrite=True)
         done += 1
     print(f"render-dataset: {done} scenes written, {skipped} already there, in {args.out}")
     return 0

@@ -1,7 +1,9 @@
-"""Procedural scenes, rendered datasets, and a reader for nerfstudio / Blender `transforms.json` datasets."""
+"""Procedural scenes, a user's own mesh as a scene, rendered datasets, and a reader for nerfstudio / Blender
+`transforms.json` datasets."""
 from .dataset import Dataset, load_dataset, write_scene_dataset
+from .meshes import load_mesh, mesh_scene
 from .scenes import ProceduralScene, make_scene
 from .textures import checker, noise, stripes
 
-__all__ = ["ProceduralScene", "make_scene", "Dataset", "load_dataset", "write_scene_dataset",
+__all__ = ["ProceduralScene", "make_scene", "load_mesh", "mesh_scene", "Dataset", "load_dataset", "write_scene_dataset",
            "checker", "noise", "stripes"]

@@ -186,6 +186,25 @@ def _blob(g: torch.Generator, radius: float, center):
     return v * (radius * (1 + disp))[:, None] + torch.tensor(center, dtype=torch.float32), f, uv
 
 
+def draw_lights(g: torch.Generator, lights: str = "mixed", scale: float = 1.0) -> list[Light]:
+    """The procedural scenes' lighting, drawn from `g`: a point or area light (or none) at a random azimuth,
+    3 x `scale` out and 4 x `scale` up, and a dim environment; `lights` = point | area | environment | mixed
+    (one of the three, drawn). Intensities grow with scale**2, so a scaled scene is lit alike."""
+    if lights not in ("point", "area", "environment", "mixed"):
+        raise DistillError(f"lights: {lights!r} is not one of point, area, environment, mixed")
+    kind = lights if lights != "mixed" else ("point", "area", "environment")[int(torch.randint(0, 3, (1,), generator=g))]
+    az = float(torch.rand(1, generator=g)) * 2 * math.pi
+    pos = (3.0 * scale * math.cos(az), 3.0 * scale * math.sin(az), 4.0 * scale)
+    out = []
+    if kind == "point":
+        out.append(Light.point(pos, (40.0 * scale ** 2,) * 3))
+    elif kind == "area":
+        n_dir = tuple(-p for p in pos)
+        out.append(Light.area(pos, n_dir, (1.5 * scale, 1.5 * scale), (12.0, 12.0, 12.0)))
+    out.append(Light.environment((0.25, 0.27, 0.3)))
+    return out
+
+
 def make_scene(seed: int, *, num_objects: int | None = None, texture_size: int = 256,
                materials: Literal["diffuse", "mixed"] = "diffuse", glossy: bool = False, glass: bool = False,
                lights: Literal["point", "area", "environment", "mixed"] = "mixed",
@@ -248,15 +267,5 @@ def make_scene(seed: int, *, num_objects: int | None = None, texture_size: int =
         gtex = textures.checker(texture_size, 12, (0.8, 0.78, 0.72), (0.35, 0.33, 0.3))
         meshes.append(Mesh(gv, gf, uv=guv, texture=gtex, material=Material.unlit() if unlit else Material.diffuse(),
                            name="ground"))
-    light_list = []
-    if not unlit:
-        kind = lights if lights != "mixed" else ("point", "area", "environment")[int(torch.randint(0, 3, (1,), generator=g))]
-        az = float(torch.rand(1, generator=g)) * 2 * math.pi
-        pos = (3.0 * math.cos(az), 3.0 * math.sin(az), 4.0)
-        if kind == "point":
-            light_list.append(Light.point(pos, (40.0, 40.0, 40.0)))
-        elif kind == "area":
-            n_dir = tuple(-p for p in pos)
-            light_list.append(Light.area(pos, n_dir, (1.5, 1.5), (12.0, 12.0, 12.0)))
-        light_list.append(Light.environment((0.25, 0.27, 0.3)))
+    light_list = [] if unlit else draw_lights(g, lights)
     return ProceduralScene(Scene(meshes, light_list, background=(0.0, 0.0, 0.0)), center, radius, int(seed), shapes)
