@@ -2,7 +2,9 @@
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
+import signal
 import sys
 
 # subcommand -> module exposing add_arguments(parser) and run(args) -> int
@@ -16,7 +18,7 @@ COMMANDS = {
                       "evaluate cameras, depth and points on scenes with cameras (RRA/RTA/AUC, AbsRel, Chamfer)"),
     "export": ("distill.commands.export", "reconstruct a textured mesh and export GLB, OBJ, PLY, COLMAP, transforms.json"),
     "refine": ("distill.commands.refine", "optimise a baked texture against the source views through Mitsuba (prb)"),
-    "bench": ("distill.bench", "print benchmark tables (render, zoo, model, bake, tradeoff, reproject)"),
+    "bench": ("distill.bench", "print benchmark tables (render, zoo, model, bake, tradeoff, reproject, images)"),
 }
 
 
@@ -33,10 +35,52 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread so that it unwinds (temporary outputs removed) as Ctrl-C does."""
+
+
+def _on_sigterm(signum, frame):
+    raise Terminated()
+
+
 def _is_user_error(exc: BaseException) -> bool:
+    """The project's own errors (bad input), the operating system's (OSError: disk full, read-only, busy, ...) and
+    running out of memory; anything else is a bug and keeps its traceback."""
     import torch
-    return isinstance(exc, (ValueError, FileNotFoundError, FileExistsError, NotADirectoryError,
-                            IsADirectoryError, PermissionError, MemoryError, torch.OutOfMemoryError))
+    from model.images import ImageError
+    from model.weights import WeightsError
+    from renderers.errors import RenderInputError
+
+    from .errors import DistillError
+    return _is_cpu_oom(exc) or isinstance(exc, (DistillError, WeightsError, RenderInputError, ImageError, OSError,
+                                                MemoryError, torch.OutOfMemoryError))
+
+
+def _is_cpu_oom(exc: BaseException) -> bool:
+    """torch's CPU allocator reports a failed allocation as a plain RuntimeError; only its message tells."""
+    return type(exc) is RuntimeError and "DefaultCPUAllocator: can't allocate memory" in str(exc)
+
+
+_OS_HINTS = {errno.ENOSPC: "the disk is full: free space or write elsewhere",
+             errno.EDQUOT: "the disk quota is exhausted: free space or write elsewhere",
+             errno.EROFS: "the file system is read-only: write elsewhere",
+             errno.EBUSY: "the file is busy: close what uses it and try again",
+             errno.EACCES: "permission denied: check the permissions or write elsewhere",
+             errno.EPERM: "operation not permitted: check the permissions or write elsewhere",
+             errno.EFBIG: "the file is too large for the file system or the file size limit (ulimit -f)",
+             errno.ENOENT: "no such file or folder: check the path"}
+
+
+def _message(exc: BaseException) -> str:
+    text = str(exc).strip()
+    if isinstance(exc, OSError) and exc.errno in _OS_HINTS:
+        where = exc.filename if exc.filename is not None else "a file"
+        return f"{where}: {_OS_HINTS[exc.errno]} ({exc.strerror or text})"
+    msg = text.splitlines()[0] if text else type(exc).__name__
+    if isinstance(exc, MemoryError) or type(exc).__name__ == "OutOfMemoryError" or _is_cpu_oom(exc):
+        msg = msg.split("DefaultCPUAllocator: ")[-1]
+        msg = f"out of memory ({msg}); use fewer frames, smaller images or a smaller --chunk"
+    return msg
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -45,21 +89,20 @@ def main(argv: list[str] | None = None) -> int:
     if getattr(args, "_run", None) is None:
         parser.print_help()
         return 2
+    previous = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         return int(args._run(args) or 0)
-    except KeyboardInterrupt:
-        print("distill: interrupted", file=sys.stderr)
-        return 130
-    except BaseException as exc:  # noqa: BLE001 - the CLI's one place for turning errors into exit codes
-        if isinstance(exc, SystemExit):
+    except KeyboardInterrupt as exc:
+        terminated = isinstance(exc, Terminated)
+        print(f"distill: {'terminated' if terminated else 'interrupted'}", file=sys.stderr)
+        return 143 if terminated else 130
+    except Exception as exc:  # the CLI's one place for turning errors into exit codes
+        if not _is_user_error(exc):
             raise
-        if _is_user_error(exc):
-            msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            if isinstance(exc, (MemoryError,)) or type(exc).__name__ == "OutOfMemoryError":
-                msg = f"out of memory ({msg}); use fewer frames, smaller images or a smaller --chunk"
-            print(f"distill {args.command}: error: {msg}", file=sys.stderr)
-            return 2
-        raise
+        print(f"distill {args.command}: error: {_message(exc)}", file=sys.stderr)
+        return 2
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

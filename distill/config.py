@@ -26,6 +26,7 @@ class DataConfig:
     target_views: int = 1
     max_scenes: int = 0  # 0 = every scene found
     min_source_views: int = 0  # > 0: each step draws S uniformly in [min_source_views, source_views] (seeded)
+    allow_outside: bool = False  # read files a transforms.json names outside its scene folder
 
 
 @dataclass
@@ -135,6 +136,12 @@ class TrainConfig:
         problems = []
         if self.steps < 1 or self.batch_size < 1 or self.checkpoint_every < 1 or self.log_every < 1:
             problems.append("steps, batch_size, checkpoint_every and log_every must be >= 1")
+        if self.threads < 0:
+            problems.append(f"threads={self.threads}: use 0 (torch's default) or a positive count")
+        if self.data.max_scenes < 0:
+            problems.append(f"data.max_scenes={self.data.max_scenes}: use 0 (every scene) or a positive count")
+        if self.loss.ssim_window < 3 or self.loss.ssim_window % 2 == 0:
+            problems.append(f"loss.ssim_window={self.loss.ssim_window}: use an odd window of at least 3, e.g. 7")
         if self.device not in ("auto", "cpu", "cuda"):
             problems.append(f"device={self.device!r}: use auto, cpu or cuda")
         if self.model.kind not in ("nvs", "vggt"):

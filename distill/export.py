@@ -14,8 +14,6 @@ from __future__ import annotations
 import io
 import json
 import math
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -26,6 +24,7 @@ from PIL import Image
 
 from renderers import Camera, Mesh
 
+from . import fsio
 from .errors import DistillError
 
 
@@ -44,22 +43,11 @@ def _check_targets(paths: Sequence[Path], overwrite: bool) -> None:
 
 
 def atomic_write(path, data: bytes, *, overwrite: bool = False) -> Path:
-    """Write `data` to a temporary file next to `path` and rename it into place."""
+    """Write `data` to a temporary file next to `path` and rename it into place (distill.fsio.atomic_write: the
+    umask's mode, fsync)."""
     p = Path(path)
     _check_targets([p], overwrite)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return p
+    return fsio.atomic_write(p, data)
 
 
 def _png_bytes(img: torch.Tensor) -> bytes:

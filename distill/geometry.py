@@ -32,6 +32,17 @@ def _check(t: torch.Tensor, name: str, shape: Sequence[int | None], hint: str) -
         raise GeometryError(f"{name}: expected shape {want}, got {list(t.shape)}; {hint}")
 
 
+MAX_COORDINATE = 1e12  # float32 squares of larger lengths overflow (3.4e38) before a scale can be taken
+
+
+def _check_magnitude(largest: torch.Tensor, name: str, what: str) -> None:
+    """Refuse a non-finite or too large `largest` |value| of a length entering the geometry."""
+    v = float(largest)
+    if not v <= MAX_COORDINATE:  # also NaN
+        raise GeometryError(f"{name}: a {what} of {v:.3g} is beyond {MAX_COORDINATE:.0e} (float32 geometry "
+                            "overflows); express the scene in smaller units (e.g. metres)")
+
+
 def _check_cameras(cameras: Camera, S: int, H: int, W: int, name: str = "cameras") -> None:
     if not isinstance(cameras, Camera):
         raise GeometryError(f"{name}: expected renderers.Camera, got {type(cameras).__name__}")
@@ -162,6 +173,9 @@ class GeometrySource:
         if not valid.any():
             raise GeometryError("depths: no valid pixel (all 0, negative, non-finite or masked out); "
                                 "render the dataset with depth and check the masks")
+        _check_magnitude(depth.amax(), "depths", "depth")
+        _check_magnitude(cameras.cam_from_world.detach()[..., 3].abs().amax(), "cameras",
+                         "camera translation (cam_from_world[:, :, 3])")
         T = torch.eye(4)
         if normalize:
             c0 = torch.cat([cameras.cam_from_world[0].detach().float(), torch.tensor([[0.0, 0, 0, 1]])])  # [4, 4]

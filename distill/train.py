@@ -15,7 +15,6 @@ import math
 import os
 import random
 import sys
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,6 +28,7 @@ from torch import Tensor, nn
 from . import losses
 from .config import ConfigError, LossConfig, TrainConfig, to_dict
 from .errors import DistillError
+from .fsio import atomic_text, atomic_write, check_output, clean_leftovers, file_mode, output_lock, report_leftovers
 
 CHECKPOINT = "checkpoint.pt"
 METRICS = "metrics.jsonl"
@@ -57,21 +57,24 @@ def _scene_dirs(path: Path, max_scenes: int) -> list[Path]:
         return [path]
     if not path.is_dir():
         raise DistillError(f"data.path={path}: no such folder; render one with `distill render-dataset --out {path}`")
-    dirs = sorted(p for p in path.iterdir() if (p / "transforms.json").is_file())
+    # hidden folders are temporaries of an interrupted write (.scene_0003.tmp-*), never data
+    dirs = sorted(p for p in path.iterdir() if not p.name.startswith(".") and (p / "transforms.json").is_file())
     if not dirs:
         raise DistillError(f"data.path={path}: holds no transforms.json nor scene folders with one; "
                            "point it at `distill render-dataset` output")
     return dirs[:max_scenes] if max_scenes else dirs
 
 
-def load_scenes(path: str | Path, patch_size: int, max_scenes: int = 0) -> list[Scene]:
+def load_scenes(path: str | Path, patch_size: int, max_scenes: int = 0, allow_outside: bool = False) -> list[Scene]:
     """Read every scene under `path`, centre-cropped to multiples of `patch_size` (K's principal point moves
-    with the crop, so the cameras stay exact)."""
+    with the crop, so the cameras stay exact). allow_outside: see distill.data.load_dataset."""
     from .data import load_dataset
 
+    if max_scenes < 0:
+        raise DistillError(f"max_scenes={max_scenes}: use 0 (every scene) or a positive count")
     scenes = []
     for d in _scene_dirs(Path(path), max_scenes):
-        ds = load_dataset(d)
+        ds = load_dataset(d, allow_outside=allow_outside)
         n, h, w, _ = ds.images.shape
         hc, wc = h // patch_size * patch_size, w // patch_size * patch_size
         if hc == 0 or wc == 0:
@@ -387,28 +390,34 @@ def _as_tuple(x):
     return tuple(_as_tuple(v) for v in x) if isinstance(x, (list, tuple)) else x
 
 
+CHECKPOINT_KEYS = ("step", "model", "optimizer", "scheduler", "sampler", "rng", "config")
+RNG_KEYS = ("torch", "python", "numpy")
+
+
 def save_checkpoint(path: Path, state: dict) -> None:
-    """torch.save to a temporary file in the same folder, fsync, then os.replace: never half a checkpoint."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "wb") as f:
+    """torch.save to a temporary file in the same folder, fsync, then os.replace (distill.fsio.atomic_write):
+    never half a checkpoint."""
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as f:
             torch.save(state, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+
+    atomic_write(path, write)
 
 
 def load_checkpoint(path: Path) -> dict:
-    """A checkpoint's state, on the CPU (load_state_dict moves tensors to the model's and optimiser's device)."""
+    """A checkpoint's state, on the CPU (load_state_dict moves tensors to the model's and optimiser's device).
+    One without what an exact resume needs (the RNG states, the sampler, ...) is refused."""
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001 - any unreadable file is the same user problem
         raise DistillError(f"{path}: unreadable checkpoint ({type(exc).__name__}: {str(exc)[:120]}); "
                            "delete it to start over") from None
+    missing = [k for k in CHECKPOINT_KEYS if not isinstance(state, dict) or k not in state]
+    if not missing:
+        missing = [f"rng.{k}" for k in RNG_KEYS if not isinstance(state["rng"], dict) or k not in state["rng"]]
+    if missing:
+        raise DistillError(f"{path}: not a checkpoint an exact resume can continue (no {', '.join(missing)}); "
+                           "train into another out=FOLDER or pass --overwrite to start over")
     state["rng"]["python"] = _as_tuple(state["rng"]["python"])
     return state
 
@@ -424,10 +433,7 @@ def _rewrite_metrics(path: Path, last_step: int) -> None:
                 kept.append(line)
         except (json.JSONDecodeError, KeyError, TypeError):
             continue
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    with os.fdopen(fd, "w") as f:
-        f.write("".join(k + "\n" for k in kept))
-    os.replace(tmp, path)
+    atomic_text(path, "".join(k + "\n" for k in kept))
 
 
 def _config_diff(a: dict, b: dict, prefix: str = "") -> list[str]:
@@ -492,7 +498,14 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
     ckpt_path, metrics_path = out / CHECKPOINT, out / METRICS
     device_kind = "cuda" if (cfg.device == "cuda" or (cfg.device == "auto" and torch.cuda.is_available())) else "cpu"
     ddp = _Dist(device_kind)
+    held = contextlib.ExitStack()
     try:
+        if ddp.rank == 0:  # one run per out: a second is refused; a stale lock is taken over, leftovers removed
+            if note := held.enter_context(output_lock(out, "out=")):
+                print(f"train: {note}", file=sys.stderr)
+            check_output(out, (cfg.data.path, cfg.model.init or None), overwrite=True, folder=False)
+            report_leftovers(clean_leftovers(out, [CHECKPOINT, METRICS, "config.yaml"])
+                             + clean_leftovers(out / "model", ["model.safetensors", "config.json"]), "train")
         device = _device(cfg, ddp.local_rank)
         if cfg.batch_size % ddp.world:
             raise ConfigError(f"batch_size={cfg.batch_size} does not divide among {ddp.world} processes; "
@@ -521,7 +534,7 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
             teacher = ReprojectionTeacher(cfg.loss.teacher_geometry)
         objective = objective or make_objective(cfg, teacher)
         patch = getattr(getattr(model, "config", None), "patch_size", 14)
-        scenes = load_scenes(cfg.data.path, patch, cfg.data.max_scenes)
+        scenes = load_scenes(cfg.data.path, patch, cfg.data.max_scenes, cfg.data.allow_outside)
         views = cfg.data.source_views + cfg.data.target_views
         fewest = cfg.data.min_source_views or cfg.data.source_views
         sampler = ViewSampler([len(s.images) for s in scenes], views, cfg.seed,
@@ -551,7 +564,7 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
             print(f"train: no checkpoint in {out}; starting from step 0", file=sys.stderr)
         if ddp.rank == 0:
             _rewrite_metrics(metrics_path, step)
-            (out / "config.yaml").write_text(_yaml(to_dict(cfg)))
+            atomic_text(out / "config.yaml", _yaml(to_dict(cfg)))
 
         net = model
         if ddp.active:
@@ -617,11 +630,14 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
         if writer is not None:
             writer.close()
         if ddp.rank == 0 and hasattr(model, "save_pretrained"):
-            model.save_pretrained(out / "model")
+            folder = model.save_pretrained(out / "model")
+            for name in ("model.safetensors", "config.json"):  # its temporary files' 0600 outlives the rename
+                os.chmod(folder / name, file_mode())
         if ddp.active:
             dist.barrier()
         return record
     finally:
+        held.close()
         ddp.close()
 
 

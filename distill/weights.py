@@ -30,9 +30,10 @@ def pack_weights(src: str | Path, dst: str | Path) -> Path:
         python -m distill.weights runs/tiny_nvs_cpu_warp/model distill/assets/weights/tiny_nvs
     """
     import json
-    import os
 
     from safetensors.torch import load_file, save_file
+
+    from .fsio import atomic_text, atomic_write
 
     src, dst = Path(src), Path(dst)
     if not (src / "config.json").is_file() or not (src / "model.safetensors").is_file():
@@ -42,12 +43,8 @@ def pack_weights(src: str | Path, dst: str | Path) -> Path:
     tensors = {k: (v.half() if v.is_floating_point() else v).contiguous()
                for k, v in load_file(str(src / "model.safetensors")).items()}
     dst.mkdir(parents=True, exist_ok=True)
-    for name, write in (("model.safetensors", lambda p: save_file(tensors, str(p))),
-                        ("config.json", lambda p: Path(p).write_text(json.dumps(config, indent=2) + "\n"))):
-        tmp = dst / f".{name}.tmp"
-        write(tmp)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, dst / name)
+    atomic_write(dst / "model.safetensors", lambda p: save_file(tensors, str(p)))
+    atomic_text(dst / "config.json", json.dumps(config, indent=2) + "\n")
     return dst
 
 

@@ -10,6 +10,11 @@ from torch import Tensor
 
 TARGET_SIZE = 518
 _PRECISION_BITS = 22  # PIL's fixed-point precision for 8-bit resampling (32 - 8 - 2)
+_STRIP_BYTES = 16 << 20  # decoded rows copied out of a PIL image per step
+
+
+class ImageError(ValueError):
+    """An image preprocessing cannot take (shape, dtype, aspect ratio, mode); the message says which and why."""
 
 
 def _bicubic(x: Tensor) -> Tensor:
@@ -47,14 +52,22 @@ def _resample_weights(in_size: int, out_size: int) -> tuple[Tensor, Tensor]:
 
 
 def _resample_axis(img: Tensor, first: Tensor, weights: Tensor, dim: int) -> Tensor:
-    """One 8-bit separable pass along `dim` of a uint8 image, clipped and shifted as PIL does."""
-    x = img.movedim(dim, -1).long()
-    in_size = x.shape[-1]
-    index = (first[:, None] + torch.arange(weights.shape[1])).clamp(max=in_size - 1)  # [out, taps]
-    gathered = x[..., index]  # [..., out, taps]
-    acc = (gathered * weights).sum(-1) + (1 << (_PRECISION_BITS - 1))
-    out = torch.clamp(acc >> _PRECISION_BITS, 0, 255).to(torch.uint8)
-    return out.movedim(-1, dim)
+    """One 8-bit separable pass along `dim` (0 or 1) of a uint8 image [H, W, C], clipped and shifted as PIL does.
+
+    Accumulates one tap at a time over blocks of the other axis, so the int64 memory is a few MB (not output x
+    taps of the whole input); integer sums do not depend on their order, so this is PIL's arithmetic exactly."""
+    other = 1 - dim
+    step = max(1, _STRIP_BYTES // (8 * first.shape[0] * img.shape[2]))
+    blocks = []
+    for start in range(0, img.shape[other], step):
+        x = img.narrow(other, start, min(step, img.shape[other] - start)).movedim(dim, -1)
+        acc = torch.full((*x.shape[:-1], first.shape[0]), 1 << (_PRECISION_BITS - 1), dtype=torch.long)
+        for t in range(weights.shape[1]):
+            w = weights[:, t]
+            if bool((w != 0).any()):
+                acc += x[..., (first + t).clamp(max=x.shape[-1] - 1)].long() * w
+        blocks.append(torch.clamp(acc >> _PRECISION_BITS, 0, 255).to(torch.uint8).movedim(-1, dim))
+    return torch.cat(blocks, other)
 
 
 def resize_bicubic_uint8(img: Tensor, height: int, width: int) -> Tensor:
@@ -74,6 +87,22 @@ def resize_bicubic_uint8(img: Tensor, height: int, width: int) -> Tensor:
     return img
 
 
+def _pil_to_uint8(image) -> Tensor:
+    """A PIL-like image as uint8 [H, W, C] (RGBA kept, any other mode converted to RGB), copied out in strips of
+    rows so that no second full-size copy of the decoded image is ever made."""
+    mode = "RGBA" if image.mode == "RGBA" else "RGB"
+    w, h = image.size
+    c = len(mode)
+    out = torch.empty(h, w, c, dtype=torch.uint8)
+    rows = max(1, _STRIP_BYTES // max(1, w * c))
+    for y in range(0, h, rows):
+        strip = image.crop((0, y, w, min(h, y + rows)))
+        if strip.mode != mode:
+            strip = strip.convert(mode)
+        out[y:y + strip.size[1]] = torch.frombuffer(bytearray(strip.tobytes()), dtype=torch.uint8).view(-1, w, c)
+    return out
+
+
 def _composite_on_white(rgba: Tensor) -> Tensor:
     """PIL `alpha_composite(white, img)` for uint8 [H, W, 4] -> [H, W, 3], PIL's integer rounding."""
     c = rgba[..., :3].long()
@@ -91,22 +120,18 @@ def to_rgb_uint8(image) -> Tensor:
     4 RGBA on white), uint8 or float in [0, 1] (rounded to 8 bits, as a PNG would store it).
     """
     if hasattr(image, "mode") and hasattr(image, "tobytes") and hasattr(image, "convert"):
-        if image.mode != "RGBA":
-            image = image.convert("RGB")
-        w, h = image.size
-        data = torch.frombuffer(bytearray(image.tobytes()), dtype=torch.uint8)
-        t = data.reshape(h, w, len(image.mode))
+        t = _pil_to_uint8(image)
     else:
         t = torch.as_tensor(image)
     if t.dim() == 2:
         t = t[..., None]
     if t.dim() != 3 or t.shape[-1] not in (1, 2, 3, 4) or t.shape[0] < 1 or t.shape[1] < 1:
-        raise ValueError(f"image must have shape [H, W] or [H, W, C] with C in 1..4 (channels last), "
+        raise ImageError(f"image must have shape [H, W] or [H, W, C] with C in 1..4 (channels last), "
                          f"got {list(t.shape)}")
     if t.is_floating_point():
         t = (t.clamp(0, 1) * 255).round().to(torch.uint8)
     elif t.dtype != torch.uint8:
-        raise ValueError(f"integer images must be uint8, got {t.dtype}")
+        raise ImageError(f"integer images must be uint8, got {t.dtype}")
     channels = t.shape[-1]
     if channels == 4:
         return _composite_on_white(t)
@@ -129,7 +154,7 @@ def _resized_size(h: int, w: int, mode: str) -> tuple[int, int]:
     else:
         new_w, new_h = TARGET_SIZE, round(h * (TARGET_SIZE / w) / 14) * 14
     if new_h < 1 or new_w < 1:
-        raise ValueError(f"image of {w}x{h} pixels is too elongated: it would resize to {new_w}x{new_h}")
+        raise ImageError(f"image of {w}x{h} pixels is too elongated: it would resize to {new_w}x{new_h}")
     return new_h, new_w
 
 
@@ -151,7 +176,7 @@ def preprocess_intrinsics(K: Tensor, height: int, width: int, mode: str = "crop"
     preprocessed frame, its (H, W) before the padding to `padded`). A resize by s maps u to (u + 0.5) s - 0.5;
     a crop or pad shifts the principal point."""
     if mode not in ("crop", "pad"):
-        raise ValueError(f"mode must be 'crop' or 'pad', got {mode!r}")
+        raise ImageError(f"mode must be 'crop' or 'pad', got {mode!r}")
     new_h, new_w = _resized_size(height, width, mode)
     K = scale_intrinsics(K, new_w / width, new_h / height)
     out_h, out_w = new_h, new_w
@@ -176,7 +201,7 @@ def preprocess_image(image, mode: str = "crop") -> Tensor:
     Not differentiable (8-bit arithmetic).
     """
     if mode not in ("crop", "pad"):
-        raise ValueError(f"mode must be 'crop' or 'pad', got {mode!r}")
+        raise ImageError(f"mode must be 'crop' or 'pad', got {mode!r}")
     rgb = to_rgb_uint8(image)
     h, w = rgb.shape[:2]
     new_h, new_w = _resized_size(h, w, mode)
@@ -197,7 +222,7 @@ def preprocess_images(images, mode: str = "crop") -> Tensor:
     """
     images = list(images)
     if not images:
-        raise ValueError("preprocess_images needs at least one image")
+        raise ImageError("preprocess_images needs at least one image")
     frames = [preprocess_image(im, mode) for im in images]
     height = max(f.shape[1] for f in frames)
     width = max(f.shape[2] for f in frames)

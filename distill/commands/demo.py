@@ -23,8 +23,9 @@ import torch
 
 from ..errors import DistillError
 from ..weights import shipped_weights
-from .reconstruct import (Progress, add_common, atomic_folder, build_outputs, check_output, check_prediction, finish,
-                          generate_views, load_model, predict, resolve_device, save_png, warn_untrusted)
+from ..fsio import atomic_folder, guarded_output
+from .reconstruct import (Progress, add_common, build_outputs, check_prediction, finish, generate_views, load_model,
+                          predict, resolve_device, save_png, warn_untrusted)
 
 
 
@@ -58,7 +59,11 @@ def _settings(args) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
-    check_output(args.out, args.overwrite)
+    with guarded_output(args.out, (args.weights,), overwrite=args.overwrite, command="demo"):
+        return _run(args)
+
+
+def _run(args: argparse.Namespace) -> int:
     s = _settings(args)
     if s["views"] < 2 or s["frames"] < 2:
         raise DistillError(f"--views {s['views']} / --frames {s['frames']}: need at least 2 of each")

@@ -20,12 +20,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import tempfile
 from dataclasses import asdict
 from pathlib import Path
 
 from ..errors import DistillError
+from ..fsio import atomic_text, guarded_output
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -45,13 +44,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.out is None:
+        return _run(args)
+    with guarded_output(args.out, (args.data, args.weights), overwrite=args.overwrite, command="eval", folder=False):
+        return _run(args)
+
+
+def _run(args: argparse.Namespace) -> int:
     from model.nvs import VGGTNVS
 
     from ..evaluate import EvalSettings, evaluate
     from ..weights import shipped_weights
 
-    if args.out is not None and args.out.exists() and not args.overwrite:
-        raise FileExistsError(f"{args.out}: exists; pass --overwrite to replace it")
+    if args.max_scenes < 0:
+        raise DistillError(f"--max-scenes: {args.max_scenes}; pass 0 (every scene) or a positive count")
     shipped = shipped_weights()
     weights = args.weights or (shipped[0] if shipped else None)
     if args.config is None and args.weights is None and shipped:
@@ -66,10 +72,6 @@ def run(args: argparse.Namespace) -> int:
     table = evaluate(model, args.data, st, device=args.device)
     print(table.markdown())
     if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{args.out.name}.", dir=args.out.parent)
-        with os.fdopen(fd, "w") as f:
-            json.dump({"settings": asdict(st), "weights": str(weights), "table": table.rows,
-                       "per_scene": table.per_scene}, f, indent=1)
-        os.replace(tmp, args.out)
+        atomic_text(args.out, json.dumps({"settings": asdict(st), "weights": str(weights), "table": table.rows,
+                                          "per_scene": table.per_scene}, indent=1))
     return 0

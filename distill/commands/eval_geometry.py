@@ -11,12 +11,11 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
-import tempfile
 from dataclasses import asdict
 from pathlib import Path
 
 from ..errors import DistillError
+from ..fsio import atomic_text, guarded_output
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -43,11 +42,19 @@ def _finite(x):
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.out is None:
+        return _run(args)
+    with guarded_output(args.out, (args.data, args.weights), overwrite=args.overwrite, command="eval-geometry",
+                        folder=False):
+        return _run(args)
+
+
+def _run(args: argparse.Namespace) -> int:
     from ..geometry_eval import GeometrySettings, evaluate_geometry
     from ..weights import shipped_weights
 
-    if args.out is not None and args.out.exists() and not args.overwrite:
-        raise FileExistsError(f"{args.out}: exists; pass --overwrite to replace it")
+    if args.max_scenes < 0:
+        raise DistillError(f"--max-scenes: {args.max_scenes}; pass 0 (every scene) or a positive count")
     if not args.data.exists():
         raise FileNotFoundError(f"--data {args.data}: no such folder; render one with `distill render-dataset`")
     st = GeometrySettings(views=args.views, max_scenes=args.max_scenes, seed=args.seed, max_points=args.max_points)
@@ -68,14 +75,7 @@ def run(args: argparse.Namespace) -> int:
     table = evaluate_geometry(model, args.data, st, device=args.device)
     print(table.markdown())
     if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{args.out.name}.", dir=args.out.parent)
-        try:
-            with os.fdopen(fd, "w") as f:
-                json.dump(_finite({"settings": asdict(st), "weights": None if weights is None else str(weights),
-                                   "table": table.rows, "per_scene": table.per_scene}), f, indent=1)
-            os.replace(tmp, args.out)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        atomic_text(args.out, json.dumps(_finite({"settings": asdict(st), "weights": None if weights is None else
+                                                  str(weights), "table": table.rows, "per_scene": table.per_scene}),
+                                         indent=1))
     return 0

@@ -13,6 +13,7 @@ import argparse
 import time
 from pathlib import Path
 
+from ..data.dataset import add_allow_outside
 from ..errors import DistillError
 
 FORMATS = ("glb", "obj", "ply", "colmap", "transforms")
@@ -33,6 +34,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--canonical", action="store_true", help="export in the first camera's frame at VGGT scale")
     p.add_argument("--seed", type=int, default=0, help="seed of the point subsets")
     p.add_argument("--overwrite", action="store_true", help="replace existing output files")
+    add_allow_outside(p)
 
 
 def _formats(text: str) -> list[str]:
@@ -44,6 +46,13 @@ def _formats(text: str) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..fsio import guarded_output
+
+    with guarded_output(args.out, (args.dataset,), overwrite=args.overwrite, command="export", folder=False):
+        return _run(args)
+
+
+def _run(args: argparse.Namespace) -> int:
     fmts = _formats(args.formats)
     if not 16 <= args.texture <= 8192:
         raise DistillError(f"--texture: {args.texture} is outside 16..8192 texels; use 512..4096")
@@ -52,11 +61,12 @@ def run(args: argparse.Namespace) -> int:
     if args.faces < 100:
         raise DistillError(f"--faces: {args.faces} is too few; pass at least 100")
     from .. import export as ex
+    from ..fsio import clean_leftovers, report_leftovers
     from ..bake import AtlasSettings, BakeSettings, bake
     from ..data import load_dataset
     from ..geometry import FuseSettings, GeometrySource, decimate, fuse_depth, mesh_from_depth
 
-    ds = load_dataset(args.dataset, max_frames=args.max_frames)
+    ds = load_dataset(args.dataset, max_frames=args.max_frames, allow_outside=args.allow_outside)
     if ds.depths is None:
         raise DistillError(f"{args.dataset}: the dataset has no depth maps (depth_file_path); render it with "
                            "`distill render-dataset`, which writes them")
@@ -67,7 +77,10 @@ def run(args: argparse.Namespace) -> int:
                "ply": [out / "points.ply"], "colmap": [out / "colmap" / f for f in
                                                       ("cameras.txt", "images.txt", "points3D.txt")],
                "transforms": [out / "transforms.json"]}
-    ex._check_targets([p for f in fmts for p in planned[f]], args.overwrite)  # fail before any work
+    targets = [p for f in fmts for p in planned[f]]
+    ex._check_targets(targets, args.overwrite)  # fail before any work
+    for folder in {p.parent for p in targets}:
+        report_leftovers(clean_leftovers(folder, [p.name for p in targets if p.parent == folder]), "export")
     t0 = time.perf_counter()
     written = []
     if "glb" in fmts or "obj" in fmts:

@@ -15,9 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shutil
 import sys
-import tempfile
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -26,7 +24,9 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
+from ..data.images import read_photo
 from ..errors import DistillError
+from ..fsio import atomic_folder, guarded_output, regular_file
 from ..metrics import psnr
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".webp", ".tif", ".tiff")
@@ -84,32 +84,6 @@ def resolve_device(name: str) -> torch.device:
     return dev
 
 
-def check_output(out: Path, overwrite: bool) -> None:
-    if out.exists() and not overwrite:
-        raise FileExistsError(f"{out}: exists; pass --overwrite to replace it or choose another --out")
-    if out.exists() and not out.is_dir():
-        raise DistillError(f"{out}: is a file; --out must be a folder")
-
-
-@contextmanager
-def atomic_folder(out: Path):
-    """Yield a temporary folder next to `out`; on success it replaces `out`, on failure it is removed."""
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-    try:
-        yield tmp
-        if out.exists():
-            old = out.with_name(f".{out.name}.old-{os.getpid()}")
-            os.replace(out, old)
-            os.replace(tmp, out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-
-
 class Progress:
     """Numbered stages on stdout with their time (stderr stays for the one-line error)."""
 
@@ -162,17 +136,6 @@ def write_gif(path: Path, frames: Sequence[torch.Tensor], fps: float = 10.0) -> 
 
 # ----------------------------------------------------------------------------- input
 
-def _read_image(path: Path):
-    from PIL import Image, UnidentifiedImageError
-    try:
-        with Image.open(path) as im:
-            im.load()
-            return im.convert("RGBA") if im.mode in ("RGBA", "LA", "P") else im.convert("RGB")
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
-        raise DistillError(f"{path}: unreadable or corrupt image ({type(exc).__name__}); "
-                           "replace it or remove it from the folder") from None
-
-
 def read_frames(source: Path, max_frames: int) -> tuple[list, list[str]]:
     """PIL images and names from a folder of images or a video, at most `max_frames`, evenly spaced."""
     if max_frames < 1:
@@ -180,14 +143,14 @@ def read_frames(source: Path, max_frames: int) -> tuple[list, list[str]]:
     if not source.exists():
         raise DistillError(f"{source}: no such file or folder; pass a folder of images or a video file")
     if source.is_dir():
-        files = sorted(f for f in source.iterdir() if f.is_file() and f.suffix.lower() in IMAGE_SUFFIXES)
+        files = sorted(f for f in source.iterdir() if not f.is_dir() and f.suffix.lower() in IMAGE_SUFFIXES)
         if not files:
             raise DistillError(f"{source}: the folder holds no images ({' '.join(IMAGE_SUFFIXES)}); "
                                "point at the folder that has the photos")
         files = [files[i] for i in _spaced(len(files), max_frames)]
-        return [_read_image(f) for f in files], [f.name for f in files]
+        return [read_photo(f) for f in files], [f.name for f in files]
     if source.suffix.lower() in IMAGE_SUFFIXES:
-        return [_read_image(source)], [source.name]
+        return [read_photo(source)], [source.name]
     if source.suffix.lower() not in VIDEO_SUFFIXES:
         raise DistillError(f"{source}: neither an image folder nor a video ({' '.join(VIDEO_SUFFIXES)})")
     frames = _read_video(source)
@@ -201,7 +164,7 @@ def _spaced(n: int, k: int) -> list[int]:
 
 
 def _read_video(path: Path) -> list[np.ndarray]:
-    if path.stat().st_size == 0:
+    if regular_file(path, "video").stat().st_size == 0:
         raise DistillError(f"{path}: the video file is empty (no frames); pass a video with frames")
     import imageio.v3 as iio
     if path.suffix.lower() != ".gif":
@@ -543,11 +506,16 @@ def path_through(cameras, steps: int, loop: bool = False):
 # ----------------------------------------------------------------------------- command
 
 def run(args: argparse.Namespace) -> int:
+    with guarded_output(args.out, (args.input, args.weights, args.cameras), overwrite=args.overwrite,
+                        command="reconstruct"):
+        return _run(args)
+
+
+def _run(args: argparse.Namespace) -> int:
     from model import preprocess_images
 
     from ..geometry import GeometrySource
 
-    check_output(args.out, args.overwrite)
     for flag, v, lo in (("--chunk", args.chunk, 1), ("--faces", args.faces, 100), ("--path-steps", args.path_steps, 1)):
         if v < lo:
             raise DistillError(f"{flag}: {v}; pass at least {lo}")

@@ -12,11 +12,11 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
-import tempfile
 from pathlib import Path
 
+from ..data.dataset import add_allow_outside
 from ..errors import DistillError
+from ..fsio import atomic_text, guarded_output
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -30,9 +30,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-frames", type=int, default=None)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--overwrite", action="store_true")
+    add_allow_outside(p)
 
 
 def run(args: argparse.Namespace) -> int:
+    with guarded_output(args.out, (args.dataset,), overwrite=args.overwrite, command="refine", folder=False):
+        return _run(args)
+
+
+def _run(args: argparse.Namespace) -> int:
     if args.steps < 1 or args.lr <= 0 or args.spp < 1:
         raise DistillError("--steps, --spp must be >= 1 and --lr > 0")
     outs = [args.out / "refined.glb", args.out / "refine.json"]
@@ -44,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
     from ..export import write_glb
     from ..geometry import FuseSettings, GeometrySource, fuse_depth
 
-    ds = load_dataset(args.dataset, max_frames=args.max_frames)
+    ds = load_dataset(args.dataset, max_frames=args.max_frames, allow_outside=args.allow_outside)
     if ds.depths is None:
         raise DistillError(f"{args.dataset}: the dataset has no depth maps; render it with `distill render-dataset`")
     src = GeometrySource.oracle(ds.images, ds.cameras, ds.depths, ds.masks, normalize=False)
@@ -61,9 +67,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"  step {i + 1:4d}  reprojection MSE {l:.5f}  PSNR {p:.2f} dB")
     args.out.mkdir(parents=True, exist_ok=True)
     write_glb(outs[0], res.mesh, overwrite=args.overwrite)
-    fd, tmp = tempfile.mkstemp(prefix=".refine.", dir=args.out)
-    with os.fdopen(fd, "w") as f:
-        json.dump({"mse": res.losses, "psnr": psnr, "steps": args.steps, "lr": args.lr, "spp": args.spp}, f, indent=1)
-    os.replace(tmp, outs[1])
+    atomic_text(outs[1], json.dumps({"mse": res.losses, "psnr": psnr, "steps": args.steps, "lr": args.lr,
+                                     "spp": args.spp}, indent=1), overwrite=args.overwrite)
     print(f"refine: reprojection PSNR {psnr[0]:.2f} -> {psnr[-1]:.2f} dB; wrote {outs[0]} and {outs[1]}")
     return 0

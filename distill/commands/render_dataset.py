@@ -85,15 +85,24 @@ def run(args: argparse.Namespace) -> int:
         raise DistillError(f"--size / --sizes: {sizes} has a size under 8 pixels; use at least 8 x 8")
     from renderers import GLRenderer, MitsubaRenderer
 
-    from ..data import make_scene, write_scene_dataset
-    from ..data.scenes import RIG_SEED_OFFSET, draw_view_count, rig_generator
-
-    from renderers import plan
+    from ..fsio import clean_leftovers, guarded_output, report_leftovers
 
     fixed = {"mitsuba": lambda: MitsubaRenderer(spp=args.spp, seed=args.seed), "gl": GLRenderer}.get(args.renderer)
     if fixed is not None and args.effects == "full":
         raise DistillError("--effects full applies to --renderer plan; drop one of them")
-    args.out.mkdir(parents=True, exist_ok=True)
+    with guarded_output(args.out, overwrite=True, command="render-dataset", folder=False):
+        args.out.mkdir(parents=True, exist_ok=True)
+        names = [f"scene_{args.seed + i:04d}" for i in range(args.scenes)]
+        report_leftovers(clean_leftovers(args.out, names), "render-dataset")
+        return _render(args, sizes, min_views, elevation, fov, fixed)
+
+
+def _render(args, sizes, min_views, elevation, fov, fixed) -> int:
+    from renderers import plan
+
+    from ..data import make_scene, write_scene_dataset
+    from ..data.scenes import RIG_SEED_OFFSET, draw_view_count, rig_generator
+
     done = skipped = 0
     for i in tqdm(range(args.scenes), desc="render-dataset", unit="scene"):
         seed = args.seed + i

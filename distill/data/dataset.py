@@ -10,19 +10,18 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
-from PIL import Image, UnidentifiedImageError
+from PIL import Image
 
 from renderers import Camera
 
 from ..errors import DistillError
+from ..fsio import atomic_folder, is_ours, regular_file
+from .images import as_float, open_image
 
 GL_FROM_CV = torch.diag(torch.tensor([1.0, -1.0, -1.0, 1.0]))
 
@@ -42,9 +41,10 @@ class Dataset:
         return self.images.shape[0]
 
 
-def _atomic_dir(final: Path):
-    final.parent.mkdir(parents=True, exist_ok=True)
-    return Path(tempfile.mkdtemp(prefix=f".{final.name}.tmp-", dir=final.parent))
+def add_allow_outside(p) -> None:
+    """The flag that lets a dataset's transforms.json name files outside its folder (argparse)."""
+    p.add_argument("--allow-outside-dataset", dest="allow_outside", action="store_true",
+                   help="read files a transforms.json names outside the dataset's folder (refused by default)")
 
 
 def write_scene_dataset(out_dir, images: torch.Tensor, cameras: Camera, depths: torch.Tensor | None = None,
@@ -55,11 +55,13 @@ def write_scene_dataset(out_dir, images: torch.Tensor, cameras: Camera, depths: 
     out = Path(out_dir)
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out}: exists; pass overwrite=True (--overwrite) to replace it")
+    if out.exists() and not is_ours(out):
+        raise DistillError(f"{out}: exists and was not written by distill; --overwrite replaces only distill's own "
+                           "scene folders: move it away or choose another --out")
     n = images.shape[0]
     if len(cameras) != n:
         raise DistillError(f"cameras: {len(cameras)} cameras for {n} images")
-    tmp = _atomic_dir(out)
-    try:
+    with atomic_folder(out) as tmp:
         for sub in ("images", "depth", "masks"):
             (tmp / sub).mkdir()
         frames = []
@@ -83,33 +85,22 @@ def write_scene_dataset(out_dir, images: torch.Tensor, cameras: Camera, depths: 
                "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0, "frames": frames,
                "vggt_distill": meta or {}}
         (tmp / "transforms.json").write_text(json.dumps(doc, indent=1))
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out
 
 
-def _read_image(path: Path, background) -> np.ndarray:
-    try:
-        with Image.open(path) as im:
-            im.load()
-            if im.mode in ("RGBA", "LA", "P"):
-                im = im.convert("RGBA")
-                a = np.asarray(im, dtype=np.float32)[..., 3:] / 255.0
-                rgb = np.asarray(im, dtype=np.float32)[..., :3] / 255.0
-                return rgb * a + np.asarray(background, dtype=np.float32) * (1 - a)
-            return np.asarray(im.convert("RGB"), dtype=np.float32) / 255.0
-    except FileNotFoundError:
-        raise DistillError(f"{path}: image listed in transforms.json does not exist") from None
-    except (UnidentifiedImageError, OSError) as exc:
-        raise DistillError(f"{path}: unreadable or corrupt image ({exc}); replace or remove it") from None
+def _inside(root: Path, rel, tf: Path, where: str, key: str, allow_outside: bool) -> Path:
+    """root / rel, refused when it leaves the dataset's folder (resolved, links followed) unless allow_outside."""
+    p = root / str(rel)
+    if not allow_outside:
+        r = root.resolve()
+        q = p.resolve()
+        if q != r and r not in q.parents:
+            raise DistillError(f"{tf}: {where} {key} {str(rel)!r} points outside the dataset folder {root}; move the "
+                               "file into it, or pass --allow-outside-dataset (data.allow_outside=true) to trust it")
+    return p
 
 
-def _resolve(root: Path, rel: str) -> Path:
-    p = root / rel
+def _resolve(p: Path) -> Path:
     if p.suffix == "" and not p.exists():
         for ext in (".png", ".jpg", ".jpeg"):
             if p.with_suffix(ext).exists():
@@ -117,43 +108,111 @@ def _resolve(root: Path, rel: str) -> Path:
     return p
 
 
-def load_dataset(path, background=(1.0, 1.0, 1.0), max_frames: int | None = None) -> Dataset:
+def _number(v, tf: Path, where: str, key: str, positive: bool = False) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or (positive and v <= 0):
+        raise DistillError(f"{tf}: {where} {key}={v!r} is not a finite{' positive' if positive else ''} number; "
+                           "fix the value")
+    return float(v)
+
+
+def _read_depth(path: Path, size: tuple[int, int], tf: Path, where: str) -> torch.Tensor:
+    """A .npy z-depth map [H, W] of the image's size (NaN / inf are kept: they mark no depth downstream)."""
+    regular_file(path, "depth map listed in transforms.json")
+    try:
+        d = np.load(path, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as exc:
+        raise DistillError(f"{tf}: {where} depth_file_path {path.name} is not a readable .npy array "
+                           f"({type(exc).__name__}); re-render the dataset") from None
+    if d.shape != size or not np.issubdtype(d.dtype, np.number):
+        raise DistillError(f"{tf}: {where} depth_file_path {path.name} has shape {list(d.shape)} ({d.dtype}), the "
+                           f"image {size[1]}x{size[0]}; give one numeric [H, W] depth map per image")
+    return torch.from_numpy(d.astype(np.float32))
+
+
+def _check_frame(fr, i: int, doc: dict, tf: Path) -> str:
+    """Validate one frame's entries (types, shapes, finiteness); returns the frame's name for messages."""
+    if not isinstance(fr, dict):
+        raise DistillError(f"{tf}: frame {i} is a {type(fr).__name__}, not an object with file_path and "
+                           "transform_matrix")
+    where = f"frame {i}"
+    if not isinstance(fr.get("file_path"), str) or not fr["file_path"]:
+        raise DistillError(f"{tf}: {where} has no 'file_path' (a string); add the image's path")
+    where = f"frame {i} ({fr['file_path']})"
+    m = fr.get("transform_matrix")
+    if m is None:
+        raise DistillError(f"{tf}: {where} has no 'transform_matrix'; add its 4x4 camera-to-world matrix")
+    rows = m if isinstance(m, list) and all(isinstance(r, list) for r in m) else None
+    if rows is None or len(rows) not in (3, 4) or any(len(r) != 4 for r in rows):
+        shape = [len(m)] + ([len(m[0])] if m and isinstance(m[0], list) else []) if isinstance(m, list) else "?"
+        raise DistillError(f"{tf}: {where} 'transform_matrix' has shape {shape}; it must be 4x4 (or 3x4)")
+    for r in rows:
+        for v in r:
+            _number(v, tf, where, "transform_matrix entry")
+    get = lambda k: fr.get(k, doc.get(k))  # noqa: E731 - per-frame value overrides the global one
+    if get("fl_x") is not None:
+        _number(get("fl_x"), tf, where, "fl_x", positive=True)
+        for k in ("fl_y",):
+            if get(k) is not None:
+                _number(get(k), tf, where, k, positive=True)
+        for k in ("cx", "cy"):
+            if get(k) is not None:
+                _number(get(k), tf, where, k)
+    elif get("camera_angle_x") is not None:
+        a = _number(get("camera_angle_x"), tf, where, "camera_angle_x", positive=True)
+        if a >= math.pi:
+            raise DistillError(f"{tf}: {where} camera_angle_x={a} is not below pi radians; it is in radians")
+    else:
+        raise DistillError(f"{tf}: {where} has no intrinsics (fl_x or camera_angle_x); add them")
+    for k in ("depth_file_path", "mask_path"):
+        if k in fr and not isinstance(fr[k], str):
+            raise DistillError(f"{tf}: {where} {k} must be a path string, got {fr[k]!r}")
+    return where
+
+
+def load_dataset(path, background=(1.0, 1.0, 1.0), max_frames: int | None = None,
+                 allow_outside: bool = False) -> Dataset:
     """Read a folder (or file) with a nerfstudio or Blender-synthetic `transforms.json` into OpenCV cameras.
 
     RGBA images are composited on `background`. Depth (`depth_file_path`, .npy z-depth) and masks
-    (`mask_path`) are read when listed. Distortion coefficients other than zero are refused.
+    (`mask_path`) are read when listed. Distortion coefficients other than zero are refused. The whole file is
+    validated before any image is read (each error names the frame and the key); files it names must lie inside
+    the dataset's folder unless `allow_outside`.
     """
     p = Path(path)
     tf = p / "transforms.json" if p.is_dir() else p
     if not tf.exists():
         raise DistillError(f"{path}: no transforms.json found; pass a dataset folder written by "
                            "`distill render-dataset` or a nerfstudio/Blender dataset")
+    regular_file(tf, "transforms.json")
     try:
         doc = json.loads(tf.read_text())
-    except json.JSONDecodeError as exc:
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise DistillError(f"{tf}: not valid JSON ({exc})") from None
+    if not isinstance(doc, dict):
+        raise DistillError(f"{tf}: is a JSON {type(doc).__name__}, not an object with 'frames'")
     root = tf.parent
     frames = doc.get("frames") or []
-    if not frames:
-        raise DistillError(f"{tf}: lists no frames")
+    if not isinstance(frames, list) or not frames:
+        raise DistillError(f"{tf}: lists no frames ('frames' must be a non-empty list)")
     for k in ("k1", "k2", "k3", "k4", "p1", "p2"):
-        if abs(float(doc.get(k, 0.0))) > 0:
+        if k in doc and _number(doc[k], tf, "the file's", k) != 0:
             raise DistillError(f"{tf}: distortion {k}={doc[k]} is not supported; undistort the images first")
     frames = frames[:max_frames] if max_frames else frames
+    where = [_check_frame(fr, i, doc, tf) for i, fr in enumerate(frames)]
+    paths = [(_resolve(_inside(root, fr["file_path"], tf, w, "file_path", allow_outside)),
+              *(_inside(root, fr[k], tf, w, k, allow_outside) if k in fr else None
+                for k in ("depth_file_path", "mask_path"))) for fr, w in zip(frames, where)]
     images, Ks, c2ws, depths, masks, names = [], [], [], [], [], []
-    for fr in frames:
-        ip = _resolve(root, fr["file_path"])
-        img = _read_image(ip, background)
+    for fr, w_, (ip, dp, mp) in zip(frames, where, paths):
+        img = as_float(open_image(ip, "image listed in transforms.json"), background)
         h, w = img.shape[:2]
         get = lambda k, d=None: fr.get(k, doc.get(k, d))  # noqa: E731 - per-frame value overrides the global one
         if get("fl_x") is not None:
             fx = float(get("fl_x")); fy = float(get("fl_y", fx))
             cx = float(get("cx", w / 2)) - 0.5; cy = float(get("cy", h / 2)) - 0.5
-        elif get("camera_angle_x") is not None:
+        else:
             fx = fy = 0.5 * w / math.tan(0.5 * float(get("camera_angle_x")))
             cx, cy = w / 2 - 0.5, h / 2 - 0.5
-        else:
-            raise DistillError(f"{tf}: no intrinsics (fl_x or camera_angle_x) for {fr['file_path']}")
         Ks.append([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
         c2w = torch.tensor(fr["transform_matrix"], dtype=torch.float64)
         if c2w.shape == (3, 4):
@@ -161,11 +220,15 @@ def load_dataset(path, background=(1.0, 1.0, 1.0), max_frames: int | None = None
         c2ws.append(c2w @ GL_FROM_CV.double())
         images.append(torch.from_numpy(img))
         names.append(ip.name)
-        if "depth_file_path" in fr:
-            depths.append(torch.from_numpy(np.load(root / fr["depth_file_path"]).astype(np.float32)))
-        if "mask_path" in fr:
-            with Image.open(root / fr["mask_path"]) as m:
-                masks.append(torch.from_numpy(np.asarray(m.convert("L")) > 127))
+        if dp is not None:
+            depths.append(_read_depth(dp, (h, w), tf, w_))
+        if mp is not None:
+            m = open_image(mp, "mask listed in transforms.json")
+            m = torch.from_numpy(as_float(m)[..., 0] > 0.5)
+            if tuple(m.shape) != (h, w):
+                raise DistillError(f"{tf}: {w_} mask_path {mp.name} is {m.shape[1]}x{m.shape[0]}, the image "
+                                   f"{w}x{h}; give one mask per image of its size")
+            masks.append(m)
     sizes = {tuple(im.shape) for im in images}
     if len(sizes) > 1:
         raise DistillError(f"{tf}: images have different sizes {sorted(sizes)}; resize them to one size")

@@ -170,7 +170,7 @@ def test_export_command_writes_every_format(tmp_path):
     model = read_colmap_text(out / "colmap")
     assert model.names == ["0000.png", "0001.png", "0002.png", "0003.png"] and len(model.points) == 2000
     assert torch.allclose(model.cameras.cam_from_world, cams.cam_from_world, atol=1e-5)
-    ds = load_dataset(out / "transforms.json")  # distill.data's reader finds the images through the relative path
+    ds = load_dataset(out / "transforms.json", allow_outside=True)  # its images are the dataset's: distill.data's reader finds the images through the relative path
     assert len(ds) == 4 and torch.allclose(ds.cameras.K, cams.K, atol=1e-4)
     assert torch.allclose(ds.cameras.cam_from_world, cams.cam_from_world, atol=1e-5)
     with pytest.raises(ExportError, match="exists"):

@@ -112,7 +112,8 @@ def test_reconstruct_bad_inputs_one_line(inputs, tmp_path):
         "not a checkpoint": (["reconstruct", photos, "--weights", not_ckpt, *o], ("not a checkpoint",)),
         "no cuda": (["reconstruct", photos, *w, *o, "--device", "cuda:7"], ("--device",)),
         "bad resolution": (["reconstruct", photos, *w, *o, "--resolution", "100"], ("--resolution",)),
-        "output exists": (["reconstruct", photos, *w, "--out", root], ("exists", "--overwrite")),
+        "output exists": (["reconstruct", photos, *w, "--out", empty], ("exists", "--overwrite")),
+        "output holds the input": (["reconstruct", photos, *w, "--out", root], ("holds the input", "folder of its own")),
         # out of memory in the model, simulated: predict raises torch.OutOfMemoryError
         "out of memory": (["reconstruct", photos, *w, "--out", tmp_path / "never", *FAST],
                           ("out of memory", "fewer frames", "--chunk", "20.00 GiB")),
