@@ -9,6 +9,8 @@ import errno
 import fcntl
 import os
 import shutil
+import stat
+import sys
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
@@ -103,54 +105,57 @@ def _within(a: Path, b: Path) -> bool:
     return a == b or b in a.parents
 
 
-def check_output(out, inputs: Iterable = (), *, overwrite: bool = False, folder: bool = True) -> Path:
+def check_output(out, inputs: Iterable = (), *, overwrite: bool = False, folder: bool = True,
+                 what: str = "--out") -> Path:
     """Refuse an output before any work: an existing one without `overwrite`; with it, a folder this tool did not
     write (see is_ours), `/`, the home folder, the working folder or a parent of either; an output that is, holds
     or is inside one of `inputs`; a place that cannot be written. `folder`: the output replaces a whole folder
-    (False: files are written into it, or `out` is one file). Returns `out` resolved."""
+    (False: files are written into it, or `out` is one file). `what` names the setting in messages. Returns
+    `out` resolved."""
     out = Path(out).expanduser()
     res = out.resolve()
-    for p in (Path("/"), Path.home().resolve(), Path.cwd().resolve()):
+    special = {Path("/"): "/", Path.home().resolve(): "the home folder", Path.cwd().resolve(): "the working folder"}
+    for p, name in special.items():
         if p == res or res in p.parents:
-            raise OutputError(f"--out {out}: is {'/' if p == Path('/') else 'the home folder' if p == Path.home().resolve() else 'the working folder'}"
-                              f"{' or a parent of it' if p != res else ''}; choose a new folder such as out/run")
+            raise OutputError(f"{what} {out}: is {name if p == res else 'a parent of ' + name}; choose a new "
+                              "folder such as out/run")
     for given in inputs:
         if given is None:
             continue
         inp = Path(given).expanduser().resolve()
         if _within(res, inp) or _within(inp, res):
             how = "is" if res == inp else "is inside" if _within(res, inp) else "holds"
-            raise OutputError(f"--out {out}: {how} the input {given}; write the output to a folder of its own")
+            raise OutputError(f"{what} {out}: {how} the input {given}; write the output to a folder of its own")
     if folder and out.exists():
         if not out.is_dir():
-            raise OutputError(f"--out {out}: is a file; --out must be a folder")
+            raise OutputError(f"{what} {out}: is a file; it must be a folder")
         if not overwrite:
-            raise OutputError(f"--out {out}: exists; pass --overwrite to replace it or choose another --out")
+            raise OutputError(f"{what} {out}: exists; pass --overwrite to replace it or choose another output")
         if not is_ours(out):
-            raise OutputError(f"--out {out}: exists and was not written by distill (no {MARKER}); --overwrite "
-                              "replaces only distill's own outputs: move it away or choose another --out")
+            raise OutputError(f"{what} {out}: exists and was not written by distill (no {MARKER}); --overwrite "
+                              "replaces only distill's own outputs: move it away or choose another output")
     elif out.is_file() and not overwrite:
-        raise OutputError(f"--out {out}: exists; pass --overwrite to replace it or choose another --out")
-    check_writable(out)
+        raise OutputError(f"{what} {out}: exists; pass --overwrite to replace it or choose another output")
+    check_writable(out, what)
     return res
 
 
-def check_writable(out: Path) -> None:
+def check_writable(out: Path, what: str = "--out") -> None:
     """Create and delete a probe file where `out` will be written (its nearest existing folder): a read-only file
     system, a missing permission or a full disk fails here, before the compute, with the OSError's own reason."""
     base = Path(out)
     while not base.exists():
         base = base.parent
     if not base.is_dir():
-        raise OutputError(f"--out {out}: {base} is a file, not a folder; choose another --out")
+        raise OutputError(f"{what} {out}: {base} is a file, not a folder; choose another output")
     try:
         with tempfile.NamedTemporaryFile(prefix=".distill-probe.tmp-", dir=base) as f:
             f.write(b"0")
             f.flush()
             os.fsync(f.fileno())
     except OSError as exc:
-        raise OutputError(f"--out {out}: cannot write in {base} ({os.strerror(exc.errno or 0)}); "
-                          "choose a writable --out") from None
+        raise OutputError(f"{what} {out}: cannot write in {base} ({os.strerror(exc.errno or 0)}); "
+                          "choose a writable output") from None
 
 
 def lock_path(out: Path) -> Path:
@@ -218,8 +223,6 @@ def clean_leftovers(folder, names: Sequence[str]) -> list[Path]:
 
 def report_leftovers(removed: Sequence[Path], command: str) -> None:
     """One stderr line naming what clean_leftovers removed (nothing when nothing was)."""
-    import sys
-
     if removed:
         names = ", ".join(p.name for p in removed[:3]) + (f" and {len(removed) - 3} more" if len(removed) > 3 else "")
         print(f"{command}: removed {len(removed)} leftover(s) of an interrupted run: {names}", file=sys.stderr,
@@ -254,8 +257,6 @@ def atomic_folder(out) -> Iterator[Path]:
 def regular_file(path, what: str = "input") -> Path:
     """`path` if it is a regular file (following links); a FIFO, device or socket would block or never end, so
     it is refused with one line, as is a missing file."""
-    import stat
-
     p = Path(path)
     try:
         st = os.stat(p)
@@ -273,8 +274,6 @@ def guarded_output(out, inputs: Iterable = (), *, overwrite: bool = False, comma
                    folder: bool = True) -> Iterator[Path]:
     """check_output, then the output lock held for the block and check_output again (a run into `out` may have
     finished in between): what a command writing `out` runs first."""
-    import sys
-
     check_output(out, inputs, overwrite=overwrite, folder=folder)
     with output_lock(out) as note:
         if note:

@@ -501,9 +501,9 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
     held = contextlib.ExitStack()
     try:
         if ddp.rank == 0:  # one run per out: a second is refused; a stale lock is taken over, leftovers removed
+            check_output(out, (cfg.data.path, cfg.model.init or None), overwrite=True, folder=False, what="out=")
             if note := held.enter_context(output_lock(out, "out=")):
                 print(f"train: {note}", file=sys.stderr)
-            check_output(out, (cfg.data.path, cfg.model.init or None), overwrite=True, folder=False)
             report_leftovers(clean_leftovers(out, [CHECKPOINT, METRICS, "config.yaml"])
                              + clean_leftovers(out / "model", ["model.safetensors", "config.json"]), "train")
         device = _device(cfg, ddp.local_rank)

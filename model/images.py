@@ -87,6 +87,23 @@ def resize_bicubic_uint8(img: Tensor, height: int, width: int) -> Tensor:
     return img
 
 
+def _is_pil(image) -> bool:
+    return hasattr(image, "mode") and hasattr(image, "tobytes") and hasattr(image, "convert")
+
+
+def _resized_rgb(image, height: int, width: int) -> Tensor:
+    """resize_bicubic_uint8(to_rgb_uint8(image), height, width), for a PIL-like image a strip of rows at a time
+    through the horizontal pass: the full-size RGB tensor is never made (same numbers: both steps are per row)."""
+    if not _is_pil(image) or image.size[0] == width:
+        return resize_bicubic_uint8(to_rgb_uint8(image), height, width)
+    w, h = image.size
+    first, weights = _resample_weights(w, width)
+    rows = max(1, _STRIP_BYTES // (4 * w))
+    img = torch.cat([_resample_axis(to_rgb_uint8(image.crop((0, y, w, min(h, y + rows)))), first, weights, 1)
+                     for y in range(0, h, rows)])
+    return img if h == height else _resample_axis(img, *_resample_weights(h, height), 0)
+
+
 def _pil_to_uint8(image) -> Tensor:
     """A PIL-like image as uint8 [H, W, C] (RGBA kept, any other mode converted to RGB), copied out in strips of
     rows so that no second full-size copy of the decoded image is ever made."""
@@ -119,7 +136,7 @@ def to_rgb_uint8(image) -> Tensor:
     tensor [H, W] / [H, W, C] (C = 1 grey, 2 grey+alpha (alpha dropped, as PIL's LA -> RGB), 3 RGB,
     4 RGBA on white), uint8 or float in [0, 1] (rounded to 8 bits, as a PNG would store it).
     """
-    if hasattr(image, "mode") and hasattr(image, "tobytes") and hasattr(image, "convert"):
+    if _is_pil(image):
         t = _pil_to_uint8(image)
     else:
         t = torch.as_tensor(image)
@@ -202,10 +219,13 @@ def preprocess_image(image, mode: str = "crop") -> Tensor:
     """
     if mode not in ("crop", "pad"):
         raise ImageError(f"mode must be 'crop' or 'pad', got {mode!r}")
-    rgb = to_rgb_uint8(image)
-    h, w = rgb.shape[:2]
+    if _is_pil(image):
+        w, h = image.size
+    else:
+        image = to_rgb_uint8(image)
+        h, w = image.shape[:2]
     new_h, new_w = _resized_size(h, w, mode)
-    out = resize_bicubic_uint8(rgb, new_h, new_w).permute(2, 0, 1).float() / 255.0
+    out = _resized_rgb(image, new_h, new_w).permute(2, 0, 1).float() / 255.0
     if mode == "crop" and new_h > TARGET_SIZE:
         top = (new_h - TARGET_SIZE) // 2
         out = out[:, top:top + TARGET_SIZE]

@@ -91,18 +91,18 @@ def test_overwrite_never_deletes_the_inputs(tmp_path, capsys):
     assert _tree(photos) == before
 
 
-def test_overwrite_refuses_the_working_and_home_folders_and_foreign_folders(tmp_path, monkeypatch, capsys):
+def test_overwrite_refuses_foreign_folders_and_the_working_and_home_folders(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
-    (tmp_path / "notes.txt").write_text("keep")
-    for out, needle in ((".", "working folder"), (str(tmp_path.parent), "working folder"), ("~", "home folder"),
-                        ("/", "is /")):
-        _one_line(capsys, main(["demo", "--quick", "--geometry", "oracle", "--out", out, "--overwrite"]), needle)
     mine = tmp_path / "mine"
     mine.mkdir()
     (mine / "thesis.tex").write_text("years of work")
     _one_line(capsys, main(["demo", "--quick", "--geometry", "oracle", "--out", str(mine), "--overwrite"]),
               "not written by distill")
-    assert (mine / "thesis.tex").read_text() == "years of work" and (tmp_path / "notes.txt").exists()
+    assert (mine / "thesis.tex").read_text() == "years of work"
+    for out, needle in ((".", "is the working folder"), (str(tmp_path.parent), "a parent of the working folder"),
+                        ("~", "is the home folder"), ("/", "is /")):
+        _one_line(capsys, main(["demo", "--quick", "--geometry", "oracle", "--out", out, "--overwrite"]), needle)
+    assert (mine / "thesis.tex").exists()
 
 
 def test_a_folder_distill_wrote_may_be_overwritten(tmp_path):
@@ -236,6 +236,8 @@ def test_preprocessing_memory_is_bounded_and_exact(tmp_path):
     big = rng.integers(0, 256, (1500, 2000, 3), dtype=np.uint8)
     want = np.asarray(Image.fromarray(big).resize((518, 392), Image.BICUBIC))  # what preprocessing asks for
     assert np.array_equal(resize_bicubic_uint8(torch.from_numpy(big), 392, 518).numpy(), want)
+    from model import preprocess_image
+    assert torch.equal(preprocess_image(Image.fromarray(big)), torch.tensor(want).permute(2, 0, 1) / 255.0)
     Image.fromarray(big).save(tmp_path / "p.png")
     child = ("import sys, json; from pathlib import Path; import torch; torch.set_num_threads(1)\n"
              "from model import preprocess_images\nfrom distill.commands.reconstruct import read_frames\n"
@@ -293,7 +295,7 @@ def test_disk_full_read_only_and_busy_are_one_line(tmp_path, scene, tmpfs, capsy
     _one_line(capsys, rc, "disk is full", "points.ply")
     ro = tmpfs("ro", "ro", "size=16k")
     rc = main(["export", str(scene), "--out", str(ro / "x"), "--formats", "ply"])
-    _one_line(capsys, rc, "read-only file system", "choose a writable --out")
+    _one_line(capsys, rc, "read-only file system", "choose a writable output")
     out = tmp_path / "busy"
     out.mkdir()
     (out / "points.ply").write_bytes(b"")
@@ -358,9 +360,16 @@ def test_bad_settings_are_refused_by_name(override):
         load_config(None, ["data.path=x", override])
 
 
-def test_max_scenes_minus_one_is_refused_not_dropping_a_scene(tmp_path, scene, capsys):
-    rc = main(["eval-geometry", "--baselines-only", "--data", str(scene.parent), "--max-scenes", "-1"])
-    _one_line(capsys, rc, "--max-scenes")
+def test_max_scenes_minus_one_is_refused_not_dropping_a_scene(tmp_path, scene):
+    import shutil
+
+    from distill.errors import DistillError
+    from distill.train import load_scenes
+
+    for name in ("scene_0000", "scene_0001"):
+        shutil.copytree(scene, tmp_path / name)
+    with pytest.raises(DistillError, match="max_scenes=-1"):
+        load_scenes(tmp_path, 14, max_scenes=-1)  # was [:-1]: the last scene silently dropped
 
 
 def test_internal_bugs_keep_their_traceback(monkeypatch, tmp_path, scene):
