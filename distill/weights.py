@@ -22,6 +22,27 @@ def shipped_weights(assets: Path = ASSETS) -> tuple[Path, str | None] | None:
     return found[0] if found else None
 
 
+def from_pretrained(cls, weights, config: str | None = None, device="cpu"):
+    """cls.from_pretrained (model.VGGT or a subclass), an unknown --config name or a config.json that is no
+    VGGTConfig given as a one-line DistillError (WeightsError is already one)."""
+    from model.config import get_config
+
+    from .errors import DistillError
+
+    if config is not None:
+        try:
+            config = get_config(config)
+        except ValueError as exc:
+            raise DistillError(f"--config: {exc}") from None
+    try:
+        return cls.from_pretrained(weights, config=config, device=device)
+    except ValueError as exc:
+        if not str(exc).startswith("VGGTConfig"):
+            raise
+        raise DistillError(f"{weights}: its config.json is not a valid model config ({exc}); pass --config NAME "
+                           "or fix the file") from None
+
+
 def pack_weights(src: str | Path, dst: str | Path) -> Path:
     """Copy a trained model folder (`distill train`'s runs/NAME/model: config.json + model.safetensors) to `dst`
     with its floating-point tensors in float16, half the size for shipping (the loaders read them back as

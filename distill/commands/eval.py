@@ -54,7 +54,7 @@ def _run(args: argparse.Namespace) -> int:
     from model.nvs import VGGTNVS
 
     from ..evaluate import EvalSettings, evaluate
-    from ..weights import shipped_weights
+    from ..weights import from_pretrained, shipped_weights
 
     if args.max_scenes < 0:
         raise DistillError(f"--max-scenes: {args.max_scenes}; pass 0 (every scene) or a positive count")
@@ -66,7 +66,7 @@ def _run(args: argparse.Namespace) -> int:
         raise DistillError("--weights: no weights given and none shipped; train some with `distill train`")
     if not Path(weights).exists():
         raise FileNotFoundError(f"--weights {weights}: no such file or folder")
-    model = VGGTNVS.from_pretrained(weights, config=args.config)
+    model = from_pretrained(VGGTNVS, weights, args.config)
     st = EvalSettings(args.source_views, args.target_views, geometry=args.geometry, seed=args.seed,
                       max_scenes=args.max_scenes)
     table = evaluate(model, args.data, st, device=args.device)

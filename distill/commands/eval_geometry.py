@@ -51,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     from ..geometry_eval import GeometrySettings, evaluate_geometry
-    from ..weights import shipped_weights
+    from ..weights import from_pretrained, shipped_weights
 
     if args.max_scenes < 0:
         raise DistillError(f"--max-scenes: {args.max_scenes}; pass 0 (every scene) or a positive count")
@@ -71,7 +71,7 @@ def _run(args: argparse.Namespace) -> int:
                                "or pass --baselines-only")
         if not Path(weights).exists():
             raise FileNotFoundError(f"--weights {weights}: no such file or folder")
-        model = VGGTNVS.from_pretrained(weights, config=args.config)
+        model = from_pretrained(VGGTNVS, weights, args.config)
     table = evaluate_geometry(model, args.data, st, device=args.device)
     print(table.markdown())
     if args.out is not None:

@@ -207,10 +207,12 @@ def load_model(weights: Path, config: str | None, device: torch.device, chunk: i
     from model.nvs import NEW_PREFIX, VGGTNVS
     from model.weights import find_weights
 
+    from ..weights import from_pretrained
+
     weights_file, _ = find_weights(weights)
     is_nvs = any(k.startswith(NEW_PREFIX) for k in _state_keys(weights_file))
     cls = VGGTNVS if is_nvs else VGGT
-    model = cls.from_pretrained(weights, config=config, device=device)
+    model = from_pretrained(cls, weights, config, device)
     for head in (model.depth_head, model.point_head):
         if head is not None:
             head.chunk_frames = max(1, int(chunk))

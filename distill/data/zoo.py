@@ -6,6 +6,7 @@ import torch
 from renderers import Camera, Light, Material, Mesh, Scene
 from renderers import primitives as prim
 
+from ..errors import DistillError
 from .textures import checker, noise
 
 ZOO = ("unlit", "convex_point", "occluders", "cornell", "glossy", "glass")
@@ -65,6 +66,6 @@ def zoo_scene(name: str, size: int = 64) -> tuple[Scene, Camera]:
                       [Light.area((0.0, 0.0, 3.0), (0.0, 0.0, -1.0), (1.5, 1.5), (8.0, 8.0, 8.0)),
                        Light.environment((0.2, 0.2, 0.2))])
     else:
-        raise ValueError(f"zoo scene {name!r}: choose from {', '.join(ZOO)}")
+        raise DistillError(f"zoo scene {name!r}: choose from {', '.join(ZOO)}")
     cam = Camera.look_at([0.0, -2.4, 1.4], [0.0, 0.0, 0.4], fov_x_deg=45, width=size, height=size)
     return scene, cam

@@ -382,6 +382,12 @@ def test_internal_bugs_keep_their_traceback(monkeypatch, tmp_path, scene):
         main(["export", str(scene), "--out", str(tmp_path / "o")])
 
 
+def test_an_unknown_model_config_is_one_line(tmp_path, capsys):
+    rc = main(["reconstruct", str(_photos(tmp_path / "photos")), "--weights", str(WEIGHTS), "--config", "huge",
+               "--out", str(tmp_path / "out")])
+    _one_line(capsys, rc, "--config", "unknown model config 'huge'")
+
+
 # ------------------------------------------------------------------------------------------ 9-10
 def test_huge_depth_is_blamed_on_the_depth():
     from distill.geometry import GeometryError, GeometrySource
