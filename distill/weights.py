@@ -22,6 +22,27 @@ def shipped_weights(assets: Path = ASSETS) -> tuple[Path, str | None] | None:
     return found[0] if found else None
 
 
+def from_pretrained(cls, weights, config: str | None = None, device="cpu"):
+    """cls.from_pretrained (model.VGGT or a subclass), an unknown --config name or a config.json that is no
+    VGGTConfig given as a one-line DistillError (WeightsError is already one)."""
+    from model.config import get_config
+
+    from .errors import DistillError
+
+    if config is not None:
+        try:
+            config = get_config(config)
+        except ValueError as exc:
+            raise DistillError(f"--config: {exc}") from None
+    try:
+        return cls.from_pretrained(weights, config=config, device=device)
+    except ValueError as exc:
+        if not str(exc).startswith("VGGTConfig"):
+            raise
+        raise DistillError(f"{weights}: its config.json is not a valid model config ({exc}); pass --config NAME "
+                           "or fix the file") from None
+
+
 def pack_weights(src: str | Path, dst: str | Path) -> Path:
     """Copy a trained model folder (`distill train`'s runs/NAME/model: config.json + model.safetensors) to `dst`
     with its floating-point tensors in float16, half the size for shipping (the loaders read them back as
@@ -30,9 +51,10 @@ def pack_weights(src: str | Path, dst: str | Path) -> Path:
         python -m distill.weights runs/tiny_nvs_cpu_warp/model distill/assets/weights/tiny_nvs
     """
     import json
-    import os
 
     from safetensors.torch import load_file, save_file
+
+    from .fsio import atomic_text, atomic_write
 
     src, dst = Path(src), Path(dst)
     if not (src / "config.json").is_file() or not (src / "model.safetensors").is_file():
@@ -42,12 +64,8 @@ def pack_weights(src: str | Path, dst: str | Path) -> Path:
     tensors = {k: (v.half() if v.is_floating_point() else v).contiguous()
                for k, v in load_file(str(src / "model.safetensors")).items()}
     dst.mkdir(parents=True, exist_ok=True)
-    for name, write in (("model.safetensors", lambda p: save_file(tensors, str(p))),
-                        ("config.json", lambda p: Path(p).write_text(json.dumps(config, indent=2) + "\n"))):
-        tmp = dst / f".{name}.tmp"
-        write(tmp)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, dst / name)
+    atomic_write(dst / "model.safetensors", lambda p: save_file(tensors, str(p)))
+    atomic_text(dst / "config.json", json.dumps(config, indent=2) + "\n")
     return dst
 
 
