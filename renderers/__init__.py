@@ -1,5 +1,9 @@
 """Cameras, scenes, and two renderers behind one `render(scene, camera)` interface: ModernGL (fast) and Mitsuba 3 (differentiable)."""
-from .camera import Camera, look_at_matrix
+from . import threads
+
+threads.apply()  # before anything below starts torch (renderers/threads.py)
+
+from .camera import Camera, look_at_matrix  # noqa: E402
 from .errors import RenderInputError
 from .result import RenderResult
 from .scene import Light, Material, Mesh, Scene
