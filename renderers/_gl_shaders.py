@@ -9,7 +9,15 @@ vec3 linear_to_srgb(vec3 c) {
 }
 """
 
-CAMERA_VS = """
+def camera_program(shading: int, albedo: int) -> tuple[str, str]:
+    """(vertex, fragment) source of the camera pass for one shading (0 unlit, 1 lambert, 2 emitter) and albedo
+    source (0 texture, 1 vertex colours, 2 constant): each variant interpolates only the inputs it reads."""
+    defines = f"#define SHADING {shading}\n#define ALBEDO {albedo}\n"
+    return (_CAMERA_VS.replace("#version 330\n", "#version 330\n" + defines),
+            _CAMERA_FS.replace("#version 330\n", "#version 330\n" + defines))
+
+
+_CAMERA_VS = """
 #version 330
 uniform mat4 cam_from_world;
 uniform mat4 clip_from_cam;
@@ -17,27 +25,35 @@ in vec3 in_pos;
 in vec3 in_normal;
 in vec2 in_uv;
 in vec3 in_color;
-out vec3 v_world;
 out vec3 v_normal;
-out vec2 v_uv;
-out vec3 v_color;
 out float v_z;
+#if SHADING == 1
+out vec3 v_world;
+#endif
+#if ALBEDO == 0
+out vec2 v_uv;
+#elif ALBEDO == 1
+out vec3 v_color;
+#endif
 void main() {
     vec4 pc = cam_from_world * vec4(in_pos, 1.0);
-    v_world = in_pos;
     v_normal = in_normal;
-    v_uv = in_uv;
-    v_color = in_color;
     v_z = pc.z;
+#if SHADING == 1
+    v_world = in_pos;
+#endif
+#if ALBEDO == 0
+    v_uv = in_uv;
+#elif ALBEDO == 1
+    v_color = in_color;
+#endif
     gl_Position = clip_from_cam * pc;
 }
-"""
+""".lstrip()
 
-CAMERA_FS = """
+_CAMERA_FS = """
 #version 330
 #define MAX_LIGHTS %d
-uniform int shading;               // 0 unlit, 1 lambert, 2 emitter
-uniform int albedo_source;         // 0 texture, 1 vertex colours, 2 constant
 uniform vec3 base_color;           // linear (textures and vertex colours are uploaded linear too)
 uniform float emit_intensity;
 uniform sampler2D tex;
@@ -46,11 +62,16 @@ uniform vec4 light_pos[MAX_LIGHTS];   // xyz position; w: 0 directional, 1 point
 uniform vec4 light_dir[MAX_LIGHTS];   // directional: direction of travel; area: emitting normal; w: area
 uniform vec4 light_val[MAX_LIGHTS];   // intensity / irradiance / radiance, linear RGB
 uniform vec3 env_radiance;            // linear RGB, constant environment
-in vec3 v_world;
 in vec3 v_normal;
-in vec2 v_uv;
-in vec3 v_color;
 in float v_z;
+#if SHADING == 1
+in vec3 v_world;
+#endif
+#if ALBEDO == 0
+in vec2 v_uv;
+#elif ALBEDO == 1
+in vec3 v_color;
+#endif
 layout(location = 0) out vec4 f_rgb;
 layout(location = 1) out float f_depth;
 layout(location = 2) out vec4 f_normal;
@@ -58,36 +79,41 @@ layout(location = 2) out vec4 f_normal;
 void main() {
     vec3 n = normalize(v_normal);
     if (!gl_FrontFacing) n = -n;   // front_face is set so that gl_FrontFacing means "counter-clockwise seen from the camera"
-    vec3 albedo = albedo_source == 0 ? texture(tex, v_uv).rgb  /* linear */ : (albedo_source == 1 ? v_color : base_color);
-    vec3 rgb;
-    if (shading == 0) {
-        rgb = linear_to_srgb(albedo);
-    } else if (shading == 2) {
-        rgb = linear_to_srgb(albedo * emit_intensity);
-    } else {
-        vec3 E = vec3(0.0);
-        for (int i = 0; i < n_lights; ++i) {
-            vec3 l;
-            vec3 e;
-            if (light_pos[i].w == 0.0) {
-                l = -normalize(light_dir[i].xyz);
-                e = light_val[i].rgb;
-            } else {
-                vec3 d = light_pos[i].xyz - v_world;
-                float d2 = max(dot(d, d), 1e-12);
-                l = d * inversesqrt(d2);
-                e = light_val[i].rgb / d2;
-                if (light_pos[i].w == 2.0) e *= light_dir[i].w * max(0.0, dot(normalize(light_dir[i].xyz), -l));
-            }
-            E += e * max(0.0, dot(n, l));
+#if ALBEDO == 0
+    vec3 albedo = texture(tex, v_uv).rgb;  // linear
+#elif ALBEDO == 1
+    vec3 albedo = v_color;
+#else
+    vec3 albedo = base_color;
+#endif
+#if SHADING == 0
+    vec3 rgb = linear_to_srgb(albedo);
+#elif SHADING == 2
+    vec3 rgb = linear_to_srgb(albedo * emit_intensity);
+#else
+    vec3 E = vec3(0.0);
+    for (int i = 0; i < n_lights; ++i) {
+        vec3 l;
+        vec3 e;
+        if (light_pos[i].w == 0.0) {
+            l = -normalize(light_dir[i].xyz);
+            e = light_val[i].rgb;
+        } else {
+            vec3 d = light_pos[i].xyz - v_world;
+            float d2 = max(dot(d, d), 1e-12);
+            l = d * inversesqrt(d2);
+            e = light_val[i].rgb / d2;
+            if (light_pos[i].w == 2.0) e *= light_dir[i].w * max(0.0, dot(normalize(light_dir[i].xyz), -l));
         }
-        rgb = linear_to_srgb(albedo / 3.14159265358979 * E + albedo * env_radiance);
+        E += e * max(0.0, dot(n, l));
     }
+    vec3 rgb = linear_to_srgb(albedo / 3.14159265358979 * E + albedo * env_radiance);
+#endif
     f_rgb = vec4(rgb, 1.0);
     f_depth = v_z;
     f_normal = vec4(n, 1.0);
 }
-""" % (MAX_LIGHTS, _SRGB)
+""".lstrip() % (MAX_LIGHTS, _SRGB)
 
 UV_VS = """
 #version 330

@@ -15,17 +15,26 @@ Conventions (../shared/CONVENTIONS.md), as implemented here:
   wrap = clamp to edge. Textures, vertex colours and Material.color are decoded sRGB -> linear before filtering
   and interpolation and the result encoded back to sRGB (as Mitsuba, glTF and GL's sRGB textures do), so at texel
   centres and for constant colours "unlit" shows the stored values; between them the blend is in linear light.
+- Resident meshes: a mesh's vertex buffer, index buffer and linear-light float texture stay uploaded across calls
+  while the Mesh object exists, and its tensors are compared in full with what was uploaded on every call (a
+  changed vertex, index, uv, colour or texel uploads again; a copy of the uploaded values is kept for this).
+  The least recently used are released beyond 32 meshes or 512 MiB; those of a Mesh that is gone, on the next call.
+- Many cameras per call: every camera is drawn into its own framebuffer of a ring of 8, so draws queue up in the
+  driver and each is read back once, after the next 7 were issued; a camera's pixels are exactly those of a
+  render of it alone.
 """
 from __future__ import annotations
 
 import ctypes
 import os
+import weakref
 from collections import OrderedDict
+
 import moderngl
 import numpy as np
 import torch
 
-from ._gl_shaders import CAMERA_FS, CAMERA_VS, MAX_LIGHTS, UV_FS, UV_VS
+from ._gl_shaders import MAX_LIGHTS, UV_FS, UV_VS, camera_program
 from .camera import Camera
 from .color import linear_to_srgb, srgb_to_linear
 from .errors import RenderInputError
@@ -34,27 +43,55 @@ from .scene import Mesh, Scene
 
 _SHADING = {"unlit": 0, "diffuse": 1, "rough_conductor": 1, "rough_dielectric": 1, "emitter": 2}
 _ALBEDO = {"texture": 0, "vertex_colors": 1, "constant": 2}
-_FBO_CACHE_SIZE = 4
+_FBO_CACHE_SIZE = 4        # framebuffer rings kept, one per (pass, size)
+_RING = 8                  # framebuffers a camera pass cycles through: cameras queue up before the first read-back
+_RESIDENT_MESHES = 32      # meshes whose GL resources stay uploaded between calls (least recently used go first)
+_RESIDENT_BYTES = 1 << 29  # ... and at most this many bytes of them (besides the meshes of the current call)
 
 
 class _GL:
-    """The process's one context, its programs, and framebuffers cached by size (oldest released first)."""
+    """The process's one context, its programs, framebuffers cached by size (oldest released first) and the
+    meshes kept resident (`resident`)."""
 
     def __init__(self):
         self.pid = os.getpid()
         self.ctx = moderngl.create_context(standalone=True, backend="egl", libgl="libGL.so.1",
                                            libegl="libEGL.so.1")
-        self.camera_prog = self.ctx.program(vertex_shader=CAMERA_VS, fragment_shader=CAMERA_FS)
+        self._camera_progs: dict[tuple[int, int], moderngl.Program] = {}
         self.uv_prog = self.ctx.program(vertex_shader=UV_VS, fragment_shader=UV_FS)
         self.max_size = int(self.ctx.info["GL_MAX_TEXTURE_SIZE"])
-        self._fbos: OrderedDict[tuple, tuple] = OrderedDict()
+        self._fbos: OrderedDict[tuple, list] = OrderedDict()
+        self._meshes: OrderedDict[int, _Resident] = OrderedDict()
+        self._gl = ctypes.CDLL("libGL.so.1")  # calls moderngl does not wrap, on the current context
+        self._gl.glClearBufferfv.argtypes = [ctypes.c_uint, ctypes.c_int, ctypes.POINTER(ctypes.c_float)]
 
-    def framebuffer(self, kind: str, width: int, height: int) -> moderngl.Framebuffer:
+    def clear_color_attachment(self, index: int, value) -> None:
+        """Clear colour attachment `index` of the bound framebuffer to `value` (4 ctypes floats)."""
+        self._gl.glClearBufferfv(0x1800, index, value)  # GL_COLOR
+
+    def camera_program(self, mesh: Mesh) -> moderngl.Program:
+        """The camera pass's program for `mesh`'s shading and albedo source (compiled on first use)."""
+        key = (_SHADING[mesh.material.kind], _ALBEDO[mesh.albedo_source()])
+        if key not in self._camera_progs:
+            vs, fs = camera_program(*key)
+            self._camera_progs[key] = self.ctx.program(vertex_shader=vs, fragment_shader=fs)
+        return self._camera_progs[key]
+
+    def framebuffers(self, kind: str, width: int, height: int, count: int = 1) -> list[moderngl.Framebuffer]:
+        """`count` framebuffers of one kind and size (a ring: the first `count` of those cached for the size)."""
         key = (kind, width, height)
-        if key in self._fbos:
-            self._fbos.move_to_end(key)
-            return self._fbos[key][0]
-        size = (width, height)
+        ring = self._fbos.pop(key, [])
+        while len(ring) < count:
+            ring.append(self._framebuffer(kind, (width, height)))
+        self._fbos[key] = ring
+        while len(self._fbos) > _FBO_CACHE_SIZE:
+            _, old = self._fbos.popitem(last=False)
+            for objs in old:
+                for o in objs:
+                    o.release()
+        return [objs[0] for objs in ring[:count]]
+
+    def _framebuffer(self, kind: str, size: tuple[int, int]) -> tuple:
         if kind == "camera":  # rgb+mask, z-depth, normal; 24-bit depth buffer for the depth test only
             colors = [self.ctx.texture(size, 4, dtype="f4"), self.ctx.texture(size, 1, dtype="f4"),
                       self.ctx.texture(size, 4, dtype="f4")]
@@ -63,12 +100,34 @@ class _GL:
             colors = [self.ctx.texture(size, 4, dtype="f4"), self.ctx.texture(size, 4, dtype="f4")]
             depth = None
         fbo = self.ctx.framebuffer(color_attachments=colors, depth_attachment=depth)
-        self._fbos[key] = (fbo, *colors, *([depth] if depth is not None else []))
-        while len(self._fbos) > _FBO_CACHE_SIZE:
-            _, objs = self._fbos.popitem(last=False)
-            for o in objs:
-                o.release()
-        return fbo
+        return (fbo, *colors, *([depth] if depth is not None else []))
+
+    def resident(self, mesh: Mesh, prog: moderngl.Program, with_texture: bool = True) -> "_Resident":
+        """`mesh`'s GL resources, uploaded now unless they are already and its tensors still hold the values
+        uploaded (compared in full, so any changed vertex, index, uv, colour or texel uploads again)."""
+        key = id(mesh)
+        entry = self._meshes.pop(key, None)
+        if entry is not None and entry.mesh() is not mesh:  # an id reused by a newer mesh
+            entry.release()
+            entry = None
+        entry = entry or _Resident(mesh)
+        self._meshes[key] = entry
+        entry.update(self, mesh, prog, with_texture)
+        return entry
+
+    def trim(self, keep: int) -> None:
+        """Release the resources of meshes that no longer exist, then of the least recently used beyond the
+        limits (_RESIDENT_MESHES, _RESIDENT_BYTES), never those of the last `keep` meshes used."""
+        for key in [k for k, e in self._meshes.items() if e.mesh() is None]:
+            self._meshes.pop(key).release()
+        keys = list(self._meshes)
+        total = sum(e.nbytes for e in self._meshes.values())
+        for key in keys[:max(0, len(keys) - keep)]:
+            if len(self._meshes) <= _RESIDENT_MESHES and total <= _RESIDENT_BYTES:
+                break
+            entry = self._meshes.pop(key)
+            total -= entry.nbytes
+            entry.release()
 
 
 _STATE: _GL | None = None
@@ -86,9 +145,11 @@ def count_live_gl_objects() -> dict[str, int]:
     """Live GL names per kind in the renderers' context, asked of the driver (glIs*), for leak tests.
 
     Scans names up to the highest one handed out so far, found by creating and releasing one object of each kind.
+    The resources of resident meshes that no longer exist are released first (they would go on the next render).
     """
     st = gl_state()
     with st.ctx:
+        st.trim(keep=len(st._meshes))
         return _count_live(st)
 
 
@@ -115,28 +176,83 @@ def _count_live(st: _GL) -> dict[str, int]:
 
 def projection_matrix(K: torch.Tensor, width: int, height: int, near: float, far: float) -> torch.Tensor:
     """clip_from_cam [4, 4] (float64) for one K [3, 3]: OpenCV pixel centres land on GL pixel centres (module doc)."""
-    K = K.double()
-    fx, s, cx, fy, cy = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
-    P = torch.zeros(4, 4, dtype=torch.float64)
-    P[0, 0], P[0, 1], P[0, 2] = 2 * fx / width, 2 * s / width, (2 * cx + 1) / width - 1
-    P[1, 1], P[1, 2] = 2 * fy / height, (2 * cy + 1) / height - 1
-    P[2, 2], P[2, 3] = (far + near) / (far - near), -2 * far * near / (far - near)
-    P[3, 2] = 1.0
+    P = _projections(K.detach().cpu().double().numpy()[None], width, height, np.array([near]), np.array([far]))
+    return torch.from_numpy(P[0])
+
+
+def _projections(K: np.ndarray, width: int, height: int, near: np.ndarray, far: np.ndarray) -> np.ndarray:
+    """clip_from_cam [N, 4, 4] float64 for K [N, 3, 3] and per-camera near, far [N]."""
+    fx, s, cx, fy, cy = K[:, 0, 0], K[:, 0, 1], K[:, 0, 2], K[:, 1, 1], K[:, 1, 2]
+    P = np.zeros((len(K), 4, 4))
+    P[:, 0, 0], P[:, 0, 1], P[:, 0, 2] = 2 * fx / width, 2 * s / width, (2 * cx + 1) / width - 1
+    P[:, 1, 1], P[:, 1, 2] = 2 * fy / height, (2 * cy + 1) / height - 1
+    P[:, 2, 2], P[:, 2, 3] = (far + near) / (far - near), -2 * far * near / (far - near)
+    P[:, 3, 2] = 1.0
     return P
 
 
-def _mat_bytes(m: torch.Tensor) -> bytes:  # column-major float32, as GLSL expects
-    return np.ascontiguousarray(m.double().numpy().T, dtype=np.float32).tobytes()
+def _mat_bytes(m: np.ndarray) -> bytes:  # column-major float32, as GLSL expects
+    return np.ascontiguousarray(m.T, dtype=np.float32).tobytes()
 
 
-class _MeshOnGL:
-    """One mesh's GL buffers and texture for one render call; released by `release`."""
+def _host(t: torch.Tensor | None) -> np.ndarray | None:
+    """A tensor's values as a numpy array (a view for a CPU tensor)."""
+    return None if t is None else t.detach().cpu().numpy()
 
-    def __init__(self, st: _GL, mesh: Mesh, prog: moderngl.Program, with_texture: bool = True):
-        if with_texture and mesh.texture is not None and max(mesh.texture.shape[:2]) > st.max_size:
-            h, w = mesh.texture.shape[:2]
-            raise RenderInputError(f"{mesh.name}.texture: {h}x{w} exceeds this GL's limit of {st.max_size} "
-                                   f"texels a side; downsample the texture")
+
+def _same(a: tuple, b: tuple | None) -> bool:
+    """Arrays (or None) equal in dtype, shape and every value."""
+    return b is not None and all(x is None and y is None or x is not None and y is not None and x.dtype == y.dtype
+                                 and np.array_equal(x, y) for x, y in zip(a, b))
+
+
+class _Resident:
+    """One mesh's GL buffers, texture and vertex arrays (one per program), kept while the mesh exists (a weak
+    reference: they are released by _GL.trim after it is gone) and re-uploaded when its values change. Holds a
+    copy of the values it uploaded to compare against."""
+
+    def __init__(self, mesh: Mesh):
+        self.mesh = weakref.ref(mesh)
+        self.vbo = self.ibo = self.texture = None
+        self.vaos: dict[int, moderngl.VertexArray] = {}
+        self.geometry: tuple | None = None  # vertices, faces, uv, vertex colours as uploaded
+        self.texels: tuple | None = None
+        self.vertices = np.zeros((0, 3))  # float64, for near / far
+
+    @property
+    def nbytes(self) -> int:
+        kept = [a for a in (*(self.geometry or ()), *(self.texels or ())) if a is not None]
+        gl = sum(o.size for o in (self.vbo, self.ibo) if o is not None)
+        return gl + sum(a.nbytes for a in kept) + (self.texture.width * self.texture.height * 12 if self.texture else 0)
+
+    def update(self, st: _GL, mesh: Mesh, prog: moderngl.Program, with_texture: bool) -> None:
+        geometry = tuple(_host(t) for t in (mesh.vertices, mesh.faces, mesh.uv, mesh.vertex_colors))
+        if not _same(geometry, self.geometry):
+            self._release_geometry()
+            self._upload_geometry(st, mesh)
+            self.geometry = tuple(None if a is None else a.copy() for a in geometry)
+            self.vertices = self.geometry[0].astype(np.float64)
+        if prog.glo not in self.vaos:
+            # attributes a program lacks (the UV pass has no colour) become padding
+            layout = (("in_pos", 3), ("in_normal", 3), ("in_uv", 2), ("in_color", 3))
+            fmt = " ".join(f"{n}f" if name in prog else f"{4 * n}x" for name, n in layout)
+            names = [name for name, _ in layout if name in prog]
+            self.vaos[prog.glo] = st.ctx.vertex_array(prog, [(self.vbo, fmt, *names)], index_buffer=self.ibo,
+                                                      index_element_size=4)
+        texels = (_host(mesh.texture),)
+        if with_texture and texels[0] is not None and not _same(texels, self.texels):
+            tex = srgb_to_linear(mesh.texture.detach().cpu().float()).contiguous()  # [h, w, 3] linear, row 0 = v 0
+            h, w = tex.shape[:2]
+            if self.texture is None or self.texture.size != (w, h):
+                if self.texture is not None:
+                    self.texture.release()
+                self.texture = st.ctx.texture((w, h), 3, dtype="f4", alignment=1)
+                self.texture.filter = (moderngl.LINEAR, moderngl.LINEAR)
+                self.texture.repeat_x = self.texture.repeat_y = False  # clamp to edge, as the Mitsuba backend
+            self.texture.write(tex.numpy().tobytes(), alignment=1)
+            self.texels = (texels[0].copy(),)
+
+    def _upload_geometry(self, st: _GL, mesh: Mesh) -> None:
         V = mesh.vertices.shape[0]
         verts = mesh.vertices.detach().cpu().float()                          # [V, 3]
         normals = mesh.vertex_normals().detach().cpu().float()                 # [V, 3]
@@ -144,30 +260,27 @@ class _MeshOnGL:
         colors = (srgb_to_linear(mesh.vertex_colors.detach().cpu().float()) if mesh.vertex_colors is not None
                   else torch.zeros(V, 3))                                       # [V, 3] linear
         data = torch.cat([verts, normals, uv, colors], dim=1).numpy().astype(np.float32)  # [V, 11]
-        self.objects = []
         self.vbo = st.ctx.buffer(np.ascontiguousarray(data).tobytes())
-        self.objects.append(self.vbo)
         self.ibo = st.ctx.buffer(mesh.faces.detach().cpu().numpy().astype(np.int32).tobytes())
-        self.objects.append(self.ibo)
-        # attributes a program lacks (the UV pass has no colour) become padding
-        layout = (("in_pos", 3), ("in_normal", 3), ("in_uv", 2), ("in_color", 3))
-        fmt = " ".join(f"{n}f" if name in prog else f"{4 * n}x" for name, n in layout)
-        names = [name for name, _ in layout if name in prog]
-        self.vao = st.ctx.vertex_array(prog, [(self.vbo, fmt, *names)], index_buffer=self.ibo, index_element_size=4)
-        self.objects.insert(0, self.vao)
-        self.texture = None
-        if mesh.texture is not None and with_texture:
-            tex = srgb_to_linear(mesh.texture.detach().cpu().float()).contiguous()  # [h, w, 3] linear, row 0 = v 0
-            h, w = tex.shape[:2]
-            self.texture = st.ctx.texture((w, h), 3, tex.numpy().tobytes(), dtype="f4", alignment=1)
-            self.texture.filter = (moderngl.LINEAR, moderngl.LINEAR)
-            self.texture.repeat_x = self.texture.repeat_y = False  # clamp to edge, as the Mitsuba backend
-            self.objects.append(self.texture)
 
-    def release(self):
-        for o in self.objects:
-            o.release()
-        self.objects = []
+    def _release_geometry(self) -> None:
+        for o in (*self.vaos.values(), self.vbo, self.ibo):
+            if o is not None:
+                o.release()
+        self.vaos, self.vbo, self.ibo = {}, None, None
+
+    def release(self) -> None:
+        self._release_geometry()
+        if self.texture is not None:
+            self.texture.release()
+        self.texture, self.geometry, self.texels = None, None, None
+
+
+def _check_texture(st: _GL, mesh: Mesh) -> None:
+    if mesh.texture is not None and max(mesh.texture.shape[:2]) > st.max_size:
+        h, w = mesh.texture.shape[:2]
+        raise RenderInputError(f"{mesh.name}.texture: {h}x{w} exceeds this GL's limit of {st.max_size} "
+                               f"texels a side; downsample the texture")
 
 
 class GLRenderer:
@@ -183,13 +296,15 @@ class GLRenderer:
     Where nothing is hit rgb is Scene.background, or the environment's radiance when the scene has one.
     Area lights themselves are not drawn (nor in depth / mask), as in the Mitsuba backend's AOVs.
     Normals are interpolated area-weighted vertex normals (Mesh.vertex_normals(): faces with their own vertices
-    get flat normals), flipped toward the camera on back faces (no face is culled); `normal` holds the flipped one.
+    get flat normals), flipped toward the camera on back faces; `normal` holds the flipped one. Back faces are
+    culled only for meshes declared `closed` (Mesh(closed=True)).
 
     near, far: clipping distances along z; None picks them per camera from the scene (see the module docstring).
     supersample: odd s >= 1. rgb becomes the mean, in linear light, of s x s samples spread evenly over each pixel
     (a box filter, as Mitsuba's film with rfilter=box); depth, mask and normal stay those of the centre sample,
     which is the pixel centre itself.
-    One GL context per process, shared by all instances; not thread-safe.
+    One GL context per process, shared by all instances, and with it the resident meshes (module docstring);
+    not thread-safe.
     """
 
     def __init__(self, near: float | None = None, far: float | None = None, supersample: int = 1):
@@ -228,20 +343,18 @@ class GLRenderer:
             camera_hi = Camera(K, camera.cam_from_world.detach().cpu(), W, H)
         else:
             camera_hi = camera
+        meshes = [m for m in scene.meshes if m.num_faces > 0]
+        for m in meshes:
+            _check_texture(st, m)
         with torch.no_grad(), st.ctx:  # make our context current, whatever else the process has made current
-            meshes = [m for m in scene.meshes if m.num_faces > 0]
-            prog = st.camera_prog
-            self._set_lights(prog, scene)
-            fbo = st.framebuffer("camera", W, H)
-            uploaded = []
-            try:
-                for m in meshes:
-                    uploaded.append(_MeshOnGL(st, m, prog))
-                outs = [self._render_one(st, fbo, scene, meshes, uploaded, camera_hi, i) for i in range(len(camera))]
-            finally:
-                for u in uploaded:
-                    u.release()
-        rgb, depth, mask, normal = (torch.stack(t) for t in zip(*outs))
+            progs = [st.camera_program(m) for m in meshes]
+            for prog in {p.glo: p for p in progs if "n_lights" in p}.values():
+                self._set_lights(prog, scene)
+            resident = [st.resident(m, prog) for m, prog in zip(meshes, progs)]
+            st.trim(keep=len(resident))
+            rgb, depth, normal = self._draw(st, meshes, progs, resident, camera_hi, _background(scene))
+        rgb, depth, normal = (torch.from_numpy(a) for a in (rgb, depth, normal))
+        mask = depth > 0  # every fragment lies beyond the near plane (> 0); misses keep the cleared 0
         if ss > 1:
             n, c = len(camera), ss // 2
             lin = srgb_to_linear(rgb).reshape(n, camera.height, ss, camera.width, ss, 3).mean((2, 4))
@@ -253,57 +366,73 @@ class GLRenderer:
         dev = camera.K.device
         return RenderResult(*(t.to(dev) for t in (res.rgb, res.depth, res.mask, res.normal)))
 
-    def _near_far(self, scene: Scene, cam_from_world: torch.Tensor) -> tuple[float, float] | None:
+    def _near_far(self, resident: list, cam_from_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """near, far [N] for cam_from_world [N, 3, 4] (float64); far 0 where everything is behind the camera."""
+        N = len(cam_from_world)
         if self.near is not None and self.far is not None:
-            return self.near, self.far
-        vs = [m.vertices.detach().cpu().double() for m in scene.meshes if m.num_faces > 0]
-        if not vs:
-            return None
-        E = cam_from_world.detach().cpu().double()
-        z = torch.cat(vs) @ E[2, :3] + E[2, 3]  # [V]
-        zmax = float(z.max())
-        far = self.far if self.far is not None else 1.01 * zmax
-        if far <= 0:
-            return None  # everything is behind the camera
-        near = self.near if self.near is not None else max(0.99 * float(z.min()), 1e-4 * far)
-        if far <= near:
-            far = near * 1.01 + 1e-6
-        return near, far
+            return np.full(N, float(self.near)), np.full(N, float(self.far))
+        if not resident:
+            return np.zeros(N), np.zeros(N)
+        v = np.concatenate([r.vertices for r in resident])                   # [V, 3] float64
+        E = cam_from_world[:, 2]                                               # [N, 4]: z = row 2 . (x, 1)
+        z = v[:, :1] * E[:, 0] + v[:, 1:2] * E[:, 1] + v[:, 2:3] * E[:, 2] + E[:, 3]  # [V, N]
+        far = np.full(N, float(self.far)) if self.far is not None else 1.01 * z.max(0)
+        behind = far <= 0
+        near = np.full(N, float(self.near)) if self.near is not None else np.maximum(0.99 * z.min(0), 1e-4 * far)
+        far = np.where(far <= near, near * 1.01 + 1e-6, far)
+        return near, np.where(behind, 0.0, far)
 
-    def _render_one(self, st, fbo, scene, meshes, uploaded, camera, i):
-        W, H = camera.width, camera.height
+    def _draw(self, st: _GL, meshes: list[Mesh], progs: list, resident: list, camera: Camera,
+              background: torch.Tensor):
+        """Every camera into a ring of framebuffers (draws queue up, a framebuffer is read back only when it comes
+        round again); returns rgb [N, H, W, 3] (`background` where nothing was hit), depth [N, H, W] (0 there) and
+        normal [N, H, W, 3] (0 there) float32 numpy arrays, as the framebuffers hold them."""
+        N, W, H = len(camera), camera.width, camera.height
         ctx = st.ctx
-        fbo.use()
-        fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
-        nf = self._near_far(scene, camera.cam_from_world[i])
-        if nf is not None:
-            E = torch.eye(4, dtype=torch.float64)
-            E[:3] = camera.cam_from_world[i].detach().cpu().double()
-            prog = st.camera_prog
-            prog["cam_from_world"].write(_mat_bytes(E))
-            prog["clip_from_cam"].write(_mat_bytes(projection_matrix(camera.K[i].detach().cpu(), W, H, *nf)))
-            ctx.enable_only(moderngl.DEPTH_TEST)
-            ctx.depth_func = "<"
-            ctx.front_face = "cw"
-            for mesh, up in zip(meshes, uploaded):
-                mat = mesh.material
-                prog["shading"].value = _SHADING[mat.kind]
-                prog["albedo_source"].value = _ALBEDO[mesh.albedo_source()]
-                prog["base_color"].value = tuple(srgb_to_linear(torch.tensor(mat.color)).tolist())
-                prog["emit_intensity"].value = float(mat.intensity)
-                if up.texture is not None:
-                    up.texture.use(0)
-                    prog["tex"].value = 0
-                up.vao.render(moderngl.TRIANGLES)
-        rgba = _read(fbo, 0, 4, H, W)                                           # [H, W, 4]
-        depth = _read(fbo, 1, 1, H, W)[..., 0]                                  # [H, W]
-        normal = _read(fbo, 2, 4, H, W)[..., :3]                                # [H, W, 3]
-        mask = rgba[..., 3] > 0.5
-        bg = _background(scene)
-        rgb = torch.where(mask[..., None], rgba[..., :3], bg)
-        depth = torch.where(mask, depth, torch.zeros(()))
-        normal = torch.where(mask[..., None], normal, torch.zeros(()))
-        return rgb.contiguous(), depth.contiguous(), mask, normal.contiguous()
+        E = camera.cam_from_world.detach().cpu().double().numpy()             # [N, 3, 4]
+        near, far = self._near_far(resident, E)
+        drawn = far > 0
+        E4 = np.concatenate([E, np.broadcast_to([[[0.0, 0.0, 0.0, 1.0]]], (N, 1, 4))], axis=1)
+        P = _projections(camera.K.detach().cpu().double().numpy(), W, H, near, np.where(drawn, far, near + 1.0))
+        out = (np.empty((N, H, W, 3), np.float32), np.empty((N, H, W), np.float32),
+               np.empty((N, H, W, 3), np.float32))
+        bg = (ctypes.c_float * 4)(*background.tolist(), 0.0)
+        ring = st.framebuffers("camera", W, H, min(N, _RING))
+        distinct = list({p.glo: p for p in progs}.values())
+        materials = [[(name, value) for name, value in (  # per mesh: what its program variant reads
+            ("base_color", tuple(srgb_to_linear(torch.tensor(m.material.color)).tolist())),
+            ("emit_intensity", float(m.material.intensity)), ("tex", 0)) if name in prog]
+            for m, prog in zip(meshes, progs)]
+        ctx.enable_only(moderngl.DEPTH_TEST)
+        ctx.depth_func = "<"
+        ctx.front_face = "cw"
+        ctx.cull_face = "back"
+        for i in range(N + len(ring)):
+            fbo = ring[i % len(ring)]
+            if i >= len(ring):  # this framebuffer's previous camera
+                for k, (arr, comps) in enumerate(zip(out, (3, 1, 3))):
+                    fbo.read_into(arr[i - len(ring)], components=comps, attachment=k, dtype="f4", alignment=1)
+            if i >= N:
+                continue
+            fbo.use()
+            fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+            st.clear_color_attachment(0, bg)  # rgb starts as the background, depth and normal as 0
+            if not drawn[i]:
+                continue
+            for prog in distinct:
+                prog["cam_from_world"].write(_mat_bytes(E4[i]))
+                prog["clip_from_cam"].write(_mat_bytes(P[i]))
+            for mesh, prog, r, uniforms in zip(meshes, progs, resident, materials):
+                for name, value in uniforms:
+                    prog[name].value = value
+                if "tex" in prog:
+                    r.texture.use(0)
+                if mesh.closed:
+                    ctx.enable(moderngl.CULL_FACE)
+                else:
+                    ctx.disable(moderngl.CULL_FACE)
+                r.vaos[prog.glo].render(moderngl.TRIANGLES)
+        return out
 
     @staticmethod
     def _set_lights(prog, scene: Scene):
@@ -347,16 +476,14 @@ class GLRenderer:
         if mesh.uv is None:
             raise RenderInputError(f"{mesh.name}.uv: rasterize_uv needs per-vertex uv; pass uv=[V, 2]")
         with torch.no_grad(), st.ctx:
-            fbo = st.framebuffer("uv", w, h)
+            fbo = st.framebuffers("uv", w, h)[0]
             fbo.use()
             fbo.clear(0.0, 0.0, 0.0, 0.0)
             if mesh.num_faces > 0:
-                up = _MeshOnGL(st, mesh, st.uv_prog, with_texture=False)
-                try:
-                    st.ctx.enable_only(moderngl.NOTHING)
-                    up.vao.render(moderngl.TRIANGLES)
-                finally:
-                    up.release()
+                r = st.resident(mesh, st.uv_prog, with_texture=False)
+                st.trim(keep=1)
+                st.ctx.enable_only(moderngl.NOTHING)
+                r.vaos[st.uv_prog.glo].render(moderngl.TRIANGLES)
             pos = _read(fbo, 0, 4, h, w)                                        # [h, w, 4]
             normal = _read(fbo, 1, 4, h, w)[..., :3]                            # [h, w, 3]
         mask = pos[..., 3] > 0.5

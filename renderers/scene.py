@@ -64,10 +64,12 @@ class Mesh:
     vertices [V, 3] float32 world units; faces [F, 3] int64, counter-clockwise seen from outside;
     uv [V, 2] in [0, 1] (u right, v down from the texture's first row); texture [h, w, 3] sRGB in [0, 1];
     vertex_colors [V, 3] sRGB in [0, 1]. See ../shared/CONVENTIONS.md.
+    closed: the surface is watertight and no camera is inside it, so no back face can be seen; GLRenderer then
+    culls back faces (about half the faces drawn). A camera inside a closed mesh sees nothing of it in GL.
     """
 
     def __init__(self, vertices, faces, uv=None, texture=None, vertex_colors=None,
-                 material: Material | None = None, name: str = "mesh"):
+                 material: Material | None = None, name: str = "mesh", closed: bool = False):
         self.vertices = as_tensor(vertices, f"{name}.vertices")
         check_shape(self.vertices, f"{name}.vertices", (None, 3))
         check_finite(self.vertices, f"{name}.vertices")
@@ -95,6 +97,7 @@ class Mesh:
             check_finite(self.vertex_colors, f"{name}.vertex_colors")
         self.material = material or Material.diffuse()
         self.name = name
+        self.closed = bool(closed)
 
     @property
     def num_faces(self) -> int:

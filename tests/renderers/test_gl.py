@@ -196,16 +196,18 @@ def test_smooth_normals_of_a_sphere(odd_camera):
 
 
 def test_batched_cameras_match_single_renders(textured_sphere):
-    cams = Camera.orbit(3, 3.5, width=24, height=20)
+    """11 cameras: more than the ring of framebuffers, so some are read back after later ones were drawn."""
+    cams = Camera.orbit(11, 3.5, width=24, height=20)
     mesh = Mesh(textured_sphere.vertices, textured_sphere.faces, uv=textured_sphere.uv,
                 texture=textured_sphere.texture, material=Material.unlit())
     scene = Scene([mesh], [Light.point((2.0, 0.0, 2.0))])
     res = GLRenderer().render(scene, cams)
-    assert res.rgb.shape == (3, 20, 24, 3) and res.depth.shape == (3, 20, 24)
-    assert res.mask.shape == (3, 20, 24) and res.normal.shape == (3, 20, 24, 3)
-    for i in range(3):
+    assert res.rgb.shape == (11, 20, 24, 3) and res.depth.shape == (11, 20, 24)
+    assert res.mask.shape == (11, 20, 24) and res.normal.shape == (11, 20, 24, 3)
+    for i in range(11):
         one = GLRenderer().render(scene, cams[i])
         assert torch.equal(one.rgb, res.rgb[i]) and torch.equal(one.depth, res.depth[i])
+        assert torch.equal(one.normal, res.normal[i]) and torch.equal(one.mask, res.mask[i])
 
 
 def test_empty_scene_and_mesh_without_faces(odd_camera):
@@ -347,3 +349,77 @@ def test_supersampling_is_a_box_filter_with_centre_aovs():
     assert (res.rgb[:, 11:] == 0).all()
     with pytest.raises(RenderInputError):
         GLRenderer(supersample=2)
+
+
+def _fresh(mesh: Mesh) -> Mesh:
+    """A new Mesh object holding copies of `mesh`'s values (nothing of it can be resident yet)."""
+    return Mesh(mesh.vertices.clone(), mesh.faces.clone(), uv=mesh.uv.clone(), texture=mesh.texture.clone(),
+                material=mesh.material, closed=mesh.closed)
+
+
+def test_resident_mesh_follows_every_changed_vertex_and_texel():
+    """The same Mesh rendered again after one vertex or one texel changed in place (through torch, through a
+    numpy view that torch's version counter never sees, and by swapping the tensor) renders exactly as a new
+    Mesh with those values, and differs from the render before the change."""
+    cam = _top_camera()
+    g = torch.Generator().manual_seed(0)
+    mesh = _plane(size=2.0, texture=torch.rand(4, 4, 3, generator=g), material=Material.unlit())
+    scene = Scene([mesh])
+    gl = GLRenderer()
+
+    def check_changed(before):
+        after = gl.render(scene, cam)
+        want = gl.render(Scene([_fresh(mesh)]), cam)
+        for name in ("rgb", "depth", "mask", "normal"):
+            assert torch.equal(getattr(after, name), getattr(want, name)), name
+        assert not (torch.equal(after.rgb, before.rgb) and torch.equal(after.depth, before.depth))
+        return after
+
+    r = gl.render(scene, cam)
+    mesh.texture[1, 2] = 1.0 - mesh.texture[1, 2]                              # one texel, in place (torch)
+    r = check_changed(r)
+    mesh.texture.numpy()[2, 1, 0] = 1.0 - mesh.texture.numpy()[2, 1, 0]        # one texel, behind torch's back
+    r = check_changed(r)
+    mesh.vertices[0, 2] += 0.5                                                  # one vertex, in place
+    r = check_changed(r)
+    mesh.vertices.numpy()[3, 2] -= 0.25                                         # one vertex, through numpy
+    r = check_changed(r)
+    mesh.texture = torch.rand(8, 8, 3, generator=g)                             # a new texture of another size
+    check_changed(r)
+
+
+def test_resident_resources_live_as_long_as_the_mesh():
+    """A rendered mesh keeps its buffers and texture between calls (rendering it again makes nothing new) and they
+    are released once the mesh is gone."""
+    cam = _top_camera()
+    GLRenderer().render(Scene([_plane(texture=torch.rand(4, 4, 3))]), cam)   # warm-up: programs, framebuffers
+    GLRenderer.rasterize_uv(_plane(), 8)
+    empty = count_live_gl_objects()
+    mesh = _plane(texture=torch.rand(4, 4, 3), material=Material.unlit())
+    GLRenderer().render(Scene([mesh]), cam)
+    kept = count_live_gl_objects()
+    assert kept["buffer"] == empty["buffer"] + 2 and kept["texture"] == empty["texture"] + 1
+    assert kept["vertex_array"] == empty["vertex_array"] + 1
+    for _ in range(3):
+        GLRenderer().render(Scene([mesh]), cam)
+        GLRenderer.rasterize_uv(mesh, 8)  # the UV pass shares the buffers (one more vertex array)
+    assert count_live_gl_objects() == {**kept, "vertex_array": kept["vertex_array"] + 1}
+    del mesh
+    assert count_live_gl_objects() == empty
+
+
+def test_closed_mesh_culls_back_faces_to_the_same_image():
+    """From outside, a closed sphere renders exactly as the open one; from inside a closed box nothing of the box
+    is drawn (its faces all face away), while the open box shows its inside."""
+    v, f, uv = P.uv_sphere(radius=1.0, rings=12, segments=24)
+    tex = torch.rand(8, 8, 3, generator=torch.Generator().manual_seed(1))
+    cams = Camera.orbit(3, 3.0, width=40, height=30)
+    light = [Light.point((2.0, -2.0, 2.0))]
+    a = GLRenderer().render(Scene([Mesh(v, f, uv=uv, texture=tex)], light), cams)
+    b = GLRenderer().render(Scene([Mesh(v, f, uv=uv, texture=tex, closed=True)], light), cams)
+    for name in ("rgb", "depth", "mask", "normal"):
+        assert torch.equal(getattr(a, name), getattr(b, name)), name
+    bv, bf, _ = P.box(size=(4.0, 4.0, 4.0))
+    inside = Camera.look_at((0.0, 0.0, 0.5), (1.0, 0.3, 0.2), width=16, height=12)
+    assert GLRenderer().render(Scene([Mesh(bv, bf)]), inside).mask.all()
+    assert not GLRenderer().render(Scene([Mesh(bv, bf, closed=True)]), inside).mask.any()
