@@ -92,7 +92,7 @@ class _GL:
         return [objs[0] for objs in ring[:count]]
 
     def _framebuffer(self, kind: str, size: tuple[int, int]) -> tuple:
-        if kind == "camera":  # rgb+mask, z-depth, normal; 24-bit depth buffer for the depth test only
+        if kind == "camera":  # rgb (alpha unused), z-depth (> 0 where hit: the mask), normal; 24-bit depth test
             colors = [self.ctx.texture(size, 4, dtype="f4"), self.ctx.texture(size, 1, dtype="f4"),
                       self.ctx.texture(size, 4, dtype="f4")]
             depth = self.ctx.depth_renderbuffer(size)
