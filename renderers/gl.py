@@ -374,11 +374,15 @@ class GLRenderer:
         if not resident:
             return np.zeros(N), np.zeros(N)
         v = np.concatenate([r.vertices for r in resident])                   # [V, 3] float64
-        E = cam_from_world[:, 2]                                               # [N, 4]: z = row 2 . (x, 1)
-        z = v[:, :1] * E[:, 0] + v[:, 1:2] * E[:, 1] + v[:, 2:3] * E[:, 2] + E[:, 3]  # [V, N]
-        far = np.full(N, float(self.far)) if self.far is not None else 1.01 * z.max(0)
+        zmin, zmax = np.empty(N), np.empty(N)
+        step = max(1, (1 << 22) // len(v))  # cameras at a time: at most 4M depths in memory
+        for s in range(0, N, step):
+            E = cam_from_world[s:s + step, 2]                                  # [n, 4]: z = row 2 . (x, 1)
+            z = v[:, :1] * E[:, 0] + v[:, 1:2] * E[:, 1] + v[:, 2:3] * E[:, 2] + E[:, 3]  # [V, n]
+            zmin[s:s + step], zmax[s:s + step] = z.min(0), z.max(0)
+        far = np.full(N, float(self.far)) if self.far is not None else 1.01 * zmax
         behind = far <= 0
-        near = np.full(N, float(self.near)) if self.near is not None else np.maximum(0.99 * z.min(0), 1e-4 * far)
+        near = np.full(N, float(self.near)) if self.near is not None else np.maximum(0.99 * zmin, 1e-4 * far)
         far = np.where(far <= near, near * 1.01 + 1e-6, far)
         return near, np.where(behind, 0.0, far)
 
