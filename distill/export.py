@@ -1,11 +1,17 @@
-"""Write reconstructions for other tools: GLB, OBJ+MTL+PNG, PLY points, COLMAP text model, nerfstudio transforms.json.
+"""Write reconstructions for other tools: GLB, OBJ+MTL+PNG, PLY points, COLMAP model, nerfstudio transforms.json, MP4.
 
 Conventions of the formats (ours are in ../shared/CONVENTIONS.md):
+- glTF: +Y up, +Z front, lengths in metres. Meshes are rotated from their world (`up`: Z_UP for datasets, as
+  Blender; up_from_cameras for a prediction in the first camera's frame) into those axes, with vertex normals;
+  textures and colours baked from photos already hold the light, so the material is KHR_materials_unlit.
+  VGGT's predictions have no metric scale: their GLB is in VGGT's canonical units.
 - OBJ stores v up from the bottom of the texture: vt = (u, 1 - v). glTF/GLB's v runs down, like ours.
-- COLMAP: cam_from_world as quaternion QW QX QY QZ plus TX TY TZ (OpenCV axes, as ours); its pixel coordinates
-  put the centre of the first pixel at (0.5, 0.5), so cx_colmap = cx + 0.5 (likewise cy).
+- COLMAP (written by pycolmap, text and binary): cam_from_world as quaternion QW QX QY QZ plus TX TY TZ (OpenCV
+  axes, as ours); its pixel coordinates put the centre of the first pixel at (0.5, 0.5), so cx_colmap = cx + 0.5
+  (likewise cy). Tracks come from the depth maps: a point is observed by every view whose depth sees it.
 - nerfstudio: `transform_matrix` is world_from_cam in OpenGL axes (x right, y up, z back): world_from_cam with
-  its y and z columns negated; cx, cy in the same corner convention as COLMAP (+0.5), as distill.data writes.
+  its y and z columns negated; cx, cy in the same corner convention as COLMAP (+0.5), as distill.data writes;
+  file_path relative to the transforms file.
 Every file is written to a temporary name in its folder and renamed into place (os.replace); an existing output
 is refused unless overwrite=True, and multi-file outputs check every target before writing any.
 """
@@ -15,6 +21,8 @@ import io
 import json
 import math
 import os
+import shutil
+import struct
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -82,24 +90,123 @@ def _mesh_arrays(mesh: Mesh):
 
 # ----------------------------------------------------------------------------- meshes
 
-def write_glb(path, mesh: Mesh, *, overwrite: bool = False) -> Path:
-    """Binary glTF with the texture embedded as PNG (or vertex colours). Returns the path."""
-    import trimesh
-    from trimesh.visual import ColorVisuals, TextureVisuals
-    from trimesh.visual.material import PBRMaterial
+Z_UP = (0.0, 0.0, 1.0)  # the world's up in distill's datasets and procedural scenes (ground z = 0), as Blender
 
-    V, F, uv, vc = _mesh_arrays(mesh)
-    if mesh.texture is not None:
-        tex = Image.open(io.BytesIO(_png_bytes(mesh.texture)))
-        mat = PBRMaterial(baseColorTexture=tex, metallicFactor=0.0, roughnessFactor=1.0, doubleSided=True)
-        # trimesh keeps uv with v up (OBJ-style) and flips it when writing glTF
-        visual = TextureVisuals(uv=np.stack([uv[:, 0], 1.0 - uv[:, 1]], 1), material=mat)
-    elif vc is not None:
-        visual = ColorVisuals(vertex_colors=(np.clip(vc, 0, 1) * 255 + 0.5).astype(np.uint8))
+
+def gltf_from_world(up=Z_UP) -> np.ndarray:
+    """[3, 3] rotation taking a world whose up direction is `up` [3] into glTF's axes (+Y up, +Z front).
+
+    glTF's X is the world's x made horizontal (orthogonal to up), Z = X × Y; a z-up world maps (x, y, z) → (x, z, -y)
+    (what Blender's exporter does), and a first camera's OpenCV frame with up ≈ -y looks along glTF's -Z."""
+    y = np.asarray(up, dtype=np.float64).reshape(3)
+    if not np.isfinite(y).all() or np.linalg.norm(y) < 1e-9:
+        raise ExportError(f"up: {y.tolist()} is not a direction; pass a non-zero finite [3] vector")
+    y = y / np.linalg.norm(y)
+    x = np.array([1.0, 0.0, 0.0]) if abs(y[0]) < 0.9 else np.array([0.0, 0.0, -1.0])
+    x = x - (x @ y) * y
+    x /= np.linalg.norm(x)
+    return np.stack([x, y, np.cross(x, y)])
+
+
+def up_from_cameras(cameras: Camera) -> np.ndarray:
+    """[3] the world's up direction estimated from cameras held level: the direction orthogonal to every camera's
+    x axis (smallest singular vector), signed like the cameras' mean up (-y); when the x axes are nearly parallel
+    (spread under about 10 degrees, or a single camera) the mean up made orthogonal to the mean x axis."""
+    R = cameras.cam_from_world[..., :3].detach().double().cpu().numpy().reshape(-1, 3, 3)
+    xs, mean_up = R[:, 0], -R[:, 1].mean(0)
+    _, s, vh = np.linalg.svd(xs)
+    if len(xs) >= 2 and s[1] > 0.1 * s[0]:
+        up = vh[2]
     else:
-        visual = None
-    tm = trimesh.Trimesh(V, F, visual=visual, process=False)
-    return atomic_write(path, tm.export(file_type="glb"), overwrite=overwrite)
+        mx = xs.mean(0) / np.linalg.norm(xs.mean(0))
+        up = mean_up - (mean_up @ mx) * mx
+    if up @ mean_up < 0:
+        up = -up
+    return up / np.linalg.norm(up)
+
+
+def gltf_view(view: dict, up=Z_UP) -> dict:
+    """A report viewer's initial camera (eye, target: points; up: a direction, in the mesh's world) in the axes
+    write_glb(..., up=up) writes."""
+    R = gltf_from_world(up)
+    return {k: (R @ np.asarray(v, dtype=np.float64)).tolist() if k in ("eye", "target", "up") else v
+            for k, v in view.items()}
+
+
+def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """[V, 3] unit area-weighted normals of counter-clockwise faces; +Y for a vertex no face with area touches."""
+    fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]).astype(np.float64)
+    n = np.zeros((len(V), 3))
+    for k in range(3):
+        np.add.at(n, F[:, k], fn)
+    length = np.linalg.norm(n, axis=1, keepdims=True)
+    return np.where(length > 1e-20, n / np.maximum(length, 1e-300), [0.0, 1.0, 0.0]).astype(np.float32)
+
+
+def _glb(doc: dict, blob: bytes) -> bytes:
+    js = json.dumps(doc, separators=(",", ":")).encode()
+    js += b" " * (-len(js) % 4)
+    blob += b"\0" * (-len(blob) % 4)
+    total = 12 + 8 + len(js) + 8 + len(blob)
+    return (struct.pack("<4sII", b"glTF", 2, total) + struct.pack("<I4s", len(js), b"JSON") + js
+            + struct.pack("<I4s", len(blob), b"BIN\0") + blob)
+
+
+def glb_bytes(mesh: Mesh, up=Z_UP, unlit: bool = True) -> bytes:
+    """Binary glTF 2.0 of `mesh` in glTF's axes (+Y up; lengths in the mesh's units, metres for distill's
+    datasets): positions, normals, uv (v down, as ours) with the texture embedded as PNG, or vertex colours.
+    unlit: mark the material KHR_materials_unlit (textures baked from photos already hold the lighting)."""
+    V, F, uv, vc = _mesh_arrays(mesh)
+    V = (V.astype(np.float64) @ gltf_from_world(up).T).astype(np.float32)
+    chunks: list[bytes] = []
+    views: list[dict] = []
+    accessors: list[dict] = []
+
+    def add_view(data: bytes, target: int | None) -> int:
+        offset = sum(len(c) for c in chunks)
+        chunks.append(data + b"\0" * (-len(data) % 4))
+        views.append({"buffer": 0, "byteOffset": offset, "byteLength": len(data)}
+                     | ({"target": target} if target else {}))
+        return len(views) - 1
+
+    def add_accessor(a: np.ndarray, kind: str, component: int, target: int, **extra) -> int:
+        accessors.append({"bufferView": add_view(a.tobytes(), target), "componentType": component,
+                          "count": len(a), "type": kind} | extra)
+        return len(accessors) - 1
+
+    FLOAT, UINT, VERTICES, INDICES = 5126, 5125, 34962, 34963
+    attributes = {"POSITION": add_accessor(V, "VEC3", FLOAT, VERTICES, min=V.min(0).tolist(), max=V.max(0).tolist()),
+                  "NORMAL": add_accessor(vertex_normals(V, F), "VEC3", FLOAT, VERTICES)}
+    pbr: dict = {"metallicFactor": 0.0, "roughnessFactor": 1.0}
+    doc: dict = {"asset": {"version": "2.0", "generator": "vggt-distill"}}
+    if mesh.texture is not None:
+        if uv is None:
+            raise ExportError(f"{mesh.name}: a texture without uv; bake the mesh (distill.bake) before exporting")
+        attributes["TEXCOORD_0"] = add_accessor(np.ascontiguousarray(uv, dtype=np.float32), "VEC2", FLOAT, VERTICES)
+        doc |= {"images": [{"bufferView": add_view(_png_bytes(mesh.texture), None), "mimeType": "image/png"}],
+                "samplers": [{"magFilter": 9729, "minFilter": 9987, "wrapS": 33071, "wrapT": 33071}],
+                "textures": [{"source": 0, "sampler": 0}]}
+        pbr["baseColorTexture"] = {"index": 0}
+    elif vc is not None:
+        attributes["COLOR_0"] = add_accessor(np.clip(vc, 0, 1).astype(np.float32), "VEC3", FLOAT, VERTICES)
+    indices = add_accessor(F.astype(np.uint32).reshape(-1), "SCALAR", UINT, INDICES)
+    material: dict = {"name": "baked", "pbrMetallicRoughness": pbr, "doubleSided": True}
+    if unlit:
+        material["extensions"] = {"KHR_materials_unlit": {}}
+        doc["extensionsUsed"] = ["KHR_materials_unlit"]
+    blob = b"".join(chunks)
+    doc |= {"scene": 0, "scenes": [{"nodes": [0]}], "nodes": [{"mesh": 0, "name": mesh.name}],
+            "meshes": [{"name": mesh.name, "primitives": [{"attributes": attributes, "indices": indices,
+                                                            "material": 0, "mode": 4}]}],
+            "materials": [material], "accessors": accessors, "bufferViews": views,
+            "buffers": [{"byteLength": len(blob)}]}
+    return _glb(doc, blob)
+
+
+def write_glb(path, mesh: Mesh, *, up=Z_UP, unlit: bool = True, overwrite: bool = False) -> Path:
+    """Binary glTF (glb_bytes) of `mesh`, whose world has `up` as its up direction [3] (Z_UP for datasets; for a
+    prediction in the first camera's frame, up_from_cameras of its cameras). Returns the path."""
+    return atomic_write(path, glb_bytes(mesh, up, unlit), overwrite=overwrite)
 
 
 def write_obj(path, mesh: Mesh, *, overwrite: bool = False) -> list[Path]:
@@ -223,70 +330,145 @@ def _names(names, n: int) -> list[str]:
     return names
 
 
-def write_colmap_text(folder, cameras: Camera, names: Sequence[str] | None = None, points=None, colors=None, *,
-                      overwrite: bool = False) -> list[Path]:
-    """COLMAP text model: cameras.txt (one PINHOLE camera per image), images.txt, points3D.txt.
+COLMAP_FILES = tuple(f"{n}.{e}" for e in ("txt", "bin") for n in ("cameras", "images", "points3D", "rigs", "frames"))
 
-    cameras: N OpenCV cameras; names: N image names; points [P, 3] world and colors [P, 3] in [0, 1] or None.
-    Points carry no tracks (COLMAP accepts empty tracks) and error 0; images list no 2D points.
+
+def depth_tracks(points, cameras: Camera, depths, tolerance: float = 0.01) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Which views see each point: per view (point indices [k], pixels [k, 2] in our convention) for the points
+    [P, 3] that project inside the view in front of it and whose depth there agrees with the view's depth map
+    depths [N, H, W] (nearest pixel, |z - depth| <= tolerance * depth; 0 = no depth)."""
+    pts = torch.as_tensor(points).detach().double().cpu().reshape(-1, 3)
+    D = torch.as_tensor(depths).detach().float().cpu()
+    n, H, W = len(cameras), cameras.height, cameras.width
+    if D.shape != (n, H, W):
+        raise ExportError(f"depths: expected [{n}, {H}, {W}] (one depth map per camera), got {list(D.shape)}")
+    K = cameras.K.detach().double().cpu().expand(n, 3, 3)
+    E = cameras.cam_from_world.detach().double().cpu().expand(n, 3, 4)
+    out = []
+    for i in range(n):
+        c = pts @ E[i, :, :3].T + E[i, :, 3]
+        z = c[:, 2]
+        uv = (c @ K[i].T)[:, :2] / z.clamp_min(1e-12)[:, None]
+        col, row = uv[:, 0].round().long(), uv[:, 1].round().long()
+        inside = (z > 0) & (col >= 0) & (col < W) & (row >= 0) & (row < H)
+        d = torch.zeros_like(z)
+        d[inside] = D[i, row[inside], col[inside]].double()
+        seen = inside & (d > 0) & ((z - d).abs() <= tolerance * d)
+        idx = torch.nonzero(seen).reshape(-1)
+        out.append((idx.numpy(), uv[idx].numpy()))
+    return out
+
+
+def write_colmap(folder, cameras: Camera, names: Sequence[str] | None = None, points=None, colors=None, depths=None,
+                 *, tolerance: float = 0.01, overwrite: bool = False) -> list[Path]:
+    """COLMAP model through pycolmap, as text and binary side by side (COLMAP_FILES): one PINHOLE camera per image.
+
+    cameras: N OpenCV cameras; names: N image names; points [P, 3] world and colors [P, 3] in [0, 1] or None;
+    depths [N, H, W] or None: each point's track lists the views whose depth map sees it (depth_tracks) with the 2D
+    point at its projection (reprojection error 0 by construction); without depths the tracks are empty.
     """
+    import pycolmap
+
     if not isinstance(cameras, Camera):
         raise ExportError(f"cameras: expected renderers.Camera, got {type(cameras).__name__}")
     d = Path(folder)
-    targets = [d / "cameras.txt", d / "images.txt", d / "points3D.txt"]
+    targets = [d / f for f in COLMAP_FILES]
     _check_targets(targets, overwrite)
     n = len(cameras)
     names = _names(names, n)
-    K = cameras.K.detach().double().cpu().numpy()
-    E = cameras.cam_from_world.detach().double().cpu().numpy()
-    cam_lines = ["# Camera list with one line of data per camera:", "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]",
-                 f"# Number of cameras: {n}"]
-    img_lines = ["# Image list with two lines of data per image:",
-                 "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME", "#   POINTS2D[] as (X, Y, POINT3D_ID)",
-                 f"# Number of images: {n}, mean observations per image: 0"]
-    for i in range(n):
-        fx, fy, cx, cy = K[i, 0, 0], K[i, 1, 1], K[i, 0, 2] + 0.5, K[i, 1, 2] + 0.5
-        cam_lines.append(f"{i + 1} PINHOLE {cameras.width} {cameras.height} {fx:.17g} {fy:.17g} {cx:.17g} {cy:.17g}")
-        q = rotation_to_quat_wxyz(E[i, :, :3])
-        t = E[i, :, 3]
-        img_lines.append(f"{i + 1} {q[0]:.17g} {q[1]:.17g} {q[2]:.17g} {q[3]:.17g} "
-                         f"{t[0]:.17g} {t[1]:.17g} {t[2]:.17g} {i + 1} {names[i]}")
-        img_lines.append("")
-    pts_lines = ["# 3D point list with one line of data per point:",
-                 "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)"]
+    K = cameras.K.detach().double().cpu().expand(n, 3, 3).numpy()
+    E = cameras.cam_from_world.detach().double().cpu().expand(n, 3, 4).numpy()
+    pts = np.zeros((0, 3))
     if points is not None:
         pts = np.asarray(torch.as_tensor(points).detach().cpu(), dtype=np.float64).reshape(-1, 3)
-        cols = (np.full((len(pts), 3), 0.5) if colors is None
-                else np.asarray(torch.as_tensor(colors).detach().cpu(), dtype=np.float64).reshape(-1, 3))
-        if len(cols) != len(pts):
-            raise ExportError(f"colors: {len(cols)} colours for {len(pts)} points; pass one per point")
-        c8 = (np.clip(cols, 0, 1) * 255 + 0.5).astype(np.int64)
-        pts_lines.append(f"# Number of points: {len(pts)}, mean track length: 0")
-        pts_lines += [f"{j + 1} {p[0]:.9g} {p[1]:.9g} {p[2]:.9g} {c[0]} {c[1]} {c[2]} 0"
-                      for j, (p, c) in enumerate(zip(pts, c8))]
-    else:
-        pts_lines.append("# Number of points: 0, mean track length: 0")
-    for path, lines in zip(targets, (cam_lines, img_lines, pts_lines)):
-        atomic_write(path, ("\n".join(lines) + "\n").encode(), overwrite=overwrite)
+    cols = (np.full((len(pts), 3), 0.5) if colors is None
+            else np.asarray(torch.as_tensor(colors).detach().cpu(), dtype=np.float64).reshape(-1, 3))
+    if len(cols) != len(pts):
+        raise ExportError(f"colors: {len(cols)} colours for {len(pts)} points; pass one per point")
+    seen = depth_tracks(pts, cameras, depths, tolerance) if depths is not None and len(pts) else \
+        [(np.zeros(0, np.int64), np.zeros((0, 2)))] * n
+    rec = pycolmap.Reconstruction()
+    tracks: list[list[tuple[int, int]]] = [[] for _ in range(len(pts))]
+    for i in range(n):
+        cx, cy = K[i, 0, 2] + 0.5, K[i, 1, 2] + 0.5  # COLMAP: the first pixel's centre at (0.5, 0.5)
+        rec.add_camera_with_trivial_rig(pycolmap.Camera(camera_id=i + 1, model="PINHOLE", width=cameras.width,
+                                                        height=cameras.height, params=[K[i, 0, 0], K[i, 1, 1], cx, cy]))
+        idx, uv = seen[i]
+        rec.add_image_with_trivial_frame(pycolmap.Image(name=names[i], keypoints=uv + 0.5, camera_id=i + 1,
+                                                        image_id=i + 1), pycolmap.Rigid3d(E[i]))
+        for k, j in enumerate(idx.tolist()):
+            tracks[j].append((i + 1, k))
+    c8 = (np.clip(cols, 0, 1) * 255 + 0.5).astype(np.uint8)
+    for p, c, tr in zip(pts, c8, tracks):
+        track = pycolmap.Track()
+        for image_id, k in tr:
+            track.add_element(image_id, k)
+        rec.add_point3D(p, track, c)
+    rec.update_point_3d_errors()
+    d.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=".colmap.", dir=d))
+    try:
+        rec.write_text(str(tmp))
+        rec.write_binary(str(tmp))
+        for t in targets:
+            os.replace(tmp / t.name, t)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     return targets
 
 
 @dataclass(frozen=True)
 class ColmapModel:
-    """A COLMAP text model read back: cameras (OpenCV, pixel centres at integers), image names, camera ids,
-    points [P, 3] float64 and colors [P, 3] uint8 (as stored)."""
+    """A COLMAP model read back: cameras (OpenCV, pixel centres at integers), image names, camera ids,
+    points [P, 3] float64, colors [P, 3] uint8 (as stored) and tracks (per point, the indices of the images that
+    observe it, [L] int64)."""
 
     cameras: Camera
     names: list[str]
     camera_ids: list[int]
     points: np.ndarray
     colors: np.ndarray
+    tracks: list[np.ndarray]
 
 
-def _data_lines(path: Path) -> list[str]:
-    if not path.exists():
-        raise ExportError(f"{path}: missing; a COLMAP text model needs cameras.txt, images.txt and points3D.txt")
-    return [ln.strip() for ln in path.read_text().splitlines() if not ln.lstrip().startswith("#")]
+def read_colmap(folder) -> ColmapModel:
+    """Read a COLMAP model (binary or text; pycolmap) with PINHOLE or SIMPLE_PINHOLE cameras of one image size."""
+    import pycolmap
+
+    d = Path(folder)
+    if not any((d / f"cameras.{e}").exists() for e in ("bin", "txt")):
+        raise ExportError(f"{d}: no COLMAP model (cameras.bin or cameras.txt); pass the folder that holds it")
+    try:
+        rec = pycolmap.Reconstruction(str(d))
+    except Exception as exc:  # noqa: BLE001 - pycolmap raises RuntimeError / ValueError for bad files
+        raise ExportError(f"{d}: unreadable COLMAP model ({str(exc).strip()[:120]})") from None
+    ids = sorted(rec.images)
+    if not ids:
+        raise ExportError(f"{d}: the COLMAP model holds no images")
+    Ks, Es, sizes, cam_ids = [], [], set(), []
+    for i in ids:
+        im = rec.images[i]
+        cam = rec.cameras[im.camera_id]
+        model = cam.model.name
+        if model not in ("PINHOLE", "SIMPLE_PINHOLE"):
+            raise ExportError(f"{d}: camera {im.camera_id} is {model}; this reader takes PINHOLE or SIMPLE_PINHOLE")
+        fx, fy, cx, cy = (cam.params if model == "PINHOLE" else np.asarray(cam.params)[[0, 0, 1, 2]])
+        Ks.append([[fx, 0.0, cx - 0.5], [0.0, fy, cy - 0.5], [0.0, 0.0, 1.0]])
+        Es.append(im.cam_from_world().matrix())
+        sizes.add((cam.height, cam.width))
+        cam_ids.append(im.camera_id)
+    if len(sizes) > 1:
+        raise ExportError(f"{d}: images of different sizes {sorted(sizes)[:2]}; this reader needs one size")
+    h, w = sizes.pop()
+    row = {i: k for k, i in enumerate(ids)}
+    pids = sorted(rec.points3D)
+    pts = [rec.points3D[p] for p in pids]
+    cams = Camera(torch.tensor(np.asarray(Ks), dtype=torch.float32), torch.tensor(np.asarray(Es), dtype=torch.float32),
+                  w, h)
+    return ColmapModel(cams, [rec.images[i].name for i in ids], cam_ids,
+                       np.asarray([p.xyz for p in pts], dtype=np.float64).reshape(-1, 3),
+                       np.asarray([p.color for p in pts], dtype=np.uint8).reshape(-1, 3),
+                       [np.asarray([row[e.image_id] for e in p.track.elements], dtype=np.int64) for p in pts])
 
 
 def _one_size(read, path: Path):
@@ -303,47 +485,27 @@ def _one_size(read, path: Path):
     return known
 
 
-def read_colmap_text(folder) -> ColmapModel:
-    """Parse cameras.txt (PINHOLE, SIMPLE_PINHOLE, or OPENCV/RADIAL with zero distortion), images.txt, points3D.txt
-    (cameras through distill.known_cameras, the one COLMAP reader).
-
-    All images must share one width and height (renderers.Camera batches do).
-    """
-    from .known_cameras import _read_colmap_text
-
-    d = Path(folder)
-    for f in ("cameras.txt", "images.txt", "points3D.txt"):
-        if not (d / f).exists():
-            raise ExportError(f"{d / f}: missing; a COLMAP text model needs cameras.txt, images.txt and points3D.txt")
-    known = _one_size(_read_colmap_text, d)
-    pts, cols = [], []
-    for ln in _data_lines(d / "points3D.txt"):
-        if not ln:
-            continue
-        tok = ln.split()
-        pts.append([float(x) for x in tok[1:4]])
-        cols.append([int(x) for x in tok[4:7]])
-    h, w = known.sizes[0]
-    cams = Camera(known.K.float(), known.cam_from_world.float(), w, h)
-    return ColmapModel(cams, known.names, list(known.camera_ids), np.asarray(pts, dtype=np.float64).reshape(-1, 3),
-                       np.asarray(cols, dtype=np.uint8).reshape(-1, 3))
-
-
 GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 
 
-def write_transforms_json(path, cameras: Camera, names: Sequence[str] | None = None, *, image_dir: str = "images",
+def write_transforms_json(path, cameras: Camera, names: Sequence[str] | None = None, *, image_dir="images",
                           overwrite: bool = False) -> Path:
     """nerfstudio transforms.json (camera_model OPENCV, zero distortion, per-frame intrinsics).
+
+    image_dir: the images' folder, relative to the transforms file or absolute; file_path entries are always
+    written relative to the transforms file (where nerfstudio and distill.data look them up).
 
     transform_matrix = world_from_cam @ diag(1, -1, -1, 1) (OpenCV → OpenGL axes); cx, cy = ours + 0.5.
     """
     if not isinstance(cameras, Camera):
         raise ExportError(f"cameras: expected renderers.Camera, got {type(cameras).__name__}")
     names = _names(names, len(cameras))
+    folder = Path(image_dir)
+    if folder.is_absolute():  # nerfstudio resolves file_path against the transforms file's folder
+        folder = Path(os.path.relpath(folder, Path(path).resolve().parent))
     K = cameras.K.detach().double().cpu().numpy()
     c2w = cameras.world_from_cam.detach().double().cpu().numpy() @ GL_FROM_CV
-    frames = [{"file_path": f"{image_dir}/{names[i]}" if image_dir else names[i],
+    frames = [{"file_path": (folder / names[i]).as_posix(),
                "transform_matrix": c2w[i].tolist(), "fl_x": K[i, 0, 0], "fl_y": K[i, 1, 1],
                "cx": K[i, 0, 2] + 0.5, "cy": K[i, 1, 2] + 0.5} for i in range(len(cameras))]
     doc = {"camera_model": "OPENCV", "w": cameras.width, "h": cameras.height,
@@ -363,3 +525,35 @@ def read_transforms_json(path) -> tuple[Camera, list[str]]:
     h, w = known.sizes[0]
     cams = Camera(known.K.float(), known.cam_from_world.float(), w, h)
     return cams, list(known.names)
+
+
+# ----------------------------------------------------------------------------- video
+
+def write_mp4(path, frames: Sequence[torch.Tensor], fps: float = 10.0, *, overwrite: bool = False) -> Path:
+    """H.264 MP4 (yuv420p, plays in browsers) of frames [H, W, 3] in [0, 1] through imageio-ffmpeg's bundled ffmpeg;
+    an odd width or height is padded by repeating the last column or row (the codec needs even sizes)."""
+    import imageio_ffmpeg
+
+    p = Path(path)
+    _check_targets([p], overwrite)
+    if not len(frames):
+        raise ExportError(f"{p}: no frames to write; pass at least one")
+    H, W = frames[0].shape[:2]
+    pad = ((0, H % 2), (0, W % 2), (0, 0))
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.stem}.", suffix=".tmp.mp4", dir=p.parent)
+    os.close(fd)
+    try:
+        writer = imageio_ffmpeg.write_frames(tmp, (W + W % 2, H + H % 2), fps=fps, codec="libx264", quality=8,
+                                             pix_fmt_out="yuv420p", macro_block_size=1, ffmpeg_log_level="error")
+        writer.send(None)
+        for f in frames:
+            img = (f.detach().cpu().float().clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)
+            writer.send(np.ascontiguousarray(np.pad(img, pad, mode="edge")))
+        writer.close()
+        os.replace(tmp, p)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return p

@@ -1,5 +1,5 @@
-"""Reconstruct a textured mesh from a dataset's depth and export it: GLB, OBJ+MTL+PNG, PLY points, COLMAP text,
-nerfstudio transforms.json (formats and their conventions: distill/export.py).
+"""Reconstruct a textured mesh from a dataset's depth and export it: GLB, OBJ+MTL+PNG, PLY points, COLMAP (text and
+binary), nerfstudio transforms.json (formats and their conventions: distill/export.py).
 
 Examples:
   distill export data/train/scene_0000 --out out/export                       # every format
@@ -12,6 +12,8 @@ from __future__ import annotations
 import argparse
 import time
 from pathlib import Path
+
+import torch
 
 from ..errors import DistillError
 
@@ -64,8 +66,7 @@ def run(args: argparse.Namespace) -> int:
     out = args.out
     names = [Path(n).name for n in (ds.names or [])] or None
     planned = {"glb": [out / "mesh.glb"], "obj": [out / "mesh.obj", out / "mesh.mtl", out / "mesh.png"],
-               "ply": [out / "points.ply"], "colmap": [out / "colmap" / f for f in
-                                                      ("cameras.txt", "images.txt", "points3D.txt")],
+               "ply": [out / "points.ply"], "colmap": [out / "colmap" / f for f in ex.COLMAP_FILES],
                "transforms": [out / "transforms.json"]}
     ex._check_targets([p for f in fmts for p in planned[f]], args.overwrite)  # fail before any work
     t0 = time.perf_counter()
@@ -82,7 +83,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"export: mesh {res.mesh.vertices.shape[0]} vertices, {res.mesh.num_faces} faces; "
               f"atlas {res.atlas_s:.1f} s, bake {res.bake_s:.1f} s")
         if "glb" in fmts:
-            written.append(ex.write_glb(out / "mesh.glb", res.mesh, overwrite=args.overwrite))
+            up = src.canonical_from_world[:3, :3].double() @ torch.tensor(ex.Z_UP, dtype=torch.float64)
+            written.append(ex.write_glb(out / "mesh.glb", res.mesh, up=up.numpy(), overwrite=args.overwrite))
         if "obj" in fmts:
             written += ex.write_obj(out / "mesh.obj", res.mesh, overwrite=args.overwrite)
     if "ply" in fmts or "colmap" in fmts:
@@ -90,7 +92,8 @@ def run(args: argparse.Namespace) -> int:
         if "ply" in fmts:
             written.append(ex.write_ply_points(out / "points.ply", pts, cols, conf, overwrite=args.overwrite))
         if "colmap" in fmts:
-            written += ex.write_colmap_text(out / "colmap", src.cameras, names, pts, cols, overwrite=args.overwrite)
+            written += ex.write_colmap(out / "colmap", src.cameras, names, pts, cols, src.depth,
+                                       overwrite=args.overwrite)
     if "transforms" in fmts:
         written.append(ex.write_transforms_json(out / "transforms.json", src.cameras, names,
                                                 image_dir=_relative_images(ds, out), overwrite=args.overwrite))

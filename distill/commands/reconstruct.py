@@ -371,8 +371,9 @@ def build_outputs(tmp: Path, src, names: Sequence[str], path, progress: Progress
     metrics.update(mesh_vertices=int(m.vertices.shape[0]), mesh_faces=int(m.num_faces), texture_size=texture,
                    texels_seen_fraction=float(baked.seen.float().mean()), atlas_s=baked.atlas_s, bake_s=baked.bake_s)
 
-    with progress.stage("exports: GLB, OBJ+MTL+PNG, PLY, COLMAP text, transforms.json"):
-        ex.write_glb(tmp / "mesh.glb", m)
+    with progress.stage("exports: GLB, OBJ+MTL+PNG, PLY, COLMAP, transforms.json"):
+        up = ex.up_from_cameras(src.cameras)  # src's frame is the first camera's: glTF wants +Y up
+        ex.write_glb(tmp / "mesh.glb", m, up=up)
         ex.write_obj(tmp / "mesh.obj", m)
         valid = src.valid
         thr = 0.0
@@ -381,7 +382,7 @@ def build_outputs(tmp: Path, src, names: Sequence[str], path, progress: Progress
             thr = float(torch.quantile(c[:: max(1, c.numel() // 200_000)].float(), q))
         pts, cols, conf = ex.points_from_source(src, 200_000, seed, min_confidence=thr)
         ex.write_ply_points(tmp / "points.ply", pts, cols, conf)
-        ex.write_colmap_text(tmp / "colmap", src.cameras, names, pts[:50_000], cols[:50_000])
+        ex.write_colmap(tmp / "colmap", src.cameras, names, pts[:50_000], cols[:50_000], src.depth)
         ex.write_transforms_json(tmp / "transforms.json", src.cameras, names, image_dir="images")
         metrics.update(points=int(pts.shape[0]), confidence_threshold=thr)
 
@@ -420,12 +421,13 @@ def build_outputs(tmp: Path, src, names: Sequence[str], path, progress: Progress
             rows.append(row)
         metrics["novel_vs_ground_truth"] = rows
 
-    with progress.stage("report: strips, fly-through GIF, report.html"):
+    with progress.stage("report: strips, fly-through GIF and MP4, report.html"):
         for i in range(len(path)):
             save_png(tmp / "views" / f"novel_{i:03d}.png", novel[i])
         pick = sorted({round(i * (len(path) - 1) / 7) for i in range(8)}) if len(path) > 8 else list(range(len(path)))
         save_png(tmp / "novel_strip.png", torch.cat([novel[i] for i in pick], 1))
         write_gif(tmp / "flythrough.gif", list(novel))
+        ex.write_mp4(tmp / "flythrough.mp4", list(novel))
         for i in range(S):
             save_png(tmp / "views" / f"depth_{i:02d}.png", colorize(src.depth[i], src.valid[i], invert=True))
             save_png(tmp / "views" / f"teacher_{i:02d}.png", t_src.rgb[i])
@@ -434,7 +436,7 @@ def build_outputs(tmp: Path, src, names: Sequence[str], path, progress: Progress
             rep.paragraph(n, "warn")
         rep.heading("Textured mesh (mesh.glb)", f"{metrics['mesh_faces']} faces, {metrics['mesh_vertices']} vertices, "
                     f"{texture}² texture baked from {S} views; {metrics['mesh_kind']}")
-        rep.viewer((tmp / "mesh.glb").read_bytes(), view)
+        rep.viewer((tmp / "mesh.glb").read_bytes(), ex.gltf_view(view or {}, up))
         rep.heading("Novel views", label)
         rep.images([(f"views/novel_{i:03d}.png", f"novel {i}") for i in pick])
         rep.images([("flythrough.gif", f"fly-through, {len(path)} frames")], "strip wide")

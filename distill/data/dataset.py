@@ -4,7 +4,9 @@ Camera conversion (written once here): our cameras are OpenCV (x right, y down, 
 integer coordinates). nerfstudio and Blender store `transform_matrix` = world_from_cam in OpenGL axes
 (x right, y up, z backward), so world_from_cam_gl = world_from_cam_cv @ diag(1, -1, -1, 1), and their
 principal point is in pixel-corner coordinates (centre of the first pixel at 0.5): cx_ns = cx_cv + 0.5.
-Depth files are `.npy` float32 z-depth (0 = no hit); masks are 8-bit PNG (255 = hit).
+Depth is z-depth (0 = no hit), written twice: `depth_file_path` a 16-bit PNG in millimetres, as nerfstudio reads
+it (its depth_unit_scale_factor defaults to 1e-3), and the exact float32 `.npy` under `vggt_distill_depth_path`,
+which load_dataset prefers; masks are 8-bit PNG (255 = hit).
 """
 from __future__ import annotations
 
@@ -25,6 +27,8 @@ from renderers import Camera
 from ..errors import DistillError
 
 GL_FROM_CV = torch.diag(torch.tensor([1.0, -1.0, -1.0, 1.0]))
+DEPTH_PNG_SCALE = 1e-3                        # metres per unit of a 16-bit depth PNG (millimetres), as nerfstudio
+EXACT_DEPTH_KEY = "vggt_distill_depth_path"   # a frame's float32 .npy depth in scene units
 
 
 @dataclass
@@ -73,8 +77,7 @@ def write_scene_dataset(out_dir, images: torch.Tensor, cameras: Camera, depths: 
             K = cameras.K[i].detach()
             frame.update(fl_x=float(K[0, 0]), fl_y=float(K[1, 1]), cx=float(K[0, 2]) + 0.5, cy=float(K[1, 2]) + 0.5)
             if depths is not None:
-                np.save(tmp / "depth" / f"{name}.npy", depths[i].detach().numpy().astype(np.float32))
-                frame["depth_file_path"] = f"depth/{name}.npy"
+                frame.update(_write_depth(tmp / "depth", name, depths[i]))
             if masks is not None:
                 Image.fromarray(masks[i].detach().numpy().astype(np.uint8) * 255).save(tmp / "masks" / f"{name}.png")
                 frame["mask_path"] = f"masks/{name}.png"
@@ -82,6 +85,8 @@ def write_scene_dataset(out_dir, images: torch.Tensor, cameras: Camera, depths: 
         doc = {"camera_model": "OPENCV", "w": cameras.width, "h": cameras.height,
                "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0, "frames": frames,
                "vggt_distill": meta or {}}
+        if depths is not None:
+            doc["depth_unit_scale_factor"] = DEPTH_PNG_SCALE
         (tmp / "transforms.json").write_text(json.dumps(doc, indent=1))
         if out.exists():
             shutil.rmtree(out)
@@ -90,6 +95,33 @@ def write_scene_dataset(out_dir, images: torch.Tensor, cameras: Camera, depths: 
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return out
+
+
+def _write_depth(folder: Path, name: str, depth: torch.Tensor) -> dict:
+    """One depth map [H, W] (scene units, metres for distill's scenes) as the frame entries that point at it:
+    depth_file_path, a 16-bit PNG in millimetres (what nerfstudio reads with its default depth_unit_scale_factor
+    1e-3; 0 beyond 65.535 m), and EXACT_DEPTH_KEY, the float32 .npy that distill.data reads."""
+    d = depth.detach().cpu().numpy().astype(np.float32)
+    mm = np.round(d.astype(np.float64) / DEPTH_PNG_SCALE)
+    Image.fromarray(np.where((mm > 0) & (mm <= 65535), mm, 0).astype(np.uint16)).save(folder / f"{name}.png")
+    np.save(folder / f"{name}.npy", d)
+    return {"depth_file_path": f"depth/{name}.png", EXACT_DEPTH_KEY: f"depth/{name}.npy"}
+
+
+def _read_depth(root: Path, frame: dict, doc: dict) -> torch.Tensor:
+    """[H, W] float32 depth of a frame: EXACT_DEPTH_KEY's .npy as stored; else depth_file_path times the file's
+    depth_unit_scale_factor, which defaults to 1e-3 for an image (nerfstudio's millimetres) and to 1 for a .npy
+    (the scene units earlier datasets hold; nerfstudio would assume millimetres there too)."""
+    if EXACT_DEPTH_KEY in frame:
+        return torch.from_numpy(np.load(root / frame[EXACT_DEPTH_KEY]).astype(np.float32))
+    p = root / frame["depth_file_path"]
+    scale = doc.get("depth_unit_scale_factor")
+    if p.suffix.lower() == ".npy":
+        d = np.load(p).astype(np.float32)
+        return torch.from_numpy(d if scale is None else (d * np.float64(scale)).astype(np.float32))
+    with Image.open(p) as im:
+        raw = np.asarray(im).astype(np.float64)
+    return torch.from_numpy((raw * (DEPTH_PNG_SCALE if scale is None else float(scale))).astype(np.float32))
 
 
 def _read_image(path: Path, background) -> np.ndarray:
@@ -120,7 +152,7 @@ def _resolve(root: Path, rel: str) -> Path:
 def load_dataset(path, background=(1.0, 1.0, 1.0), max_frames: int | None = None) -> Dataset:
     """Read a folder (or file) with a nerfstudio or Blender-synthetic `transforms.json` into OpenCV cameras.
 
-    RGBA images are composited on `background`. Depth (`depth_file_path`, .npy z-depth) and masks
+    RGBA images are composited on `background`. Depth (_read_depth) and masks
     (`mask_path`) are read when listed. Distortion coefficients other than zero are refused.
     """
     p = Path(path)
@@ -161,8 +193,8 @@ def load_dataset(path, background=(1.0, 1.0, 1.0), max_frames: int | None = None
         c2ws.append(c2w @ GL_FROM_CV.double())
         images.append(torch.from_numpy(img))
         names.append(ip.name)
-        if "depth_file_path" in fr:
-            depths.append(torch.from_numpy(np.load(root / fr["depth_file_path"]).astype(np.float32)))
+        if "depth_file_path" in fr or EXACT_DEPTH_KEY in fr:
+            depths.append(_read_depth(root, fr, doc))
         if "mask_path" in fr:
             with Image.open(root / fr["mask_path"]) as m:
                 masks.append(torch.from_numpy(np.asarray(m.convert("L")) > 127))

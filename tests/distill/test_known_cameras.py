@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from distill.export import rotation_to_quat_wxyz, write_colmap_text, write_transforms_json
+from distill.export import rotation_to_quat_wxyz, write_colmap, write_transforms_json
 from distill.known_cameras import CamerasError, read_known_cameras
 from renderers import Camera
 
@@ -45,7 +45,7 @@ def _write_colmap_binary(d: Path, cams: Camera, names):
 def test_every_format_reads_the_same_cameras(tmp_path):
     cams, names = _cams(), ["a.png", "b.png", "c.png"]
     write_transforms_json(tmp_path / "transforms.json", cams, names, image_dir="")
-    write_colmap_text(tmp_path / "text", cams, names)
+    write_colmap(tmp_path / "text", cams, names)
     _write_colmap_binary(tmp_path / "bin" / "sparse" / "0", cams, names)
     for src in (tmp_path / "transforms.json", tmp_path / "text", tmp_path / "bin"):
         k = read_known_cameras(src)
@@ -129,7 +129,7 @@ def test_reconstruct_with_given_cameras(tmp_path):
     names = [f"{i}.png" for i in range(3)]
     for i, n in enumerate(names):
         Image.fromarray((rgb[i].clamp(0, 1).numpy() * 255).astype("uint8")).save(photos / n)
-    write_colmap_text(tmp_path / "colmap", cams, names)
+    write_colmap(tmp_path / "colmap", cams, names)
     out = tmp_path / "out"
     r = _h.cli("reconstruct", photos, "--weights", shipped_weights()[0], "--out", out,
                "--device", "cpu", "--cameras", tmp_path / "colmap", "--resolution", "126", "--mesh", "views",

@@ -57,7 +57,7 @@ def test_reconstruct_tiny_checkpoint_cpu(inputs):
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     for name in ("report.html", "metrics.json", "mesh.glb", "mesh.obj", "mesh.mtl", "mesh.png", "points.ply",
                  "colmap/cameras.txt", "colmap/images.txt", "colmap/points3D.txt", "transforms.json",
-                 "flythrough.gif", "novel_strip.png", "images/0.png", "images/photo_1.png"):
+                 "flythrough.gif", "flythrough.mp4", "novel_strip.png", "images/0.png", "images/photo_1.png"):
         assert (out / name).is_file(), name
     m = json.loads((out / "metrics.json").read_text())
     assert m["views"] == 3 and len(m["input_sizes"]) == 3 and m["geometry"] == "vggt"
@@ -65,8 +65,8 @@ def test_reconstruct_tiny_checkpoint_cpu(inputs):
     # an untrained checkpoint goes through, but is named untrustworthy on stderr and in the report's headline
     assert m["geometry_warnings"] and "reconstruct: warning: untrusted geometry" in r.stderr
     assert "untrusted geometry" in (out / "report.html").read_text()
-    from distill.export import read_colmap_text, read_transforms_json
-    assert len(read_colmap_text(out / "colmap").names) == 3
+    from distill.export import read_colmap, read_transforms_json
+    assert len(read_colmap(out / "colmap").names) == 3
     cams, files = read_transforms_json(out / "transforms.json")
     assert len(cams) == 3 and all((out / f).is_file() for f in files)
     assert_page_ok(out / "report.html")
