@@ -15,6 +15,8 @@ Columns, all against the true target image unless said otherwise:
   plane, z > 0.01); for procedural scenes (distill render-dataset) only, where the ground is z = 0.
 - consistency_psnr: against the teacher render on its valid (visible) pixels: agreement with the geometry,
   not accuracy.
+- lpips: LPIPS (AlexNet, v0.1; distill.lpips) of the whole image, lower is closer; "-" with a footnote when no
+  weights are given (--lpips-weights or DISTILL_LPIPS_WEIGHTS) or installed.
 - tsed: the fraction of neighbouring views along a camera path that are epipolar-consistent: SIFT matches
   between the two views, the fundamental matrix from their known cameras; a pair counts when it has >= 10
   matches and a median symmetric epipolar distance < 2 px (Yu et al., "Long-term photometric consistent NVS").
@@ -31,12 +33,15 @@ from torch import Tensor
 
 from . import metrics
 from .errors import DistillError
+from .lpips import load_lpips
 
 METHODS = ("model", "generator_only", "teacher", "nearest_warp", "true_depth_warp")
-COLUMNS = ("psnr", "psnr_visible", "psnr_disoccluded", "psnr_object", "ssim", "consistency_psnr", "tsed")
+COLUMNS = ("psnr", "psnr_visible", "psnr_disoccluded", "psnr_object", "ssim", "lpips", "consistency_psnr", "tsed")
 _HEADERS = {"psnr": "PSNR (dB)", "psnr_visible": "visible", "psnr_disoccluded": "disoccluded",
-            "psnr_object": "objects", "ssim": "SSIM", "consistency_psnr": "consistency PSNR (dB, visible)",
-            "tsed": "TSED"}
+            "psnr_object": "objects", "ssim": "SSIM", "lpips": "LPIPS", "consistency_psnr":
+            "consistency PSNR (dB, visible)", "tsed": "TSED"}
+LPIPS_ABSENT = ("LPIPS: absent (no weights; pass --lpips-weights or set DISTILL_LPIPS_WEIGHTS to torchvision's "
+                "AlexNet and lpips' v0.1 alex.pth, see distill/lpips.py)")
 OBJECT_HEIGHT = 0.01  # procedural scenes: pixels whose true surface point is this far above the ground
 
 
@@ -50,6 +55,7 @@ class EvalSettings:
     max_scenes: int = 0
     tsed_min_matches: int = 10
     tsed_max_sed_px: float = 2.0
+    lpips_weights: str | None = None   # "A,B" files or folders (distill.lpips.find_weights); None: env or installed
 
 
 @dataclass
@@ -63,8 +69,10 @@ class EvalTable:
         for m in (m for m in METHODS if m in self.rows):
             r = self.rows[m]
             cells = [("-" if c not in r or not math.isfinite(r[c]) else
-                      f"{r[c]:.3f}" if c in ("ssim", "tsed") else f"{r[c]:.2f}") for c in cols]
+                      f"{r[c]:.3f}" if c in ("ssim", "lpips", "tsed") else f"{r[c]:.2f}") for c in cols]
             lines.append(f"| {m} | " + " | ".join(cells) + " |")
+        if not any("lpips" in r for r in self.rows.values()):
+            lines += ["", LPIPS_ABSENT]
         return "\n".join(lines)
 
 
@@ -220,6 +228,7 @@ def evaluate(model, data_path, settings: EvalSettings | None = None, device: str
                            "ask for fewer or render more")
     if short and progress:
         print(f"eval: {len(short)} scene(s) with fewer than {need} views left out ({', '.join(short[:3])}...)")
+    lp = load_lpips(st.lpips_weights)
     g = torch.Generator().manual_seed(st.seed)
     model = model.to(device).eval()
     conditioned = getattr(model.config, "nvs_condition", "rays") == "reprojection"
@@ -277,6 +286,7 @@ def evaluate(model, data_path, settings: EvalSettings | None = None, device: str
                  "psnr_disoccluded": psnr(imgs[:T], gt, ~vis),
                  "psnr_object": psnr(imgs[:T], gt, objects) if objects is not None else float("nan"),
                  "ssim": ssim(imgs[:T], gt),
+                 "lpips": float(lp(imgs[:T].float(), gt.float()).mean()) if lp is not None else float("nan"),
                  "consistency_psnr": psnr(imgs[:T], t_rgb[:T], vis) if name != "teacher" else float("nan"),
                  "tsed": (tsed(imgs[T:], tK[T:], tE[T:], st.tsed_min_matches, st.tsed_max_sed_px)
                           if imgs.shape[0] > T + 1 else float("nan"))}

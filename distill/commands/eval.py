@@ -1,5 +1,5 @@
 """Evaluate novel views on held-out scenes: one table of PSNR (whole image, visible, disoccluded, objects), SSIM,
-consistency PSNR and TSED against baselines.
+LPIPS (with local weights: --lpips-weights), consistency PSNR and TSED against baselines.
 
 Examples:
   distill eval --data data/eval --geometry oracle      # the shipped weights, the dataset's depth and cameras
@@ -40,6 +40,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-scenes", type=int, default=0)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
+    p.add_argument("--lpips-weights", default=None, metavar="A,B",
+                   help="LPIPS weight files or folders: torchvision's AlexNet state dict and lpips' v0.1 alex.pth "
+                        "(default: $DISTILL_LPIPS_WEIGHTS, else installed copies; without them LPIPS is absent)")
     p.add_argument("--out", type=Path, default=None, help="also write the table as JSON here")
     p.add_argument("--overwrite", action="store_true")
 
@@ -62,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
         raise FileNotFoundError(f"--weights {weights}: no such file or folder")
     model = VGGTNVS.from_pretrained(weights, config=args.config)
     st = EvalSettings(args.source_views, args.target_views, geometry=args.geometry, seed=args.seed,
-                      max_scenes=args.max_scenes)
+                      max_scenes=args.max_scenes, lpips_weights=args.lpips_weights)
     table = evaluate(model, args.data, st, device=args.device)
     print(table.markdown())
     if args.out is not None:

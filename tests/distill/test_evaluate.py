@@ -56,16 +56,36 @@ def _one_scene_model(root, seed: int, views: int, **model_options):
     return VGGTNVS("tiny", **model_options)
 
 
-def test_eval_table_end_to_end(tmp_path):
-    model = _one_scene_model(tmp_path, seed=5, views=6)
-    table = evaluate(model, tmp_path, EvalSettings(source_views=2, target_views=2, path_steps=2), progress=False)
+def test_eval_table_end_to_end(tmp_path, monkeypatch):
+    from distill.evaluate import LPIPS_ABSENT
+    from distill.lpips import ENV, find_weights
+
+    model = _one_scene_model(tmp_path / "data", seed=5, views=6)
+    monkeypatch.delenv(ENV, raising=False)
+    table = evaluate(model, tmp_path / "data", EvalSettings(source_views=2, target_views=2, path_steps=2),
+                     progress=False)
     assert set(table.rows) == {"model", "teacher", "nearest_warp"}
     for m, r in table.rows.items():
         assert math.isfinite(r["psnr"]) and 0 < r["psnr"] < 100, (m, r)
         assert -1 <= r["ssim"] <= 1
-    assert "consistency PSNR" in table.markdown()
-    oracle = evaluate(model, tmp_path, EvalSettings(source_views=2, target_views=2, path_steps=2, geometry="oracle"),
+    md = table.markdown()
+    assert "consistency PSNR" in md and "| LPIPS |" in md
+    if find_weights() is None:  # nothing given or installed: the column says so
+        assert "lpips" not in table.rows["model"] and md.endswith(LPIPS_ABSENT)
+    # LPIPS from weight files on disk (seeded random ones here: the real ones are not shipped)
+    g = torch.Generator().manual_seed(0)
+    shapes = {0: (64, 3, 11, 11), 3: (192, 64, 5, 5), 6: (384, 192, 3, 3), 8: (256, 384, 3, 3), 10: (256, 256, 3, 3)}
+    backbone = {f"features.{i}.{n}": torch.randn(s if n == "weight" else s[:1], generator=g) * 0.05
+                for i, s in shapes.items() for n in ("weight", "bias")}
+    linear = {f"lin{k}.model.1.weight": torch.rand(1, s[0], 1, 1, generator=g) for k, s in enumerate(shapes.values())}
+    torch.save(backbone, tmp_path / "alexnet.pth")
+    torch.save(linear, tmp_path / "alex.pth")
+    oracle = evaluate(model, tmp_path / "data", EvalSettings(source_views=2, target_views=2, path_steps=2,
+                                                            geometry="oracle",
+                                                            lpips_weights=f"{tmp_path}/alexnet.pth,{tmp_path}/alex.pth"),
                       progress=False)
+    assert all(r["lpips"] > 0 for r in oracle.rows.values()), oracle.rows
+    assert LPIPS_ABSENT not in oracle.markdown()
     # with the true depth, the nearest source view warped agrees with the teacher where the teacher sees,
     # far better than an untrained generator does
     assert oracle.rows["nearest_warp"]["consistency_psnr"] > 20.0, oracle.rows
@@ -83,7 +103,7 @@ def test_eval_table_scores_a_warp_model_before_and_after_its_blend(tmp_path):
         expected = {"model", "generator_only", "teacher", "nearest_warp"} | (
             {"true_depth_warp"} if geometry == "oracle" else set())
         assert set(table.rows) == expected
-        assert table.markdown().count("\n") == len(expected) + 1
+        assert sum(ln.startswith("|") for ln in table.markdown().splitlines()) == len(expected) + 2
         if geometry == "oracle":  # known cameras: sources land in the targets and the blend uses them
             assert table.rows["model"]["psnr"] != table.rows["generator_only"]["psnr"]
 
