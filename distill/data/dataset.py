@@ -4,7 +4,9 @@ Camera conversion (written once here): our cameras are OpenCV (x right, y down, 
 integer coordinates). nerfstudio and Blender store `transform_matrix` = world_from_cam in OpenGL axes
 (x right, y up, z backward), so world_from_cam_gl = world_from_cam_cv @ diag(1, -1, -1, 1), and their
 principal point is in pixel-corner coordinates (centre of the first pixel at 0.5): cx_ns = cx_cv + 0.5.
-Depth files are `.npy` float32 z-depth (0 = no hit); masks are 8-bit PNG (255 = hit).
+Depth is z-depth (0 = no hit), written twice: `depth_file_path` a 16-bit PNG in millimetres, as nerfstudio reads
+it (its depth_unit_scale_factor defaults to 1e-3), and the exact float32 `.npy` under `vggt_distill_depth_path`,
+which load_dataset prefers; masks are 8-bit PNG (255 = hit).
 """
 from __future__ import annotations
 
@@ -24,6 +26,8 @@ from ..fsio import atomic_folder, is_ours, regular_file
 from .images import as_float, open_image
 
 GL_FROM_CV = torch.diag(torch.tensor([1.0, -1.0, -1.0, 1.0]))
+DEPTH_PNG_SCALE = 1e-3                        # metres per unit of a 16-bit depth PNG (millimetres), as nerfstudio
+EXACT_DEPTH_KEY = "vggt_distill_depth_path"   # a frame's float32 .npy depth in scene units
 
 
 @dataclass
@@ -75,8 +79,7 @@ def write_scene_dataset(out_dir, images: torch.Tensor, cameras: Camera, depths: 
             K = cameras.K[i].detach()
             frame.update(fl_x=float(K[0, 0]), fl_y=float(K[1, 1]), cx=float(K[0, 2]) + 0.5, cy=float(K[1, 2]) + 0.5)
             if depths is not None:
-                np.save(tmp / "depth" / f"{name}.npy", depths[i].detach().numpy().astype(np.float32))
-                frame["depth_file_path"] = f"depth/{name}.npy"
+                frame.update(_write_depth(tmp / "depth", name, depths[i]))
             if masks is not None:
                 Image.fromarray(masks[i].detach().numpy().astype(np.uint8) * 255).save(tmp / "masks" / f"{name}.png")
                 frame["mask_path"] = f"masks/{name}.png"
@@ -84,8 +87,21 @@ def write_scene_dataset(out_dir, images: torch.Tensor, cameras: Camera, depths: 
         doc = {"camera_model": "OPENCV", "w": cameras.width, "h": cameras.height,
                "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0, "frames": frames,
                "vggt_distill": meta or {}}
+        if depths is not None:
+            doc["depth_unit_scale_factor"] = DEPTH_PNG_SCALE
         (tmp / "transforms.json").write_text(json.dumps(doc, indent=1))
     return out
+
+
+def _write_depth(folder: Path, name: str, depth: torch.Tensor) -> dict:
+    """One depth map [H, W] (scene units, metres for distill's scenes) as the frame entries that point at it:
+    depth_file_path, a 16-bit PNG in millimetres (what nerfstudio reads with its default depth_unit_scale_factor
+    1e-3; 0 beyond 65.535 m), and EXACT_DEPTH_KEY, the float32 .npy that distill.data reads."""
+    d = depth.detach().cpu().numpy().astype(np.float32)
+    mm = np.round(d.astype(np.float64) / DEPTH_PNG_SCALE)
+    Image.fromarray(np.where((mm > 0) & (mm <= 65535), mm, 0).astype(np.uint16)).save(folder / f"{name}.png")
+    np.save(folder / f"{name}.npy", d)
+    return {"depth_file_path": f"depth/{name}.png", EXACT_DEPTH_KEY: f"depth/{name}.npy"}
 
 
 def _inside(root: Path, rel, tf: Path, where: str, key: str, allow_outside: bool) -> Path:
@@ -115,18 +131,33 @@ def _number(v, tf: Path, where: str, key: str, positive: bool = False) -> float:
     return float(v)
 
 
-def _read_depth(path: Path, size: tuple[int, int], tf: Path, where: str) -> torch.Tensor:
-    """A .npy z-depth map [H, W] of the image's size (NaN / inf are kept: they mark no depth downstream)."""
+def _read_depth(path: Path, size: tuple[int, int], tf: Path, where: str, key: str, scale) -> torch.Tensor:
+    """A z-depth map [H, W] of the image's size (NaN / inf are kept: they mark no depth downstream).
+
+    EXACT_DEPTH_KEY's .npy is taken as stored (scene units). depth_file_path is multiplied by the file's
+    depth_unit_scale_factor (`scale`), which defaults to 1e-3 for an image (nerfstudio's millimetres) and to 1 for
+    a .npy (the scene units earlier datasets hold; nerfstudio would assume millimetres there too)."""
     regular_file(path, "depth map listed in transforms.json")
+    npy = path.suffix.lower() == ".npy"
     try:
-        d = np.load(path, allow_pickle=False)
-    except (ValueError, OSError, EOFError) as exc:
-        raise DistillError(f"{tf}: {where} depth_file_path {path.name} is not a readable .npy array "
+        if npy:
+            d = np.load(path, allow_pickle=False)
+        else:
+            with Image.open(path) as im:
+                d = np.asarray(im)
+    except (ValueError, OSError, EOFError) as exc:  # PIL.UnidentifiedImageError is an OSError
+        raise DistillError(f"{tf}: {where} {key} {path.name} is not a readable depth map "
                            f"({type(exc).__name__}); re-render the dataset") from None
     if d.shape != size or not np.issubdtype(d.dtype, np.number):
-        raise DistillError(f"{tf}: {where} depth_file_path {path.name} has shape {list(d.shape)} ({d.dtype}), the "
+        raise DistillError(f"{tf}: {where} {key} {path.name} has shape {list(d.shape)} ({d.dtype}), the "
                            f"image {size[1]}x{size[0]}; give one numeric [H, W] depth map per image")
-    return torch.from_numpy(d.astype(np.float32))
+    if key == EXACT_DEPTH_KEY:
+        return torch.from_numpy(d.astype(np.float32))
+    if scale is None:
+        scale = 1.0 if npy else DEPTH_PNG_SCALE
+    if npy and scale == 1.0:
+        return torch.from_numpy(d.astype(np.float32))
+    return torch.from_numpy((d.astype(np.float64) * float(scale)).astype(np.float32))
 
 
 def _check_frame(fr, i: int, doc: dict, tf: Path) -> str:
@@ -163,7 +194,7 @@ def _check_frame(fr, i: int, doc: dict, tf: Path) -> str:
             raise DistillError(f"{tf}: {where} camera_angle_x={a} is not below pi radians; it is in radians")
     else:
         raise DistillError(f"{tf}: {where} has no intrinsics (fl_x or camera_angle_x); add them")
-    for k in ("depth_file_path", "mask_path"):
+    for k in ("depth_file_path", EXACT_DEPTH_KEY, "mask_path"):
         if k in fr and not isinstance(fr[k], str):
             raise DistillError(f"{tf}: {where} {k} must be a path string, got {fr[k]!r}")
     return where
@@ -173,10 +204,11 @@ def load_dataset(path, background=(1.0, 1.0, 1.0), max_frames: int | None = None
                  allow_outside: bool = False) -> Dataset:
     """Read a folder (or file) with a nerfstudio or Blender-synthetic `transforms.json` into OpenCV cameras.
 
-    RGBA images are composited on `background`. Depth (`depth_file_path`, .npy z-depth) and masks
-    (`mask_path`) are read when listed. Distortion coefficients other than zero are refused. The whole file is
-    validated before any image is read (each error names the frame and the key); files it names must lie inside
-    the dataset's folder unless `allow_outside`.
+    RGBA images are composited on `background`. Depth (the exact .npy of EXACT_DEPTH_KEY, else
+    `depth_file_path` with the file's depth_unit_scale_factor: see _read_depth) and masks (`mask_path`) are read
+    when listed. Distortion coefficients other than zero are refused. The whole file is validated before any image
+    is read (each error names the frame and the key); files it names must lie inside the dataset's folder unless
+    `allow_outside`.
     """
     p = Path(path)
     tf = p / "transforms.json" if p.is_dir() else p
@@ -199,11 +231,15 @@ def load_dataset(path, background=(1.0, 1.0, 1.0), max_frames: int | None = None
             raise DistillError(f"{tf}: distortion {k}={doc[k]} is not supported; undistort the images first")
     frames = frames[:max_frames] if max_frames else frames
     where = [_check_frame(fr, i, doc, tf) for i, fr in enumerate(frames)]
+    depth_keys = [EXACT_DEPTH_KEY if EXACT_DEPTH_KEY in fr else "depth_file_path" for fr in frames]
     paths = [(_resolve(_inside(root, fr["file_path"], tf, w, "file_path", allow_outside)),
               *(_inside(root, fr[k], tf, w, k, allow_outside) if k in fr else None
-                for k in ("depth_file_path", "mask_path"))) for fr, w in zip(frames, where)]
+                for k in (dk, "mask_path"))) for fr, w, dk in zip(frames, where, depth_keys)]
+    depth_scale = doc.get("depth_unit_scale_factor")
+    if depth_scale is not None:
+        _number(depth_scale, tf, "the file's", "depth_unit_scale_factor", positive=True)
     images, Ks, c2ws, depths, masks, names = [], [], [], [], [], []
-    for fr, w_, (ip, dp, mp) in zip(frames, where, paths):
+    for fr, w_, dk, (ip, dp, mp) in zip(frames, where, depth_keys, paths):
         img = as_float(open_image(ip, "image listed in transforms.json"), background)
         h, w = img.shape[:2]
         get = lambda k, d=None: fr.get(k, doc.get(k, d))  # noqa: E731 - per-frame value overrides the global one
@@ -221,7 +257,7 @@ def load_dataset(path, background=(1.0, 1.0, 1.0), max_frames: int | None = None
         images.append(torch.from_numpy(img))
         names.append(ip.name)
         if dp is not None:
-            depths.append(_read_depth(dp, (h, w), tf, w_))
+            depths.append(_read_depth(dp, (h, w), tf, w_, dk, depth_scale))
         if mp is not None:
             m = open_image(mp, "mask listed in transforms.json")
             m = torch.from_numpy(as_float(m)[..., 0] > 0.5)
