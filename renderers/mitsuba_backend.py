@@ -13,10 +13,11 @@ Conventions (../shared/CONVENTIONS.md), as implemented here (renderers/_mi_scene
   environment light (which is then the background).
 - Unlit and emitter meshes are area emitters (radiance = linear colour, x intensity for emitters) with a black
   BSDF. The 'unlit' integrator shows them from both sides; other integrators use Mitsuba's one-sided emitters.
+- Clipping: near / far along z per camera by GLRenderer's rule (_mi_scene.near_far), in the colour pass (the
+  sensor) and in the depth / mask / normal pass alike, so that both backends hit the same surfaces.
 - depth / mask / normal: one ray per pixel centre through scene.ray_intersect (never averaged): z-depth =
-  t * dot(ray direction, optical axis), mask = hit, normal = the shading normal (interpolated vertex normals,
-  Mesh.vertex_normals()) in world space, flipped to face the camera on back faces. Area-light rectangles are
-  not part of these.
+  t * dot(ray direction, optical axis), mask = hit, normal = Mesh.vertex_normals() interpolated at the hit
+  in world space, flipped to face the camera on back faces. Area-light rectangles are not part of these.
 
 Mitsuba is imported on first use (renderers._mi_env).
 """
@@ -33,6 +34,7 @@ from .result import RenderResult
 from .scene import Scene
 
 INTEGRATORS = ("auto", "prb", "prb_projective", "direct_projective", "unlit", "path", "direct")
+PROJECTIVE = ("prb_projective", "direct_projective")
 
 
 def backend_info() -> dict:
@@ -59,6 +61,22 @@ class MitsubaRenderer:
       against an environment light (or a black background). The image they differentiate is box filtered,
       not point sampled, so an unlit scene renders slightly differently (anti-aliased edges) with them.
     - Material.color, light values, uv, faces and cameras are constants.
+    Geometry gradients (the projective integrators), what they rest on and where they are poor:
+    - Silhouettes are sampled on the welded surface: edges between copies of one position (UV seams, poles)
+      count as silhouettes only where the faces on their two sides turn opposite ways to the camera (primary
+      visibility; shadows under 'prb_projective' still see seams as boundaries). Any other image edge inside
+      a surface gets no boundary term: a colour that jumps across a UV seam (bake seams carry continuous
+      colour, up to a texel), and interpolated normals turning away inside a face, which is why unlit and
+      emitter meshes carry no vertex normals there. Shaded meshes keep their vertex normals, computed from
+      the positions in torch's graph.
+    - A rough adjoint (an sRGB loss over a black background, whose slope at 0 is steep, or per-pixel noisy
+      weights) makes the silhouette estimate noisy and biased at low spp (21 % off in linear light on a
+      measured case). Remedies: take the loss in linear light (`renderers.color.srgb_to_linear(res.rgb)`; the
+      round trip is exact and leaves Mitsuba a smooth adjoint), smooth the loss's weights, raise spp (it sets
+      the silhouette samples too). `distill bench fd` prints the gradient error on real meshes.
+    The built Mitsuba scene is kept between calls and updated in place (mi.traverse parameters) when only the
+    values of textures or vertex colours changed (compared by value, in-place edits included); moved vertices
+    or uv, and anything else (faces, materials, lights, mesh count or sizes, integrator family), build it anew.
     """
 
     def __init__(self, spp: int = 64, max_depth: int = 6, integrator: str = "auto", seed: int = 0,
@@ -69,6 +87,7 @@ class MitsubaRenderer:
             raise RenderInputError(f"MitsubaRenderer.integrator: unknown {integrator!r}; use one of {INTEGRATORS}")
         self.spp, self.max_depth, self.integrator, self.seed = int(spp), int(max_depth), integrator, int(seed)
         self.threads, self.variant = threads, variant
+        self._built = None  # the last scene built, kept for the next call (see _scene)
 
     # ----------------------------------------------------------------- planning
     def integrator_for(self, scene: Scene, camera: Camera | None = None) -> str:
@@ -102,11 +121,13 @@ class MitsubaRenderer:
             raise RenderInputError("MitsubaRenderer.render: expected (renderers.Scene, renderers.Camera)")
         camera.require_square_pixels("MitsubaRenderer")
         mi, dr = _mi_env.use_variant(self.variant, self.threads)
-        built = _mi_scene.build_scene(mi, scene)
-        depth, mask, normal = self._aovs(mi, dr, built, camera)
+        name = self.integrator_for(scene, camera)
+        built = self._scene(mi, scene, name in PROJECTIVE)
+        clips = [_mi_scene.near_far(scene, camera, i) for i in range(len(camera))]
+        depth, mask, normal = self._aovs(mi, dr, built, scene, camera, clips)
         meshes = [m for m in scene.meshes if m.num_faces]
         unlit_only = bool(meshes) and all(m.material.kind == "unlit" for m in meshes)
-        rgba = self._rgba(mi, dr, built, camera, self.integrator_for(scene, camera), unlit_only)  # [N, H, W, 4]
+        rgba = self._rgba(mi, dr, built, camera, clips, name, unlit_only)  # [N, H, W, 4]
         lin, alpha = rgba[..., :3], rgba[..., 3:]
         if not built.has_environment:  # premultiplied radiance over the background colour
             bg = srgb_to_linear(torch.tensor(scene.background, dtype=torch.float32))
@@ -115,9 +136,27 @@ class MitsubaRenderer:
         res = RenderResult(rgb, depth, mask, normal)
         return res if camera.batched else res[0]
 
-    def _rgba(self, mi, dr, built, camera: Camera, integrator_name: str, unlit_only: bool) -> torch.Tensor:
+    def _scene(self, mi, scene: Scene, projective: bool):
+        """The built Mitsuba scene: the one kept from the last call, its tensors updated in place, when only
+        tensor values changed (signature equal); else a fresh build, which is then kept."""
+        built = self._built
+        bindings = None
+        if built is not None and built.mi_variant == mi.variant() and \
+                built.signature == _mi_scene.signature(scene, projective):
+            bindings = _mi_scene.scene_bindings(scene, built.texture_keys, projective)  # this call's graph
+            if built.changed(bindings, _mi_scene.GEOMETRY_KEYS):
+                built = None  # moved geometry: an in-place update rendered 3x slower than a fresh build (LLVM)
+        if built is None or bindings is None:
+            built = self._built = _mi_scene.build_scene(mi, scene, projective)
+            bindings = _mi_scene.scene_bindings(scene, built.texture_keys, projective)
+        built.update(mi, bindings)  # writes the detached values that differ from what the scene holds
+        return built
+
+    def _rgba(self, mi, dr, built, camera: Camera, clips, integrator_name: str, unlit_only: bool) -> torch.Tensor:
         integrator = self._integrator(mi, integrator_name, unlit_only)
-        sensors = [_mi_scene.make_sensor(mi, camera, i, self.spp) for i in range(len(camera))]
+        if integrator_name in PROJECTIVE:
+            _mi_scene.seam_aware(mi, integrator, built)
+        sensors = [_mi_scene.make_sensor(mi, camera, i, self.spp, clips[i]) for i in range(len(camera))]
         grad_bindings = [b for b in built.bindings if b.value.requires_grad]
 
         spp = 1 if integrator_name == "unlit" else self.spp  # 'unlit' point-samples pixel centres
@@ -141,27 +180,58 @@ class MitsubaRenderer:
         imgs = render_from(*inputs)
         return torch.stack([img.to("cpu") for img in imgs])
 
-    def _aovs(self, mi, dr, built, camera: Camera):
-        """One ray per pixel centre (no jitter): z-depth, hit mask, shading normal turned toward the camera."""
+    def _aovs(self, mi, dr, built, scene: Scene, camera: Camera, clips):
+        """One ray per pixel centre (no jitter) from the near plane to the far plane (`clips`, as the colour
+        pass and GLRenderer clip): z-depth, hit mask, shading normal turned toward the camera."""
         origins, dirs = camera.pixel_rays()            # [N, 3], [N, H, W, 3]
         N, H, W = len(camera), camera.height, camera.width
         fwd = camera.cam_from_world[:, 2, :3].detach()  # [N, 3] optical axis in world
         depth, mask, normal = [], [], []
-        with dr.suspend_grad():
+        with dr.suspend_grad(), torch.no_grad():
             for i in range(N):
-                d = dirs[i].detach().reshape(-1, 3).cpu().numpy().astype(np.float32)     # [HW, 3]
-                o = np.broadcast_to(origins[i].detach().cpu().numpy(), d.shape).astype(np.float32)
-                ray = mi.Ray3f(mi.Point3f(o[:, 0], o[:, 1], o[:, 2]), mi.Vector3f(d[:, 0], d[:, 1], d[:, 2]))
+                near, far = clips[i]
+                d = dirs[i].detach().reshape(-1, 3).cpu().double()                     # [HW, 3]
+                cos = d @ fwd[i].cpu().double()                                       # [HW] z per unit length
+                o = origins[i].detach().cpu().double() + d * (near / cos)[:, None]    # on the near plane
+                o, dd = o.numpy().astype(np.float32), d.numpy().astype(np.float32)
+                ray = mi.Ray3f(mi.Point3f(o[:, 0], o[:, 1], o[:, 2]), mi.Vector3f(dd[:, 0], dd[:, 1], dd[:, 2]))
+                ray.maxt = mi.Float(((far - near) / cos).numpy().astype(np.float32))
                 si = built.aov_scene.ray_intersect(ray)
-                valid = si.is_valid()
-                n = si.sh_frame.n
-                n = dr.select(dr.dot(si.n, ray.d) > 0, -n, n)  # face the viewer (back faces too)
-                t = dr.select(valid, si.t, 0.0)
-                hit = torch.from_numpy(np.array(valid, dtype=bool)).reshape(H, W)
-                tt = torch.from_numpy(np.array(t, dtype=np.float32)).reshape(H, W)
-                nn = torch.from_numpy(np.array(n, dtype=np.float32).reshape(3, -1).T.copy()).reshape(H, W, 3)
-                z = tt * (dirs[i].detach().cpu() * fwd[i].cpu()).sum(-1)               # ray length -> z
-                depth.append(torch.where(hit, z, torch.zeros_like(z)))
-                mask.append(hit)
-                normal.append(torch.where(hit[..., None], nn, torch.zeros_like(nn)))
+                hit = torch.from_numpy(np.array(si.is_valid(), dtype=bool))
+                t = torch.from_numpy(np.array(dr.select(si.is_valid(), si.t, 0.0), dtype=np.float64))
+                z = (near + t * cos).float()
+                nn = self._normals(mi, dr, built, scene, si, torch.from_numpy(o).double() + t[:, None] * d, hit, dd)
+                depth.append(torch.where(hit, z, torch.zeros_like(z)).reshape(H, W))
+                mask.append(hit.reshape(H, W))
+                normal.append(nn.reshape(H, W, 3))
         return torch.stack(depth), torch.stack(mask), torch.stack(normal)
+
+    @staticmethod
+    def _normals(mi, dr, built, scene: Scene, si, points, hit, dirs) -> torch.Tensor:
+        """[HW, 3] the mesh's area-weighted vertex normals (Mesh.vertex_normals) interpolated at the hit points
+        `points` [HW, 3] (float64), turned toward the viewer (back faces too); 0 where nothing was hit."""
+        out = torch.zeros(points.shape[0], 3, dtype=torch.float64)
+        prim = torch.from_numpy(np.array(si.prim_index, dtype=np.int64))
+        geo = torch.from_numpy(np.array(si.n, dtype=np.float64).reshape(3, -1).T.copy())  # [HW, 3]
+        shapes = {s.id(): s for s in built.aov_scene.shapes()}
+        for i, mesh in enumerate(scene.meshes):
+            shape = shapes.get(f"mesh{i}")
+            if shape is None:
+                continue
+            on = hit & torch.from_numpy(np.array(si.shape == mi.ShapePtr(shape), dtype=bool))
+            if not on.any():
+                continue
+            v = mesh.vertices.detach().cpu().double()
+            tri = mesh.faces.cpu()[prim[on]]                                    # [n, 3]
+            a, b, c = v[tri[:, 0]], v[tri[:, 1]], v[tri[:, 2]]
+            du, dv, rel = b - a, c - a, points[on] - a
+            d11, d12, d22 = (du * du).sum(-1), (du * dv).sum(-1), (dv * dv).sum(-1)
+            e1, e2 = (du * rel).sum(-1), (dv * rel).sum(-1)
+            inv = 1.0 / (d11 * d22 - d12 * d12).clamp_min(1e-300)
+            bu, bv = (d22 * e1 - d12 * e2) * inv, (d11 * e2 - d12 * e1) * inv
+            vn = mesh.vertex_normals().detach().cpu().double()
+            n = (1 - bu - bv)[:, None] * vn[tri[:, 0]] + bu[:, None] * vn[tri[:, 1]] + bv[:, None] * vn[tri[:, 2]]
+            out[on] = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+        d = torch.from_numpy(dirs).double()
+        flip = ((geo * d).sum(-1) > 0)[:, None]                                 # face the viewer
+        return torch.where(flip, -out, out).float()

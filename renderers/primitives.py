@@ -113,3 +113,54 @@ def grid_plane(size=(4.0, 4.0), center=(0.0, 0.0, 0.0), n=1):
             a, b, c, d = i * w + j, i * w + j + 1, (i + 1) * w + j, (i + 1) * w + j + 1
             faces += [[a, b, d], [a, d, c]]
     return verts.float(), torch.tensor(faces, dtype=torch.int64), uv.float()
+
+
+def icosphere(radius=1.0, center=(0.0, 0.0, 0.0), subdivisions=2):
+    """A welded sphere (every vertex shared by its faces, no seams) from a subdivided icosahedron; no uv."""
+    t = (1.0 + math.sqrt(5.0)) / 2.0
+    verts = [[-1, t, 0], [1, t, 0], [-1, -t, 0], [1, -t, 0], [0, -1, t], [0, 1, t], [0, -1, -t], [0, 1, -t],
+             [t, 0, -1], [t, 0, 1], [-t, 0, -1], [-t, 0, 1]]
+    faces = [[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4], [11, 10, 2],
+             [10, 7, 6], [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8], [3, 8, 9], [4, 9, 5], [2, 4, 11],
+             [6, 2, 10], [8, 6, 7], [9, 8, 1]]
+    for _ in range(subdivisions):
+        mid, out = {}, []
+
+        def midpoint(a, b):
+            key = (min(a, b), max(a, b))
+            if key not in mid:
+                mid[key] = len(verts)
+                verts.append([(verts[a][k] + verts[b][k]) / 2 for k in range(3)])
+            return mid[key]
+
+        for a, b, c in faces:
+            ab, bc, ca = midpoint(a, b), midpoint(b, c), midpoint(c, a)
+            out += [[a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca]]
+        faces = out
+    v = torch.tensor(verts, dtype=torch.float64)
+    v = v / v.norm(dim=-1, keepdim=True) * radius + torch.tensor(center, dtype=torch.float64)
+    return v.float(), torch.tensor(faces, dtype=torch.int64)
+
+
+def weld(vertices: torch.Tensor, faces: torch.Tensor, tol: float = 1e-6):
+    """Merge vertices that share a position (UV seams, poles, the box's corners): within `tol` times the size
+    of the bounding box, on a grid of that spacing.
+
+    vertices [V, 3], faces [F, 3] -> (index [V] int64: the welded vertex of each input vertex, faces [F, 3]
+    indexing the welded vertices). Welded positions are the mean of their copies (`weld_positions`).
+    """
+    v = vertices.detach().cpu().double()
+    extent = float((v.amax(0) - v.amin(0)).max()) if v.numel() else 0.0
+    cells = torch.round(v / max(tol * extent, 1e-30)).long()
+    _, index = torch.unique(cells, dim=0, return_inverse=True)
+    index = index.to(faces.device)
+    return index, index[faces]
+
+
+def weld_positions(vertices: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """[W, 3] mean of the copies of each welded vertex; differentiable (a copy gets its share of the gradient)."""
+    n = int(index.max()) + 1 if index.numel() else 0
+    total = torch.zeros(n, 3, dtype=vertices.dtype, device=vertices.device).index_add(0, index, vertices)
+    count = torch.zeros(n, dtype=vertices.dtype, device=vertices.device).index_add(
+        0, index, torch.ones_like(vertices[:, 0]))
+    return total / count[:, None]

@@ -18,6 +18,7 @@ BENCHES = {
     "bake": "distill.bench.bake",
     "tradeoff": "distill.bench.tradeoff",
     "reproject": "distill.bench.reproject",
+    "fd": "distill.bench.fd",
 }
 
 

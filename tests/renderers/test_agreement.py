@@ -119,3 +119,23 @@ def test_gl_lambert_matches_mitsuba_direct():
     mi = MitsubaRenderer(spp=128, integrator="direct").render(scene, cam)
     p = _psnr(gl.rgb, mi.rgb)
     assert p >= 30.0, f"Lambert GL vs Mitsuba direct PSNR {p:.2f} dB"
+
+
+def test_near_plane_hits_agree():
+    """A quad tilted away from z = 1e-4 (below the image centre), in front of a box 3 units away: GL clips it at
+    its near plane (max(0.99 z_min, 1e-4 z_far) = 3.5e-4, the upper two thirds of the quad's rows); Mitsuba's
+    mask, depth and colour clip at the same plane (its hit mask covered all of the quad before)."""
+    cam = Camera(torch.tensor([[40.0, 0.0, 23.5], [0.0, 40.0, 23.5], [0.0, 0.0, 1.0]]), torch.eye(3, 4), 48, 48)
+    near = torch.tensor([[-10.0, 0.0, 1e-4], [10.0, 0.0, 1e-4], [10.0, 1.0, 2.5001], [-10.0, 1.0, 2.5001]])
+    quad = Mesh(near, torch.tensor([[0, 2, 1], [0, 3, 2]]), material=Material.unlit((0.9, 0.3, 0.2)))
+    v, f, _ = prim.box((1.0, 1.0, 1.0), (0.0, 0.0, 3.0))
+    scene = Scene([quad, Mesh(v, f, material=Material.unlit((0.2, 0.8, 0.3)))])
+    gl = GLRenderer().render(scene, cam)
+    mi = MitsubaRenderer(spp=1).render(scene, cam)
+    assert 0.05 < gl.mask.float().mean() < 0.95, "the case must clip part of the quad"
+    iou = (gl.mask & mi.mask).sum() / (gl.mask | mi.mask).sum()
+    assert iou >= 0.98, f"GL vs Mitsuba hit mask IoU {iou:.4f} near the near plane"
+    both = gl.mask & mi.mask
+    assert ((gl.depth - mi.depth).abs() / gl.depth.clamp_min(1e-6))[both].median() < 1e-3
+    p = _psnr(gl.rgb, mi.rgb)
+    assert p >= 25.0, f"unlit GL vs Mitsuba near the near plane: PSNR {p:.2f} dB"

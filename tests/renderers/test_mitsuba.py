@@ -80,7 +80,7 @@ def test_sensor_rays_are_camera_pixel_rays():
     from renderers import _mi_env, _mi_scene
     mi, _ = _mi_env.use_variant(None, None)
     cam = _camera(40, 30, f=37.0, cx=13.2, cy=19.9, eye=(2.0, -1.0, 1.5))
-    sensor = _mi_scene.make_sensor(mi, cam, 0, 1)
+    sensor = _mi_scene.make_sensor(mi, cam, 0, 1, (1e-3, 1e3))
     H, W = cam.height, cam.width
     jj, ii = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
     pos = mi.Point2f(((ii + 0.5) / W).reshape(-1).numpy(), ((jj + 0.5) / H).reshape(-1).numpy())
@@ -400,3 +400,52 @@ def test_vertex_translation_gradient_prb_projective_lit_matches_finite_differenc
              h=0.15 * z / float(K[0, 0]))
     rel, cos = _check_grad(ad, fd, 0.10)
     print(f"lit translation gradient: ad {ad.tolist()}, fd {fd.tolist()}, rel err {rel:.4f}, cosine {cos:.5f}")
+
+
+# ----------------------------------------------------------------------------- scene kept across calls
+def test_scene_is_kept_and_updated_in_place():
+    """A second render of the same scene reuses the built Mitsuba scene, a changed texel (in place) updates it in
+    place; a moved vertex (in place) builds it anew. Each render changes and equals a fresh renderer's."""
+    cam = _camera(32, 32)
+    v, f, uv = prim.uv_sphere(0.8, (0.0, 0.0, 3.0), rings=8, segments=16)
+    tex = _smooth_texture(8, 8, seed=2)
+    scene = Scene([Mesh(v, f, uv=uv, texture=tex)], [Light.point((0.5, -1.0, 0.0), (6.0, 6.0, 6.0))])
+    r = MitsubaRenderer(spp=4, seed=2)
+    a = r.render(scene, cam)
+    built = r._built
+    v[:, 0] += 0.2                      # every vertex moves
+    b = r.render(scene, cam)
+    built = r._built
+    assert r.render(scene, cam).rgb.equal(b.rgb) and r._built is built, "rebuilt although nothing changed"
+    assert not torch.equal(a.rgb, b.rgb) and not torch.equal(a.mask, b.mask)
+    fresh = MitsubaRenderer(spp=4, seed=2).render(scene, cam)
+    assert torch.equal(b.rgb, fresh.rgb) and torch.equal(b.depth, fresh.depth)
+    tex[:, :] = torch.tensor([0.9, 0.1, 0.1])  # every texel
+    c = r.render(scene, cam)
+    assert r._built is built and not torch.equal(b.rgb, c.rgb)
+    assert torch.equal(c.rgb, MitsubaRenderer(spp=4, seed=2).render(scene, cam).rgb)
+    other = Scene([Mesh(v, f[:-4], uv=uv, texture=tex)], scene.lights)  # new faces: built anew
+    d = r.render(other, cam)
+    assert r._built is not built
+    assert torch.equal(d.rgb, MitsubaRenderer(spp=4, seed=2).render(other, cam).rgb)
+
+
+def test_gradients_after_a_kept_scene_are_fresh():
+    """A texture gradient through a kept scene (after a plain render, then after a change) equals a fresh one."""
+    cam = _camera(16, 16, f=18.0)
+    scene_fn = lambda t: _lit_scene(texture=t)
+    w = _weights(16, 16, seed=5)
+    kept = MitsubaRenderer(spp=8, seed=3)
+    kept.render(scene_fn(_smooth_texture(4, 4, seed=1)), cam)
+    g = [_ad(r, scene_fn, _smooth_texture(4, 4, seed=7), cam, w) for r in (kept, MitsubaRenderer(spp=8, seed=3))]
+    assert torch.allclose(g[0], g[1], rtol=1e-5, atol=1e-7)
+
+
+def test_far_scene_is_not_clipped():
+    """A quad 2e8 units away (beyond the old fixed far clip of 1e7) renders and hits, as in GL."""
+    cam = _camera(16, 16)
+    s = 1e8
+    v, f, _ = _quad(-2 * s, 2 * s, -2 * s, 2 * s, 2 * s)
+    res = MitsubaRenderer(spp=4).render(Scene([Mesh(v, f, material=Material.unlit((0.6, 0.6, 0.6)))]), cam)
+    assert res.mask.all() and torch.allclose(res.rgb, torch.tensor(0.6), atol=1e-5)
+    assert torch.allclose(res.depth, torch.tensor(2 * s), rtol=1e-5)

@@ -1,0 +1,26 @@
+"""MitsubaRenderer geometry gradients against finite differences on real meshes (issue 15): a welded blob, a UV
+sphere (seam and poles) and a torus (two seams), unlit (direct_projective) and lit (prb_projective), rigid
+translation, rotation and per-vertex displacement. The rows are distill.bench.fd's (`distill bench fd` prints
+the whole table); the FD reference is taken at two step sizes that must agree first. A subset runs here
+(32 x 32, 64 / 1024 spp, fixed seeds); rows go into the gradient-check table (conftest)."""
+import pytest
+
+from distill.bench import fd
+
+from .conftest import record_grad
+
+ROWS = [("blob", "direct_projective", "translation"), ("sphere", "direct_projective", "translation"),
+        ("torus", "direct_projective", "translation"), ("sphere", "direct_projective", "displacement"),
+        ("torus", "direct_projective", "rotation"), ("blob", "prb_projective", "rotation"),
+        ("sphere", "prb_projective", "displacement")]
+
+
+@pytest.mark.parametrize("mesh,integrator,param", ROWS)
+def test_geometry_gradient_matches_finite_differences(mesh, integrator, param):
+    """AD within 10 % of central differences and cosine >= 0.99; the two FD steps agree within 5 %."""
+    r = fd.fd_row(mesh, integrator, param)
+    record_grad(f"mitsuba {mesh} {param}", "geometry (real mesh)", f"{integrator}, FD h and 2h", r.rel,
+                fd.THRESHOLD["geometry"], f"cos {r.cos:.4f}, fd(h) vs fd(2h) {r.fd_agree:.3f}")
+    assert r.fd_agree <= 0.5 * fd.THRESHOLD["geometry"], f"FD steps disagree ({r.fd_agree:.3f}): no reference"
+    assert r.rel <= fd.THRESHOLD["geometry"], fd.format_row(r)
+    assert r.cos >= fd.THRESHOLD["cosine"], fd.format_row(r)
