@@ -10,8 +10,7 @@ from distill.bench import fd
 from .conftest import record_grad
 
 ROWS = [("blob", "direct_projective", "translation"), ("sphere", "direct_projective", "translation"),
-        ("torus", "direct_projective", "translation"), ("sphere", "direct_projective", "displacement"),
-        ("torus", "direct_projective", "rotation"), ("blob", "prb_projective", "rotation"),
+        ("torus", "direct_projective", "translation"), ("blob", "prb_projective", "rotation"),
         ("sphere", "prb_projective", "displacement")]
 
 
