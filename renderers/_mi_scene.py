@@ -37,6 +37,7 @@ class BuiltScene:
     written: dict = field(default_factory=dict)  # key -> the detached tensor last written (None: must rewrite)
     texture_keys: dict = field(default_factory=dict)  # mesh name -> key of its bitmap's data
     mi_variant: str = ""           # the Mitsuba variant it was built in
+    all_normals: bool = True       # every mesh carries vertex normals (needs_normals)
 
     def set(self, bindings, values) -> None:
         """Write drjit values (one per binding, same order) into the scene and update it."""
@@ -248,7 +249,8 @@ def build_scene(mi, scene: Scene, projective: bool = False) -> BuiltScene:
         if keys:
             texture_keys[name] = keys[0]
     built = BuiltScene(mi_scene, aov_scene, params, [], has_env, signature(scene, projective), seams, aov_params,
-                       texture_keys=texture_keys, mi_variant=mi.variant())
+                       texture_keys=texture_keys, mi_variant=mi.variant(),
+                       all_normals=all(needs_normals(m, projective) for m in scene.meshes))
     with torch.no_grad():
         built.update(mi, scene_bindings(scene, texture_keys, projective))
     return built

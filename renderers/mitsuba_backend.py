@@ -200,7 +200,13 @@ class MitsubaRenderer:
                 hit = torch.from_numpy(np.array(si.is_valid(), dtype=bool))
                 t = torch.from_numpy(np.array(dr.select(si.is_valid(), si.t, 0.0), dtype=np.float64))
                 z = (near + t * cos).float()
-                nn = self._normals(mi, dr, built, scene, si, torch.from_numpy(o).double() + t[:, None] * d, hit, dd)
+                if built.all_normals:  # Mitsuba interpolates our vertex normals
+                    n = dr.select(dr.dot(si.n, ray.d) > 0, -si.sh_frame.n, si.sh_frame.n)  # face the viewer
+                    nn = torch.from_numpy(np.array(n, dtype=np.float32).reshape(3, -1).T.copy())
+                    nn = torch.where(hit[:, None], nn, torch.zeros_like(nn))
+                else:
+                    nn = self._normals(mi, dr, built, scene, si, torch.from_numpy(o).double() + t[:, None] * d,
+                                       hit, dd)
                 depth.append(torch.where(hit, z, torch.zeros_like(z)).reshape(H, W))
                 mask.append(hit.reshape(H, W))
                 normal.append(nn.reshape(H, W, 3))
@@ -208,7 +214,8 @@ class MitsubaRenderer:
 
     @staticmethod
     def _normals(mi, dr, built, scene: Scene, si, points, hit, dirs) -> torch.Tensor:
-        """[HW, 3] the mesh's area-weighted vertex normals (Mesh.vertex_normals) interpolated at the hit points
+        """For meshes built without vertex normals (see _mi_scene.needs_normals).
+        [HW, 3] the mesh's area-weighted vertex normals (Mesh.vertex_normals) interpolated at the hit points
         `points` [HW, 3] (float64), turned toward the viewer (back faces too); 0 where nothing was hit."""
         out = torch.zeros(points.shape[0], 3, dtype=torch.float64)
         prim = torch.from_numpy(np.array(si.prim_index, dtype=np.int64))
