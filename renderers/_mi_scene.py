@@ -2,11 +2,14 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 import torch
 
+from . import _clip
 from .camera import Camera
 from .color import srgb_to_linear
 from .scene import Light, Mesh, Scene
@@ -18,10 +21,31 @@ _FLIP_XY = torch.diag(torch.tensor([-1.0, -1.0, 1.0, 1.0], dtype=torch.float64))
 
 @dataclass
 class Binding:
-    """A Mitsuba scene parameter fed from a torch tensor (what dr.wrap passes in when it requires grad)."""
+    """A Mitsuba scene parameter fed from a Mesh tensor (what dr.wrap passes in when it requires grad)."""
     key: str
-    value: torch.Tensor  # already converted: linear colour, flat layout decided by `tensor`
-    tensor: bool         # True: set as TensorXf (bitmap data); False: flat Float (mesh buffers)
+    source: torch.Tensor                 # the Mesh tensor it derives from: what change detection compares
+    convert: Callable[[], torch.Tensor]  # -> `value`
+    tensor: bool                         # True: set as TensorXf (bitmap data); False: flat Float (mesh buffers)
+
+    @cached_property
+    def value(self) -> torch.Tensor:
+        """What Mitsuba holds (linear colour, flat layout decided by `tensor`), in torch's graph; computed on first
+        use only (vertex normals and colour conversion cost more than a small render when nothing changed)."""
+        return self.convert()
+
+    @property
+    def requires_grad(self) -> bool:
+        return self.source.requires_grad and torch.is_grad_enabled()
+
+
+@dataclass
+class View:
+    """What one camera sees of a built scene's geometry (fixed for the scene's life: moved vertices build anew)."""
+    clip: tuple[float, float]  # (near, far) along z
+    depth: torch.Tensor        # [H, W]
+    mask: torch.Tensor         # [H, W] bool
+    normal: torch.Tensor       # [H, W, 3]
+    sensors: dict = field(default_factory=dict)  # spp -> mi sensor
 
 
 @dataclass
@@ -34,10 +58,11 @@ class BuiltScene:
     signature: tuple = ()          # what `update` cannot change in place (see `signature`)
     seams: dict = field(default_factory=dict)  # mi.Mesh id -> [3F] int64 twin directed edge across a seam, or -1
     aov_params: object = None      # mi.SceneParameters of `aov_scene` when it is a scene of its own
-    written: dict = field(default_factory=dict)  # key -> the detached tensor last written (None: must rewrite)
+    written: dict = field(default_factory=dict)  # key -> copy of the source last written (None: must rewrite)
     texture_keys: dict = field(default_factory=dict)  # mesh name -> key of its bitmap's data
     mi_variant: str = ""           # the Mitsuba variant it was built in
     all_normals: bool = True       # every mesh carries vertex normals (needs_normals)
+    views: dict = field(default_factory=dict)  # view_key -> View
 
     def set(self, bindings, values) -> None:
         """Write drjit values (one per binding, same order) into the scene and update it."""
@@ -47,29 +72,30 @@ class BuiltScene:
             self.written[b.key] = None  # holds an AD-attached value now: rewrite it detached next time
         self.params.update()
 
+    def holds(self, b: Binding) -> bool:
+        """Whether the scene holds b's value: its source equals, by value, the copy last written (version counters
+        cannot say so: writes through `.data` or numpy leave them alone)."""
+        old, src = self.written.get(b.key), b.source.detach()
+        return old is not None and old.shape == src.shape and old.dtype == src.dtype and torch.equal(old, src)
+
     def changed(self, bindings: list[Binding], suffixes: tuple[str, ...]) -> bool:
         """Whether any binding whose key ends in one of `suffixes` differs from what the scene holds."""
-        for b in bindings:
-            if b.key.endswith(suffixes):
-                old = self.written.get(b.key)
-                if old is None or old.shape != b.value.shape or not torch.equal(old, b.value.detach()):
-                    return True
-        return False
+        return any(b.key.endswith(suffixes) and not self.holds(b) for b in bindings)
 
     def update(self, mi, bindings: list[Binding]) -> None:
-        """Take the values of a scene with the same signature: write the tensors that differ from what the
-        scene holds (compared by value, so in-place edits count too) and update Mitsuba's scene once."""
+        """Take the values of a scene with the same signature: write the tensors that differ from what the scene
+        holds (in-place edits count too) and update Mitsuba's scene once. Colours that require grad are left to
+        the render, which writes them attached to the graph (`set`); geometry is written here for the AOV pass."""
         changed = []
         for b in bindings:
-            value = b.value.detach()
-            old = self.written.get(b.key)
-            if old is None or old.shape != value.shape or not torch.equal(old, value):
-                data = value.cpu().numpy().astype(np.float32)
-                for params in (self.params, self.aov_params):
-                    if params is not None and b.key in params:
-                        params[b.key] = mi.TensorXf(data) if b.tensor else mi.Float(data.reshape(-1))
-                self.written[b.key] = value.clone()
-                changed.append(b.key)
+            if (b.requires_grad and not b.key.endswith(GEOMETRY_KEYS)) or self.holds(b):
+                continue
+            data = b.value.detach().cpu().numpy().astype(np.float32)
+            for params in (self.params, self.aov_params):
+                if params is not None and b.key in params:
+                    params[b.key] = mi.TensorXf(data) if b.tensor else mi.Float(data.reshape(-1))
+            self.written[b.key] = b.source.detach().clone()
+            changed.append(b.key)
         self.bindings = bindings
         if changed:
             for params in (self.params, self.aov_params):
@@ -163,17 +189,18 @@ def mesh_bindings(mesh: Mesh, name: str, key_of_texture: str | None, projective:
     """The tensors one mesh feeds into the scene (converted to what Mitsuba holds), in a fixed order. Vertex
     normals (area-weighted, as GLRenderer's) are computed from the positions in torch's graph, so that how a
     moving vertex turns them reaches the gradient."""
-    out = [Binding(f"{name}.vertex_positions", mesh.vertices.reshape(-1), False)]
+    out = [Binding(f"{name}.vertex_positions", mesh.vertices, lambda: mesh.vertices.reshape(-1), False)]
     if needs_normals(mesh, projective):
-        out.append(Binding(f"{name}.vertex_normals", mesh.vertex_normals().reshape(-1), False))
+        out.append(Binding(f"{name}.vertex_normals", mesh.vertices, lambda: mesh.vertex_normals().reshape(-1), False))
     if mesh.uv is not None:
-        out.append(Binding(f"{name}.vertex_texcoords", mesh.uv.reshape(-1), False))
+        out.append(Binding(f"{name}.vertex_texcoords", mesh.uv, lambda: mesh.uv.reshape(-1), False))
     scale = mesh.material.intensity if mesh.material.kind == "emitter" else 1.0
     src = mesh.albedo_source()
     if src == "vertex_colors":
-        out.append(Binding(f"{name}.vertex_color", (srgb_to_linear(mesh.vertex_colors) * scale).reshape(-1), False))
+        out.append(Binding(f"{name}.vertex_color", mesh.vertex_colors,
+                           lambda: (srgb_to_linear(mesh.vertex_colors) * scale).reshape(-1), False))
     elif src == "texture" and key_of_texture is not None:
-        out.append(Binding(key_of_texture, _texture_value(mesh, scale), True))
+        out.append(Binding(key_of_texture, mesh.texture, lambda: _texture_value(mesh, scale), True))
     return out
 
 
@@ -251,8 +278,12 @@ def build_scene(mi, scene: Scene, projective: bool = False) -> BuiltScene:
     built = BuiltScene(mi_scene, aov_scene, params, [], has_env, signature(scene, projective), seams, aov_params,
                        texture_keys=texture_keys, mi_variant=mi.variant(),
                        all_normals=all(needs_normals(m, projective) for m in scene.meshes))
+    bindings = scene_bindings(scene, texture_keys, projective)
+    for b in bindings:  # what the mi.Mesh / bitmap already hold (vertex normals are Mitsuba's, replaced now)
+        if not b.key.endswith(".vertex_normals"):
+            built.written[b.key] = b.source.detach().clone()
     with torch.no_grad():
-        built.update(mi, scene_bindings(scene, texture_keys, projective))
+        built.update(mi, bindings)
     return built
 
 
@@ -279,17 +310,15 @@ def film_offsets(camera: Camera, i: int) -> tuple[float, float]:
 
 
 def near_far(scene: Scene, camera: Camera, i: int) -> tuple[float, float]:
-    """Clipping distances along z for camera i, by GLRenderer's rule (renderers/gl.py) so that both backends
-    hit the same surfaces: far = 1.01 * the largest vertex z, near = max(0.99 * the smallest, 1e-4 * far)
-    (geometry closer than near is clipped). (1e-3, 1e3) when no vertex lies in front of the camera."""
-    vs = [m.vertices.detach().cpu().double() for m in scene.meshes if m.num_faces > 0]
-    E = camera.cam_from_world[i].detach().cpu().double()
-    z = torch.cat(vs) @ E[2, :3] + E[2, 3] if vs else torch.zeros(0, dtype=torch.float64)  # [V]
-    if not len(z) or float(z.max()) <= 0:
-        return 1e-3, 1e3
-    far = 1.01 * float(z.max())
-    near = max(0.99 * float(z.min()), 1e-4 * far)
-    return near, max(far, near * 1.01 + 1e-6)
+    """Clipping distances along z for camera i by GLRenderer's rule (renderers._clip), so that both backends hit
+    the same surfaces; (1e-3, 1e3) when no vertex lies in front of the camera."""
+    return _clip.near_far(scene, camera.cam_from_world[i]) or (1e-3, 1e3)
+
+
+def view_key(camera: Camera, i: int) -> tuple:
+    """What a View of camera i depends on besides the scene's geometry: size, K and cam_from_world (by value)."""
+    params = torch.cat([camera.K[i].reshape(-1), camera.cam_from_world[i].reshape(-1)]).detach().cpu().double()
+    return camera.width, camera.height, params.numpy().tobytes()
 
 
 def make_sensor(mi, camera: Camera, i: int, spp: int, clip: tuple[float, float]):

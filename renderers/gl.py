@@ -25,6 +25,7 @@ import moderngl
 import numpy as np
 import torch
 
+from . import _clip
 from ._gl_shaders import CAMERA_FS, CAMERA_VS, MAX_LIGHTS, UV_FS, UV_VS
 from .camera import Camera
 from .color import linear_to_srgb, srgb_to_linear
@@ -254,21 +255,7 @@ class GLRenderer:
         return RenderResult(*(t.to(dev) for t in (res.rgb, res.depth, res.mask, res.normal)))
 
     def _near_far(self, scene: Scene, cam_from_world: torch.Tensor) -> tuple[float, float] | None:
-        if self.near is not None and self.far is not None:
-            return self.near, self.far
-        vs = [m.vertices.detach().cpu().double() for m in scene.meshes if m.num_faces > 0]
-        if not vs:
-            return None
-        E = cam_from_world.detach().cpu().double()
-        z = torch.cat(vs) @ E[2, :3] + E[2, 3]  # [V]
-        zmax = float(z.max())
-        far = self.far if self.far is not None else 1.01 * zmax
-        if far <= 0:
-            return None  # everything is behind the camera
-        near = self.near if self.near is not None else max(0.99 * float(z.min()), 1e-4 * far)
-        if far <= near:
-            far = near * 1.01 + 1e-6
-        return near, far
+        return _clip.near_far(scene, cam_from_world, self.near, self.far)
 
     def _render_one(self, st, fbo, scene, meshes, uploaded, camera, i):
         W, H = camera.width, camera.height

@@ -13,7 +13,7 @@ Conventions (../shared/CONVENTIONS.md), as implemented here (renderers/_mi_scene
   environment light (which is then the background).
 - Unlit and emitter meshes are area emitters (radiance = linear colour, x intensity for emitters) with a black
   BSDF. The 'unlit' integrator shows them from both sides; other integrators use Mitsuba's one-sided emitters.
-- Clipping: near / far along z per camera by GLRenderer's rule (_mi_scene.near_far), in the colour pass (the
+- Clipping: near / far along z per camera by GLRenderer's rule (renderers._clip), in the colour pass (the
   sensor) and in the depth / mask / normal pass alike, so that both backends hit the same surfaces.
 - depth / mask / normal: one ray per pixel centre through scene.ray_intersect (never averaged): z-depth =
   t * dot(ray direction, optical axis), mask = hit, normal = Mesh.vertex_normals() interpolated at the hit
@@ -35,6 +35,7 @@ from .scene import Scene
 
 INTEGRATORS = ("auto", "prb", "prb_projective", "direct_projective", "unlit", "path", "direct")
 PROJECTIVE = ("prb_projective", "direct_projective")
+_MAX_VIEWS = 256  # views kept per built scene (their AOVs and sensors)
 
 
 def backend_info() -> dict:
@@ -77,6 +78,8 @@ class MitsubaRenderer:
     The built Mitsuba scene is kept between calls and updated in place (mi.traverse parameters) when only the
     values of textures or vertex colours changed (compared by value, in-place edits included); moved vertices
     or uv, and anything else (faces, materials, lights, mesh count or sizes, integrator family), build it anew.
+    Per camera (by value), the clip range, depth / mask / normal and the Mitsuba sensor are kept with the built
+    scene, whose geometry does not change: an optimisation of colours renders only its rgb after the first step.
     """
 
     def __init__(self, spp: int = 64, max_depth: int = 6, integrator: str = "auto", seed: int = 0,
@@ -123,41 +126,58 @@ class MitsubaRenderer:
         mi, dr = _mi_env.use_variant(self.variant, self.threads)
         name = self.integrator_for(scene, camera)
         built = self._scene(mi, scene, name in PROJECTIVE)
-        clips = [_mi_scene.near_far(scene, camera, i) for i in range(len(camera))]
-        depth, mask, normal = self._aovs(mi, dr, built, scene, camera, clips)
+        views = self._views(mi, dr, built, scene, camera)
         meshes = [m for m in scene.meshes if m.num_faces]
         unlit_only = bool(meshes) and all(m.material.kind == "unlit" for m in meshes)
-        rgba = self._rgba(mi, dr, built, camera, clips, name, unlit_only)  # [N, H, W, 4]
+        rgba = self._rgba(mi, dr, built, camera, views, name, unlit_only)  # [N, H, W, 4]
         lin, alpha = rgba[..., :3], rgba[..., 3:]
         if not built.has_environment:  # premultiplied radiance over the background colour
             bg = srgb_to_linear(torch.tensor(scene.background, dtype=torch.float32))
             lin = lin + (1.0 - alpha) * bg
         rgb = linear_to_srgb(lin)
-        res = RenderResult(rgb, depth, mask, normal)
+        res = RenderResult(rgb, *(torch.stack([getattr(v, k) for v in views]) for k in ("depth", "mask", "normal")))
         return res if camera.batched else res[0]
 
     def _scene(self, mi, scene: Scene, projective: bool):
         """The built Mitsuba scene: the one kept from the last call, its tensors updated in place, when only
-        tensor values changed (signature equal); else a fresh build, which is then kept."""
+        colour values changed (signature and geometry equal); else a fresh build, which is then kept."""
         built = self._built
-        bindings = None
         if built is not None and built.mi_variant == mi.variant() and \
                 built.signature == _mi_scene.signature(scene, projective):
             bindings = _mi_scene.scene_bindings(scene, built.texture_keys, projective)  # this call's graph
-            if built.changed(bindings, _mi_scene.GEOMETRY_KEYS):
-                built = None  # moved geometry: an in-place update rendered 3x slower than a fresh build (LLVM)
-        if built is None or bindings is None:
-            built = self._built = _mi_scene.build_scene(mi, scene, projective)
-            bindings = _mi_scene.scene_bindings(scene, built.texture_keys, projective)
-        built.update(mi, bindings)  # writes the detached values that differ from what the scene holds
+            if not built.changed(bindings, _mi_scene.GEOMETRY_KEYS):  # moved geometry: an in-place update
+                built.update(mi, bindings)  # rendered 3x slower than a fresh build (LLVM)
+                return built
+        built = self._built = _mi_scene.build_scene(mi, scene, projective)
         return built
 
-    def _rgba(self, mi, dr, built, camera: Camera, clips, integrator_name: str, unlit_only: bool) -> torch.Tensor:
+    def _views(self, mi, dr, built, scene: Scene, camera: Camera) -> list:
+        """[_mi_scene.View] per camera: kept with the built scene (its geometry does not change), else computed."""
+        out, missing = [], []
+        for i in range(len(camera)):
+            key = _mi_scene.view_key(camera, i)
+            out.append(built.views.get(key))
+            if out[-1] is None:
+                missing.append((i, key))
+        if missing:
+            if len(built.views) + len(missing) > _MAX_VIEWS:
+                built.views.clear()
+            clips = [_mi_scene.near_far(scene, camera, i) for i, _ in missing]
+            aovs = self._aovs(mi, dr, built, scene, camera, [i for i, _ in missing], clips)
+            for (i, key), clip, aov in zip(missing, clips, aovs):
+                out[i] = built.views[key] = _mi_scene.View(clip, *aov)
+        return out
+
+    def _rgba(self, mi, dr, built, camera: Camera, views, integrator_name: str, unlit_only: bool) -> torch.Tensor:
         integrator = self._integrator(mi, integrator_name, unlit_only)
         if integrator_name in PROJECTIVE:
             _mi_scene.seam_aware(mi, integrator, built)
-        sensors = [_mi_scene.make_sensor(mi, camera, i, self.spp, clips[i]) for i in range(len(camera))]
-        grad_bindings = [b for b in built.bindings if b.value.requires_grad]
+        sensors = []
+        for i, v in enumerate(views):
+            if self.spp not in v.sensors:
+                v.sensors[self.spp] = _mi_scene.make_sensor(mi, camera, i, self.spp, v.clip)
+            sensors.append(v.sensors[self.spp])
+        grad_bindings = [b for b in built.bindings if b.requires_grad]
 
         spp = 1 if integrator_name == "unlit" else self.spp  # 'unlit' point-samples pixel centres
 
@@ -180,16 +200,16 @@ class MitsubaRenderer:
         imgs = render_from(*inputs)
         return torch.stack([img.to("cpu") for img in imgs])
 
-    def _aovs(self, mi, dr, built, scene: Scene, camera: Camera, clips):
-        """One ray per pixel centre (no jitter) from the near plane to the far plane (`clips`, as the colour
-        pass and GLRenderer clip): z-depth, hit mask, shading normal turned toward the camera."""
+    def _aovs(self, mi, dr, built, scene: Scene, camera: Camera, index: list[int], clips) -> list[tuple]:
+        """For cameras `index`: one ray per pixel centre (no jitter) from the near plane to the far plane
+        (`clips`, as the colour pass and GLRenderer clip): [(z-depth [H, W], hit mask [H, W], shading normal
+        turned toward the camera [H, W, 3])]."""
         origins, dirs = camera.pixel_rays()            # [N, 3], [N, H, W, 3]
-        N, H, W = len(camera), camera.height, camera.width
+        H, W = camera.height, camera.width
         fwd = camera.cam_from_world[:, 2, :3].detach()  # [N, 3] optical axis in world
-        depth, mask, normal = [], [], []
+        out = []
         with dr.suspend_grad(), torch.no_grad():
-            for i in range(N):
-                near, far = clips[i]
+            for i, (near, far) in zip(index, clips):
                 d = dirs[i].detach().reshape(-1, 3).cpu().double()                     # [HW, 3]
                 cos = d @ fwd[i].cpu().double()                                       # [HW] z per unit length
                 o = origins[i].detach().cpu().double() + d * (near / cos)[:, None]    # on the near plane
@@ -207,10 +227,9 @@ class MitsubaRenderer:
                 else:
                     nn = self._normals(mi, dr, built, scene, si, torch.from_numpy(o).double() + t[:, None] * d,
                                        hit, dd)
-                depth.append(torch.where(hit, z, torch.zeros_like(z)).reshape(H, W))
-                mask.append(hit.reshape(H, W))
-                normal.append(nn.reshape(H, W, 3))
-        return torch.stack(depth), torch.stack(mask), torch.stack(normal)
+                out.append((torch.where(hit, z, torch.zeros_like(z)).reshape(H, W), hit.reshape(H, W),
+                            nn.reshape(H, W, 3)))
+        return out
 
     @staticmethod
     def _normals(mi, dr, built, scene: Scene, si, points, hit, dirs) -> torch.Tensor:

@@ -405,7 +405,8 @@ def test_vertex_translation_gradient_prb_projective_lit_matches_finite_differenc
 # ----------------------------------------------------------------------------- scene kept across calls
 def test_scene_is_kept_and_updated_in_place():
     """A second render of the same scene reuses the built Mitsuba scene, a changed texel (in place) updates it in
-    place; a moved vertex (in place) builds it anew. Each render changes and equals a fresh renderer's."""
+    place, another camera gets its own AOVs; a moved vertex (in place, or through numpy) builds it anew. Each
+    render changes and equals a fresh renderer's."""
     cam = _camera(32, 32)
     v, f, uv = prim.uv_sphere(0.8, (0.0, 0.0, 3.0), rings=8, segments=16)
     tex = _smooth_texture(8, 8, seed=2)
@@ -424,6 +425,16 @@ def test_scene_is_kept_and_updated_in_place():
     c = r.render(scene, cam)
     assert r._built is built and not torch.equal(b.rgb, c.rgb)
     assert torch.equal(c.rgb, MitsubaRenderer(spp=4, seed=2).render(scene, cam).rgb)
+    cam2 = Camera(cam.K, cam.cam_from_world.clone(), cam.width, cam.height)
+    cam2.cam_from_world[0, 0, 3] += 0.1  # the views kept with the scene (AOVs, sensors) are per camera
+    e = r.render(scene, cam2)
+    assert r._built is built and not torch.equal(c.depth, e.depth)
+    assert torch.equal(e.depth, MitsubaRenderer(spp=4, seed=2).render(scene, cam2).depth)
+    v.numpy()[:, 1] += 0.1               # a write no version counter sees: compared by value
+    g = r.render(scene, cam)
+    assert r._built is not built and not torch.equal(c.mask, g.mask)
+    assert torch.equal(g.rgb, MitsubaRenderer(spp=4, seed=2).render(scene, cam).rgb)
+    built = r._built
     other = Scene([Mesh(v, f[:-4], uv=uv, texture=tex)], scene.lights)  # new faces: built anew
     d = r.render(other, cam)
     assert r._built is not built
