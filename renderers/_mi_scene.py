@@ -282,8 +282,7 @@ def build_scene(mi, scene: Scene, projective: bool = False) -> BuiltScene:
     for b in bindings:  # what the mi.Mesh / bitmap already hold (vertex normals are Mitsuba's, replaced now)
         if not b.key.endswith(".vertex_normals"):
             built.written[b.key] = b.source.detach().clone()
-    with torch.no_grad():
-        built.update(mi, bindings)
+    built.update(mi, bindings)  # in torch's graph: the render reuses the values (Binding.value) for dr.wrap
     return built
 
 

@@ -75,6 +75,10 @@ class MitsubaRenderer:
       measured case). Remedies: take the loss in linear light (`renderers.color.srgb_to_linear(res.rgb)`; the
       round trip is exact and leaves Mitsuba a smooth adjoint), smooth the loss's weights, raise spp (it sets
       the silhouette samples too). `distill bench fd` prints the gradient error on real meshes.
+    - Known to be off ('prb_projective', lit): seams of a mesh that casts shadows on itself (a torus), whose
+      shadow silhouettes Mitsuba samples in C++ with seam edges as boundaries (30-40 % off; a welded mesh with
+      vertex colours 10 %); and a shaded mesh turning in place (a sphere about its centre, the image changing
+      only inside the surface), whose interior derivative is biased (2x on one axis, the same under 'prb').
     The built Mitsuba scene is kept between calls and updated in place (mi.traverse parameters) when only the
     values of textures or vertex colours changed (compared by value, in-place edits included); moved vertices
     or uv, and anything else (faces, materials, lights, mesh count or sizes, integrator family), build it anew.

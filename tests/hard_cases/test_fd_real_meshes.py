@@ -1,17 +1,17 @@
 """MitsubaRenderer geometry gradients against finite differences on real meshes (issue 15): a welded blob, a UV
 sphere (seam and poles) and a torus (two seams), unlit (direct_projective) and lit (prb_projective), rigid
 translation, rotation and per-vertex displacement. The rows are distill.bench.fd's (`distill bench fd` prints
-the whole table); the FD reference is taken at two step sizes that must agree first. A subset runs here
-(32 x 32, 64 / 1024 spp, fixed seeds); rows go into the gradient-check table (conftest)."""
+the whole table); the FD reference is taken at two step sizes that must agree first. Three seam rows that
+were far off run here (32 x 32, 64 / 1024 spp, fixed seeds; about 45 s on 2 cores); the welded blob's rows and the
+known rows (fd.KNOWN) only in the bench. Rows go into the gradient-check table (conftest)."""
 import pytest
 
 from distill.bench import fd
 
 from .conftest import record_grad
 
-ROWS = [("blob", "direct_projective", "translation"), ("sphere", "direct_projective", "translation"),
-        ("torus", "direct_projective", "translation"), ("blob", "prb_projective", "rotation"),
-        ("sphere", "prb_projective", "displacement")]
+ROWS = [("sphere", "direct_projective", "translation"), ("torus", "direct_projective", "translation"),
+        ("sphere", "prb_projective", "displacement")]  # 134 %, 96 %, 33 % off before issue 15
 
 
 @pytest.mark.parametrize("mesh,integrator,param", ROWS)
