@@ -34,6 +34,7 @@ import moderngl
 import numpy as np
 import torch
 
+from . import _clip
 from ._gl_shaders import MAX_LIGHTS, UV_FS, UV_VS, camera_program
 from .camera import Camera
 from .color import linear_to_srgb, srgb_to_linear
@@ -367,24 +368,10 @@ class GLRenderer:
         return RenderResult(*(t.to(dev) for t in (res.rgb, res.depth, res.mask, res.normal)))
 
     def _near_far(self, resident: list, cam_from_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """near, far [N] for cam_from_world [N, 3, 4] (float64); far 0 where everything is behind the camera."""
-        N = len(cam_from_world)
-        if self.near is not None and self.far is not None:
-            return np.full(N, float(self.near)), np.full(N, float(self.far))
-        if not resident:
-            return np.zeros(N), np.zeros(N)
-        v = np.concatenate([r.vertices for r in resident])                   # [V, 3] float64
-        zmin, zmax = np.empty(N), np.empty(N)
-        step = max(1, (1 << 22) // len(v))  # cameras at a time: at most 4M depths in memory
-        for s in range(0, N, step):
-            E = cam_from_world[s:s + step, 2]                                  # [n, 4]: z = row 2 . (x, 1)
-            z = v[:, :1] * E[:, 0] + v[:, 1:2] * E[:, 1] + v[:, 2:3] * E[:, 2] + E[:, 3]  # [V, n]
-            zmin[s:s + step], zmax[s:s + step] = z.min(0), z.max(0)
-        far = np.full(N, float(self.far)) if self.far is not None else 1.01 * zmax
-        behind = far <= 0
-        near = np.full(N, float(self.near)) if self.near is not None else np.maximum(0.99 * zmin, 1e-4 * far)
-        far = np.where(far <= near, near * 1.01 + 1e-6, far)
-        return near, np.where(behind, 0.0, far)
+        """near, far [N] for cam_from_world [N, 3, 4] (float64) by the rule both backends share (renderers._clip);
+        far 0 where everything is behind the camera."""
+        v = np.concatenate([r.vertices for r in resident]) if resident else np.zeros((0, 3))
+        return _clip.near_far_many(v, cam_from_world, self.near, self.far)
 
     def _draw(self, st: _GL, meshes: list[Mesh], progs: list, resident: list, camera: Camera,
               background: torch.Tensor):

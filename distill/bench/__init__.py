@@ -20,6 +20,7 @@ BENCHES = {
     "tradeoff": "distill.bench.tradeoff",
     "reproject": "distill.bench.reproject",
     "images": "distill.bench.images",
+    "fd": "distill.bench.fd",
 }
 
 
