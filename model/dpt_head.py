@@ -58,7 +58,7 @@ class ResidualConvUnit(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         y = F.relu(x)
-        return self.conv2(F.relu(self.conv1(y))) + y
+        return self.conv2(F.relu_(self.conv1(y))).add_(y)
 
 
 class FeatureFusionBlock(nn.Module):
@@ -141,7 +141,8 @@ class DPTHead(nn.Module):
         return values, conf
 
     def _add_pos(self, x: Tensor, aspect: float) -> Tensor:
-        return x + 0.1 * _uv_embedding(x.shape[1], x.shape[2], x.shape[3], aspect, x.dtype, x.device)[None]
+        """x [N, C, h, w] (a fresh tensor of this head's: updated in place) + the scaled uv embedding."""
+        return x.add_(0.1 * _uv_embedding(x.shape[1], x.shape[2], x.shape[3], aspect, x.dtype, x.device)[None])
 
     def _frames(self, layers, images: Tensor, patch_start_idx: int, start: int, stop: int):
         b, _, _, h, w = images.shape
@@ -158,6 +159,7 @@ class DPTHead(nn.Module):
             feats.append(self.resize_layers[i](x))
         sc = self.scratch
         l1, l2, l3, l4 = (getattr(sc, f"layer{i + 1}_rn")(f) for i, f in enumerate(feats))
+        del feats
         out = sc.refinenet4(l4, size=l3.shape[2:])
         out = sc.refinenet3(out, l3, size=l2.shape[2:])
         out = sc.refinenet2(out, l2, size=l1.shape[2:])

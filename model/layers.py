@@ -17,7 +17,10 @@ class Mlp(nn.Module):
         self.fc2 = nn.Linear(hidden_features or in_features, out_features or in_features, bias=bias)
 
     def forward(self, x: Tensor) -> Tensor:
-        return self.fc2(self.act(self.fc1(x)))
+        h = self.fc1(x)
+        if not torch.is_grad_enabled():  # no graph to keep: one hidden activation alive instead of two
+            return self.fc2(torch.ops.aten.gelu_(h))
+        return self.fc2(self.act(h))
 
 
 class LayerScale(nn.Module):
@@ -63,8 +66,8 @@ class Rope2D:
         x = x.reshape(*lead, n // p, p, d)
         q = d // 4  # rotate-half within each of the two (row, col) halves
         a, b, c, e = x.split(q, dim=-1)
-        rotated = torch.cat((-b, a, -e, c), dim=-1)
-        return (x * cos.to(x.dtype) + rotated * sin.to(x.dtype)).reshape(*lead, n, d)
+        rotated = torch.cat((-b, a, -e, c), dim=-1).mul_(sin.to(x.dtype))
+        return (x * cos.to(x.dtype)).add_(rotated).reshape(*lead, n, d)
 
 
 class Attention(nn.Module):
@@ -105,6 +108,8 @@ class Block(nn.Module):
 
     def forward(self, x: Tensor, rope: tuple[Tensor, Tensor] | None = None) -> Tensor:
         x = x + self.ls1(self.attn(self.norm1(x), rope=rope))
+        if not torch.is_grad_enabled():  # x is this block's own tensor: add the second branch in place
+            return x.add_(self.ls2(self.mlp(self.norm2(x))))
         return x + self.ls2(self.mlp(self.norm2(x)))
 
 
