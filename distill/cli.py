@@ -16,7 +16,7 @@ COMMANDS = {
                       "evaluate cameras, depth and points on scenes with cameras (RRA/RTA/AUC, AbsRel, Chamfer)"),
     "export": ("distill.commands.export", "reconstruct a textured mesh and export GLB, OBJ, PLY, COLMAP, transforms.json"),
     "refine": ("distill.commands.refine", "optimise a baked texture against the source views through Mitsuba (prb)"),
-    "bench": ("distill.bench", "print benchmark tables (render, zoo, model, bake, tradeoff, reproject)"),
+    "bench": ("distill.bench", "print benchmark tables (render, zoo, model, bake, tradeoff, reproject, speedup)"),
 }
 
 

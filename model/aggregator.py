@@ -45,6 +45,8 @@ class Aggregator(nn.Module):
         self.register_token = nn.Parameter(torch.randn(1, 2, c.num_register_tokens, c.embed_dim) * 1e-6)
         self.patch_start_idx = 1 + c.num_register_tokens
         self.gradient_checkpointing = c.gradient_checkpointing
+        # global blocks 0..global_frame_layers-1 attend within frames (the speed-up option; 0 = the exact model)
+        self.global_frame_layers = c.global_frame_layers
 
     def _rope_tables(self, rows: int, cols: int, device: torch.device) -> tuple[Tensor, Tensor] | None:
         if self.rope is None:
@@ -91,13 +93,15 @@ class Aggregator(nn.Module):
                   store_dtype: torch.dtype | None = None) -> list[Tensor | None]:
         """The alternating frame / global attention over tokens [B, N, P, C] (N frames of P tokens, special
         tokens first) -> per layer [B, N, P, 2C] (frame and global outputs side by side; None outside `keep`).
-        Shared with model.nvs, whose target frames join the N frames here."""
+        Shared with model.nvs, whose target frames join the N frames here. Global blocks below
+        `global_frame_layers` see one frame at a time (an approximation; 0, the default, is the exact model)."""
         b, n, p, c = tokens.shape
         outputs: list[Tensor | None] = []
         for layer in range(self.depth):
             tokens = self._run(self.frame_blocks[layer], tokens.reshape(b * n, p, c), rope)
             frame_out = tokens.reshape(b, n, p, c)
-            tokens = self._run(self.global_blocks[layer], tokens.reshape(b, n * p, c), rope)
+            span = (b * n, p, c) if layer < self.global_frame_layers else (b, n * p, c)
+            tokens = self._run(self.global_blocks[layer], tokens.reshape(span), rope)
             global_out = tokens.reshape(b, n, p, c)
             if keep is None or layer in keep:
                 dtype = store_dtype or tokens.dtype

@@ -51,6 +51,10 @@ class VGGTConfig:
     enable_depth: bool = True
     enable_point: bool = True
     enable_track: bool = True
+    # a training-free speed-up, off (0) by default: the first `global_frame_layers` global blocks attend within
+    # each frame instead of across all frames (same weights; attention cost linear instead of quadratic in the
+    # frame count for those layers; accuracy traded for time, see `distill bench speedup`)
+    global_frame_layers: int = 0
     # training: recompute aggregator blocks in backward instead of storing their activations
     gradient_checkpointing: bool = True
     # VGGTNVS only (VGGT ignores them): blend the source pixels its own target depth points at with the
@@ -84,6 +88,8 @@ class VGGTConfig:
             problems.append(f"nvs_warp_tolerance={self.nvs_warp_tolerance} must be > 0")
         if self.nvs_condition not in ("rays", "reprojection"):
             problems.append(f"nvs_condition={self.nvs_condition!r} (use 'rays' or 'reprojection')")
+        if not 0 <= self.global_frame_layers <= self.depth:
+            problems.append(f"global_frame_layers={self.global_frame_layers} must lie in 0..depth={self.depth}")
         if self.dpt_chunk_frames < 1:
             problems.append(f"dpt_chunk_frames={self.dpt_chunk_frames} must be >= 1")
         if problems:

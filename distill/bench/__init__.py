@@ -5,6 +5,7 @@ Examples:
   distill bench zoo
   distill bench tradeoff --quick
   distill bench reproject --sizes 126 --no-model
+  distill bench speedup --frames 8
 """
 from __future__ import annotations
 
@@ -18,6 +19,7 @@ BENCHES = {
     "bake": "distill.bench.bake",
     "tradeoff": "distill.bench.tradeoff",
     "reproject": "distill.bench.reproject",
+    "speedup": "distill.bench.speedup",
 }
 
 
