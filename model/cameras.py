@@ -153,10 +153,11 @@ def plucker_rays(K: Tensor, cam_from_world: Tensor, height: int, width: int) -> 
     """
     _check("K", K, (3, 3))
     _check("cam_from_world", cam_from_world, (3, 4))
-    dirs_cam = _unit_rays_cam(K, height, width)  # [..., H, W, 3]
-    pose = world_from_cam(cam_from_world)
-    rot, origin = pose[..., None, None, :3, :3], pose[..., None, None, :3, 3]
-    d = (rot @ dirs_cam[..., None])[..., 0]
-    d = d / d.norm(dim=-1, keepdim=True).clamp_min(_eps(d.dtype) ** 0.5)
-    moment = torch.linalg.cross(origin.expand_as(d), d, dim=-1)
-    return torch.cat((d, moment), dim=-1).movedim(-1, -3)
+    with torch.autocast(K.device.type, enabled=False):  # geometry stays in the cameras' dtype under autocast
+        dirs_cam = _unit_rays_cam(K, height, width)  # [..., H, W, 3]
+        pose = world_from_cam(cam_from_world)
+        rot, origin = pose[..., None, None, :3, :3], pose[..., None, None, :3, 3]
+        d = (rot @ dirs_cam[..., None])[..., 0]
+        d = d / d.norm(dim=-1, keepdim=True).clamp_min(_eps(d.dtype) ** 0.5)
+        moment = torch.linalg.cross(origin.expand_as(d), d, dim=-1)
+        return torch.cat((d, moment), dim=-1).movedim(-1, -3)

@@ -143,3 +143,14 @@ def test_pose_functions_are_differentiable():
     assert torch.autograd.gradcheck(rays_of, (enc,))
     assert torch.autograd.gradcheck(lambda e: encode_pose(*decode_pose(e, (20, 30)), (20, 30)), (enc,))
     assert rays.requires_grad
+
+
+def test_plucker_rays_stay_in_the_cameras_dtype_under_autocast():
+    """bf16 autocast (training's amp) used to turn the rotation product into bf16 and break the cross product."""
+    from model.cameras import plucker_rays
+    K = torch.tensor([[50.0, 0.0, 13.5], [0.0, 50.0, 13.5], [0.0, 0.0, 1.0]])
+    E = torch.cat((torch.eye(3), torch.tensor([[0.1], [0.2], [1.5]])), dim=1)
+    plain = plucker_rays(K, E, 28, 28)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        mixed = plucker_rays(K, E, 28, 28)
+    assert mixed.dtype == torch.float32 and torch.equal(mixed, plain)
