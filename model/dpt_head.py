@@ -123,7 +123,7 @@ class DPTHead(nn.Module):
         else:
             self.scratch.output_conv1 = nn.Conv2d(features, features // 2, 3, padding=1)
             self.scratch.output_conv2 = nn.Sequential(
-                nn.Conv2d(features // 2, 32, 3, padding=1), nn.ReLU(), nn.Conv2d(32, output_dim, 1))
+                nn.Conv2d(features // 2, 32, 3, padding=1), nn.ReLU(inplace=True), nn.Conv2d(32, output_dim, 1))
 
     def forward(self, layers: list[Tensor | None], images: Tensor, patch_start_idx: int):
         """layers: aggregator outputs, each [B, S, P, 2C]; images [B, S, 3, H, W].
@@ -163,7 +163,9 @@ class DPTHead(nn.Module):
         out = sc.refinenet4(l4, size=l3.shape[2:])
         out = sc.refinenet3(out, l3, size=l2.shape[2:])
         out = sc.refinenet2(out, l2, size=l1.shape[2:])
+        del l2, l3, l4
         out = sc.refinenet1(out, l1)
+        del l1
         out = sc.output_conv1(out)
         size = (int(rows * self.patch_size / self.down_ratio), int(cols * self.patch_size / self.down_ratio))
         out = _resize(out, size)
