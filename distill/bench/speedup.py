@@ -1,7 +1,9 @@
 """Accuracy for time: VGGT's early global layers run as frame attention (`global_frame_layers`), swept.
 
 For each setting k (the first k global blocks attend within frames; k = 0 is the exact model) it prints forward
-time, peak memory over the loaded model, and the outputs' agreement with the exact model's on the same inputs:
+time, peak memory over the loaded model (CUDA: every row; CPU: the first row only, as the resident set keeps
+what it freed; attention through SDPA stores no N x N matrix either way, so k changes time, not memory), and
+the outputs' agreement with the exact model's on the same inputs:
 camera AUC@5 / AUC@30 of the relative poses (distill.geometry_eval's protocol, the exact cameras as truth),
 depth AbsRel (frame-median scaling) and point Chamfer relative to the scene's extent (after a similarity
 alignment). Inputs: procedural scenes rendered by GL (`--config tiny`: the shipped tiny weights), or random
@@ -141,8 +143,10 @@ def sweep(config: str, layers: list[int], frames: int, size: int, scenes: int, r
         if exact is None:
             exact = outs  # layers[0] is 0: the reference
         scores = [_agreement(o, e, seed + i) for i, (o, e) in enumerate(zip(outs, exact))]
+        # the CPU's resident set keeps what the first setting freed, so only the first row's growth is its own
+        own_peak = dev.type == "cuda" or not rows
         row = dict(config=config, inputs="procedural" if config == "tiny" else "random", frames=frames, size=size,
-                   layers=k, seconds=seconds, peak_mib=max(peak, 0) / 2**20)
+                   layers=k, seconds=seconds, peak_mib=max(peak, 0) / 2**20 if own_peak else None)
         row |= {key: sum(s[key] for s in scores) / len(scores) for key in scores[0]}
         rows.append(row)
     for row in rows:
@@ -190,7 +194,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"{'layers':>6} {'seconds':>8} {'speedup':>7} {'peak MiB':>9} {'AUC@5':>6} {'AUC@30':>6} {'AbsRel':>7} "
           f"{'Chamfer/ext':>11}")
     for r in rows:
-        print(f"{r['layers']:>6} {r['seconds']:>8.3f} {r['speedup']:>7.2f} {r['peak_mib']:>9.1f} {r['auc5']:>6.1f} "
+        peak = "-" if r["peak_mib"] is None else f"{r['peak_mib']:.1f}"
+        print(f"{r['layers']:>6} {r['seconds']:>8.3f} {r['speedup']:>7.2f} {peak:>9} {r['auc5']:>6.1f} "
               f"{r['auc30']:>6.1f} {r['absrel']:>7.4f} {r['chamfer_rel']:>11.4f}")
     if args.csv:
         _write_csv(args.csv, rows)
