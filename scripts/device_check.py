@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """The GPU check (scripts/device_check.sh runs it): model on CUDA against the CPU, the 1B bench in bf16 to 200
-frames, Mitsuba cuda_ad_rgb and ModernGL on the GPU against CPU renders, a 2-minute training burst of the tiny
+frames, the global_frame_layers sweep on the 1B model at 100 frames of 518², Mitsuba cuda_ad_rgb and ModernGL on the GPU against CPU renders, a 2-minute training burst of the tiny
 config. Writes its tables (markdown) to --out; each section records its own failure and the others still run.
 
   python scripts/device_check.py --out out/device_check/device_check.md
@@ -85,6 +85,15 @@ def section_bench(dry: bool) -> list[str]:
     out = _cli(*args, timeout=300)
     return ["```", f"distill {' '.join(args)}", *out.strip().splitlines(), "```",
             "(the official release reports 8.75 s and 40.6 GB for 200 frames of 350x518 on an H100)"]
+
+
+def section_speedup(dry: bool) -> list[str]:
+    args = (["bench", "speedup", "--config", "tiny", "--frames", "4", "--size", "56", "--scenes", "1", "--repeats",
+             "1", "--layers", "0", "4"] if dry
+            else ["bench", "speedup", "--config", "vggt-1b", "--device", "cuda", "--frames", "100", "--size", "518",
+                  "--scenes", "1", "--repeats", "1", "--layers", "0", "4", "8", "12", "24"])
+    out = _cli(*args, timeout=240)
+    return ["```", f"distill {' '.join(args)}", *out.strip().splitlines(), "```"]
 
 
 def _unlit_scene():
@@ -172,7 +181,8 @@ def section_train(dry: bool) -> list[str]:
             f"{rows[-1]['loss']:.4f} | {rows[-1].get('psnr', float('nan')):.2f} |"]
 
 
-SECTIONS = {"model": section_model, "bench": section_bench, "renderers": section_renderers, "train": section_train}
+SECTIONS = {"model": section_model, "bench": section_bench, "speedup": section_speedup,
+            "renderers": section_renderers, "train": section_train}
 
 
 def main() -> int:

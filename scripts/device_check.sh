@@ -19,5 +19,5 @@ if ! "$PY" -c "import mitsuba, drjit, moderngl, kornia, xatlas, pymeshlab, trime
 fi
 export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" OMP_WAIT_POLICY=PASSIVE
 mkdir -p "$OUT"
-# 470 s: the sections' own budgets (model ~60 s, bench ~240 s, renderers ~20 s, train 120 s + data) with margin
+# 470 s: the sections' own budgets (model ~40 s, bench ~180 s, speedup ~60 s, renderers ~10 s, train 120 s + data)
 timeout 470 "$PY" scripts/device_check.py --out "$OUT/device_check.md" "$@"
