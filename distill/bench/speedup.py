@@ -37,6 +37,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--size", type=int, default=None, help="image side in pixels (default 112, 126 for tiny)")
     p.add_argument("--scenes", type=int, default=2, help="scenes (tiny) or random image sets (others)")
     p.add_argument("--repeats", type=int, default=2, help="timed forwards per setting and scene (best kept)")
+    p.add_argument("--weights", default=None, help="a VGGT checkpoint (e.g. the official model.pt) instead of "
+                                                    "random weights; --config then names its architecture")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument("--seed", type=int, default=0, help="scene / image seed")
     p.add_argument("--csv", default=None, help="also write the table to this CSV file (atomically)")
@@ -61,13 +63,15 @@ def _inputs(config: str, scenes: int, frames: int, size: int, seed: int) -> list
     return out
 
 
-def _model(config: str, device):
+def _model(config: str, device, weights: str | None = None):
     from model import VGGT
     from model.nvs import VGGTNVS
 
     from ..weights import shipped_weights
     from .model import deterministic_weights
 
+    if weights:
+        return VGGT.from_pretrained(weights, config=config, device=device).eval()
     if config == "tiny":
         shipped = shipped_weights()
         if shipped is None:
@@ -106,14 +110,14 @@ def _agreement(pred: tuple, exact: tuple, seed: int) -> dict:
 
 
 def sweep(config: str, layers: list[int], frames: int, size: int, scenes: int, repeats: int, device: str,
-          seed: int) -> list[dict]:
+          seed: int, weights: str | None = None) -> list[dict]:
     """One row per setting in `layers`: best forward time summed over the scenes, peak memory, mean agreement."""
     import torch
 
     from .model import _reset_peak, _rss
 
     dev = torch.device(device)
-    model = _model(config, dev)
+    model = _model(config, dev, weights)
     sets = [x.to(dev) for x in _inputs(config, scenes, frames, size, seed)]
     agg = model.aggregator
     _forward(model, sets[0])  # warm-up: the first forward's one-off costs belong to no setting
@@ -188,7 +192,8 @@ def run(args: argparse.Namespace) -> int:
         import torch
         if not torch.cuda.is_available():
             raise DistillError("--device cuda: no CUDA device is available here; use --device cpu")
-    rows = sweep(args.config, layers, args.frames, size, args.scenes, args.repeats, args.device, args.seed)
+    rows = sweep(args.config, layers, args.frames, size, args.scenes, args.repeats, args.device, args.seed,
+                 args.weights)
     print(f"speedup bench: config {args.config} ({rows[0]['inputs']} inputs), {args.scenes} x {args.frames} frames "
           f"of {size}x{size}, {args.device}; agreement with the exact model (layers 0); time summed over scenes")
     print(f"{'layers':>6} {'seconds':>8} {'speedup':>7} {'peak MiB':>9} {'AUC@5':>6} {'AUC@30':>6} {'AbsRel':>7} "
