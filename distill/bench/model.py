@@ -8,7 +8,7 @@ depend on them. `--release PATH` runs the official code (a checkout of facebookr
 only) on the same weights and inputs in the same way and prints the ratios and the largest output
 difference. Growth columns are the local exponents d log(y) / d log(frames): 1 is linear, 2 quadratic.
 Examples:
-  distill bench model                                        # tiny on the CPU, 1..32 frames at 112x112
+  distill bench model                                        # tiny on the CPU, 1..64 frames at 112x112
   distill bench model --config small --frames 1 4 16
   distill bench model --config vggt-1b --size 224 --frames 1 4 8 --repeats 0 --release /tmp/vggt
   distill bench model --config vggt-1b --device cuda --dtype bf16 --frames 1 8 32 100 200
@@ -28,8 +28,8 @@ import zlib
 
 from distill.errors import DistillError
 
-CPU_FRAMES = [1, 2, 4, 8, 16, 32]
-GPU_FRAMES_1B = [1, 2, 4, 8, 16, 32, 64, 100, 200]
+CPU_FRAMES = [1, 2, 4, 8, 16, 32, 64]
+GPU_FRAMES_1B = [1, 2, 4, 8, 16, 32, 64, 100, 200, 256]
 OUTPUT_KEYS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf", "track", "vis", "conf")
 
 
