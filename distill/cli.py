@@ -19,7 +19,8 @@ COMMANDS = {
                       "evaluate cameras, depth and points on scenes with cameras (RRA/RTA/AUC, AbsRel, Chamfer)"),
     "export": ("distill.commands.export", "reconstruct a textured mesh and export GLB, OBJ, PLY, COLMAP, transforms.json"),
     "refine": ("distill.commands.refine", "optimise a baked texture against the source views through Mitsuba (prb)"),
-    "bench": ("distill.bench", "print benchmark tables (render, zoo, model, bake, tradeoff, reproject, images)"),
+    "bench": ("distill.bench", "print benchmark tables (render, zoo, model, bake, tradeoff, reproject, images, fd, "
+                               "speedup)"),
 }
 
 

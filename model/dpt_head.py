@@ -58,7 +58,7 @@ class ResidualConvUnit(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         y = F.relu(x)
-        return self.conv2(F.relu(self.conv1(y))) + y
+        return self.conv2(F.relu_(self.conv1(y))).add_(y)
 
 
 class FeatureFusionBlock(nn.Module):
@@ -123,7 +123,7 @@ class DPTHead(nn.Module):
         else:
             self.scratch.output_conv1 = nn.Conv2d(features, features // 2, 3, padding=1)
             self.scratch.output_conv2 = nn.Sequential(
-                nn.Conv2d(features // 2, 32, 3, padding=1), nn.ReLU(), nn.Conv2d(32, output_dim, 1))
+                nn.Conv2d(features // 2, 32, 3, padding=1), nn.ReLU(inplace=True), nn.Conv2d(32, output_dim, 1))
 
     def forward(self, layers: list[Tensor | None], images: Tensor, patch_start_idx: int):
         """layers: aggregator outputs, each [B, S, P, 2C]; images [B, S, 3, H, W].
@@ -141,7 +141,8 @@ class DPTHead(nn.Module):
         return values, conf
 
     def _add_pos(self, x: Tensor, aspect: float) -> Tensor:
-        return x + 0.1 * _uv_embedding(x.shape[1], x.shape[2], x.shape[3], aspect, x.dtype, x.device)[None]
+        """x [N, C, h, w] (a fresh tensor of this head's: updated in place) + the scaled uv embedding."""
+        return x.add_(0.1 * _uv_embedding(x.shape[1], x.shape[2], x.shape[3], aspect, x.dtype, x.device)[None])
 
     def _frames(self, layers, images: Tensor, patch_start_idx: int, start: int, stop: int):
         b, _, _, h, w = images.shape
@@ -158,10 +159,13 @@ class DPTHead(nn.Module):
             feats.append(self.resize_layers[i](x))
         sc = self.scratch
         l1, l2, l3, l4 = (getattr(sc, f"layer{i + 1}_rn")(f) for i, f in enumerate(feats))
+        del feats
         out = sc.refinenet4(l4, size=l3.shape[2:])
         out = sc.refinenet3(out, l3, size=l2.shape[2:])
         out = sc.refinenet2(out, l2, size=l1.shape[2:])
+        del l2, l3, l4
         out = sc.refinenet1(out, l1)
+        del l1
         out = sc.output_conv1(out)
         size = (int(rows * self.patch_size / self.down_ratio), int(cols * self.patch_size / self.down_ratio))
         out = _resize(out, size)

@@ -6,6 +6,8 @@ Examples:
   distill bench tradeoff --quick
   distill bench reproject --sizes 126 --no-model
   distill bench images --megapixels 1 12 48
+  distill bench speedup --frames 8
+  distill bench fd
 """
 from __future__ import annotations
 
@@ -21,6 +23,7 @@ BENCHES = {
     "reproject": "distill.bench.reproject",
     "images": "distill.bench.images",
     "fd": "distill.bench.fd",
+    "speedup": "distill.bench.speedup",
 }
 
 
