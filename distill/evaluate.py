@@ -56,6 +56,7 @@ class EvalSettings:
     tsed_min_matches: int = 10
     tsed_max_sed_px: float = 2.0
     lpips_weights: str | None = None   # "A,B" files or folders (distill.lpips.find_weights); None: env or installed
+    allow_outside: bool = False        # read files a transforms.json names outside its scene folder
 
 
 @dataclass
@@ -220,7 +221,7 @@ def evaluate(model, data_path, settings: EvalSettings | None = None, device: str
     st = settings or EvalSettings()
     if st.geometry not in ("predicted", "oracle"):
         raise DistillError(f"geometry: expected 'predicted' or 'oracle', got {st.geometry!r}")
-    scenes = load_scenes(Path(data_path), model.config.patch_size, st.max_scenes)
+    scenes = load_scenes(Path(data_path), model.config.patch_size, st.max_scenes, st.allow_outside)
     need = st.source_views + st.target_views
     short = [s.name for s in scenes if s.images.shape[0] < need]
     if len(short) == len(scenes):

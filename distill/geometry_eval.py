@@ -254,6 +254,7 @@ class GeometrySettings:
     seed: int = 0               # the point subsample's seed (scene k uses seed + k)
     max_points: int = 20000     # points per cloud for accuracy / completeness
     patch_size: int = 14        # crop to multiples of this without a model (a model gives its own)
+    allow_outside: bool = False  # read files a transforms.json names outside its scene folder
 
 
 @dataclass
@@ -353,7 +354,7 @@ def evaluate_geometry(model, data_path, settings: GeometrySettings | None = None
     if st.max_scenes < 0:
         raise DistillError(f"max_scenes: expected 0 (all) or a positive number, got {st.max_scenes}")
     patch = model.config.patch_size if model is not None else st.patch_size
-    scenes = load_scenes(Path(data_path), patch, st.max_scenes)
+    scenes = load_scenes(Path(data_path), patch, st.max_scenes, st.allow_outside)
     if model is not None:
         model = model.to(device).eval()
     methods = [m for m in METHODS if m != "model" or model is not None]

@@ -23,6 +23,7 @@ import json
 from dataclasses import asdict
 from pathlib import Path
 
+from ..data.dataset import add_allow_outside
 from ..errors import DistillError
 from ..fsio import atomic_text, guarded_output
 
@@ -44,6 +45,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(default: $DISTILL_LPIPS_WEIGHTS, else installed copies; without them LPIPS is absent)")
     p.add_argument("--out", type=Path, default=None, help="also write the table as JSON here")
     p.add_argument("--overwrite", action="store_true")
+    add_allow_outside(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -71,7 +73,8 @@ def _run(args: argparse.Namespace) -> int:
         raise FileNotFoundError(f"--weights {weights}: no such file or folder")
     model = from_pretrained(VGGTNVS, weights, args.config)
     st = EvalSettings(args.source_views, args.target_views, geometry=args.geometry, seed=args.seed,
-                      max_scenes=args.max_scenes, lpips_weights=args.lpips_weights)
+                      max_scenes=args.max_scenes, lpips_weights=args.lpips_weights,
+                      allow_outside=args.allow_outside)
     table = evaluate(model, args.data, st, device=args.device)
     print(table.markdown())
     if args.out is not None:

@@ -14,6 +14,7 @@ import math
 from dataclasses import asdict
 from pathlib import Path
 
+from ..data.dataset import add_allow_outside
 from ..errors import DistillError
 from ..fsio import atomic_text, guarded_output
 
@@ -30,6 +31,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="cpu")
     p.add_argument("--out", type=Path, default=None, help="also write the table as JSON here")
     p.add_argument("--overwrite", action="store_true")
+    add_allow_outside(p)
 
 
 def _finite(x):
@@ -57,7 +59,8 @@ def _run(args: argparse.Namespace) -> int:
         raise DistillError(f"--max-scenes: {args.max_scenes}; pass 0 (every scene) or a positive count")
     if not args.data.exists():
         raise FileNotFoundError(f"--data {args.data}: no such folder; render one with `distill render-dataset`")
-    st = GeometrySettings(views=args.views, max_scenes=args.max_scenes, seed=args.seed, max_points=args.max_points)
+    st = GeometrySettings(views=args.views, max_scenes=args.max_scenes, seed=args.seed, max_points=args.max_points,
+                          allow_outside=args.allow_outside)
     model, weights = None, None
     if not args.baselines_only:
         from model.nvs import VGGTNVS

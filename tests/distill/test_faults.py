@@ -416,6 +416,23 @@ def test_file_paths_may_not_leave_the_dataset(tmp_path, scene, capsys):
     assert load_dataset(ds, allow_outside=True).names[0] == "secret.png"
 
 
+
+@pytest.mark.parametrize("command", [["eval", "--source-views", "2", "--target-views", "1"],
+                                     ["eval-geometry", "--baselines-only", "--views", "3"]])
+def test_eval_reads_files_outside_the_dataset_only_when_allowed(tmp_path, scene, capsys, command):
+    import shutil
+
+    data = tmp_path / "data"
+    shutil.copytree(scene, data / "scene_0000")
+    shutil.move(data / "scene_0000" / "images" / "0001.png", tmp_path / "elsewhere.png")
+    tf = data / "scene_0000" / "transforms.json"
+    doc = json.loads(tf.read_text())
+    doc["frames"][1]["file_path"] = str(tmp_path / "elsewhere.png")
+    tf.write_text(json.dumps(doc))
+    _one_line(capsys, main([*command, "--data", str(data)]), "frame 1", "outside the dataset",
+              "--allow-outside-dataset")
+    assert main([*command, "--data", str(data), "--allow-outside-dataset"]) == 0
+
 # ------------------------------------------------------------------------------------------ 11: permissions
 def test_outputs_honour_the_umask(tmp_path, scene):
     from distill import export as ex
