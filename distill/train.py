@@ -28,7 +28,7 @@ from torch import Tensor, nn
 from . import losses
 from .config import ConfigError, LossConfig, TrainConfig, to_dict
 from .errors import DistillError
-from .fsio import atomic_text, atomic_write, check_output, clean_leftovers, file_mode, output_lock, report_leftovers
+from .fsio import atomic_text, atomic_write, check_output, clean_leftovers, output_lock, report_leftovers
 
 CHECKPOINT = "checkpoint.pt"
 METRICS = "metrics.jsonl"
@@ -649,9 +649,7 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
         if writer is not None:
             writer.close()
         if ddp.rank == 0 and hasattr(model, "save_pretrained"):
-            folder = model.save_pretrained(out / "model")
-            for name in ("model.safetensors", "config.json"):  # its temporary files' 0600 outlives the rename
-                os.chmod(folder / name, file_mode())
+            model.save_pretrained(out / "model")
         if ddp.active:
             dist.barrier()
         return record

@@ -14,7 +14,7 @@ from .camera_head import CameraHead
 from .config import VGGTConfig, get_config
 from .dpt_head import DPTHead
 from .track_head import TrackHead
-from .weights import WeightsError, compare_state_dict, find_weights, read_state_dict
+from .weights import WeightsError, compare_state_dict, find_weights, new_file_mode, read_state_dict
 
 
 class VGGT(nn.Module):
@@ -79,7 +79,8 @@ class VGGT(nn.Module):
         return model.to(device).eval()
 
     def save_pretrained(self, folder: str | os.PathLike) -> Path:
-        """Write config.json and model.safetensors into `folder` (each to a temporary name, then renamed)."""
+        """Write config.json and model.safetensors into `folder` (each to a temporary name given the umask's mode,
+        then renamed)."""
         from safetensors.torch import save_file
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
@@ -91,6 +92,7 @@ class VGGT(nn.Module):
             os.close(fd)
             try:
                 write(tmp)
+                os.chmod(tmp, new_file_mode())  # mkstemp's 0600 would outlive the rename
                 os.replace(tmp, folder / name)
             finally:
                 if os.path.exists(tmp):

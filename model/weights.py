@@ -16,6 +16,14 @@ class WeightsError(ValueError):
     """A checkpoint that cannot be loaded: missing, truncated, not a checkpoint, or not this architecture."""
 
 
+def new_file_mode() -> int:
+    """The mode a plain `open(path, "w")` gives a new file under the current umask (0644 under 022): what a
+    temporary file from mkstemp (0600) is given before it is renamed into place, as distill.fsio.file_mode."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
 def find_weights(path: str | os.PathLike) -> tuple[Path, dict]:
     """A weights file and the config.json fields next to it (empty when there is none).
 

@@ -132,3 +132,17 @@ def test_config_json_fields_and_unknown_keys(tmp_path, small):
     cfg["unrelated_key"] = 1  # ignored: the weights decide whether the folder fits
     (folder / "config.json").write_text(json.dumps(cfg))
     assert VGGT.from_pretrained(folder).config == small.config
+
+
+@pytest.mark.parametrize("umask, mode", [(0o022, 0o644), (0o077, 0o600)])
+def test_save_pretrained_files_get_the_umasks_mode(tmp_path, small, umask, mode):
+    import os
+    import stat
+
+    old = os.umask(umask)
+    try:
+        folder = small.save_pretrained(tmp_path / "w")
+    finally:
+        os.umask(old)
+    assert {p.name: oct(stat.S_IMODE(p.stat().st_mode)) for p in folder.iterdir()} == \
+        {"config.json": oct(mode), "model.safetensors": oct(mode)}
