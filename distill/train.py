@@ -672,19 +672,11 @@ def _tensorboard(out: Path):
 
 
 def main(argv: list[str] | None = None) -> int:
-    """`python -m distill.train ...`: the `distill train` command without the CLI's registry (torchrun uses it)."""
-    import argparse
+    """`python -m distill.train ...` (what torchrun runs): `distill train ...` through the CLI's net, so bad input
+    and OS errors are one line and exit code 2, and SIGTERM unwinds as Ctrl-C does."""
+    from .cli import main as cli_main
 
-    from .commands import train as command
-
-    parser = argparse.ArgumentParser(prog="distill train", description=command.__doc__)
-    command.add_arguments(parser)
-    args = parser.parse_args(argv)
-    try:
-        return int(command.run(args) or 0)
-    except DistillError as exc:
-        print(f"distill train: error: {str(exc).splitlines()[0]}", file=sys.stderr)
-        return 2
+    return cli_main(["train", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":

@@ -180,14 +180,15 @@ def test_the_next_run_removes_what_a_killed_run_left(tmp_path, scene, capsys):
     assert not (run / ".checkpoint.pt.u8v9w0").exists() and (run / "checkpoint.pt").exists()
 
 
-def test_sigterm_unwinds_like_ctrl_c(tmp_path, scene):
+@pytest.mark.parametrize("entry", [["distill.cli", "train"], ["distill.train"]])  # the CLI, torchrun's entry
+def test_sigterm_unwinds_like_ctrl_c(tmp_path, scene, entry):
     cfg = tmp_path / "c.yaml"
     cfg.write_text(json.dumps({"data": {"path": str(scene), "target_views": 0, "source_views": 2},
                                "model": {"kind": "vggt"}, "loss": {"depth": 1.0, "ssim_window": 5},
                                "steps": 100000, "threads": 1, "checkpoint_every": 100000}))
     out = tmp_path / "run"
     env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "distill.cli", "train", str(cfg), f"out={out}", "--no-progress"],
+    proc = subprocess.Popen([sys.executable, "-m", *entry, str(cfg), f"out={out}", "--no-progress"],
                             env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=ROOT)
     deadline = time.time() + 120
     while not ((out / "metrics.jsonl").exists() and (out / "metrics.jsonl").read_text()) and time.time() < deadline:
