@@ -4,7 +4,6 @@ from __future__ import annotations
 import argparse
 import errno
 import importlib
-import os
 import signal
 import sys
 
@@ -54,19 +53,8 @@ def _is_user_error(exc: BaseException) -> bool:
     from renderers.errors import RenderInputError
 
     from .errors import DistillError
-    return _is_cpu_oom(exc) or _bench_flag_error(exc) or isinstance(exc, (DistillError, WeightsError, RenderInputError, ImageError, OSError,
-                                                MemoryError, torch.OutOfMemoryError))
-
-
-def _bench_flag_error(exc: BaseException) -> bool:
-    """A plain ValueError raised by a bench's own `run` (distill/bench/model.py and reproject.py check their flags
-    that way); one raised deeper is a bug. Goes once those raise DistillError."""
-    tb = exc.__traceback__
-    while tb is not None and tb.tb_next is not None:
-        tb = tb.tb_next
-    code = tb.tb_frame.f_code if tb is not None else None
-    return (type(exc) is ValueError and code is not None and code.co_name == "run"
-            and os.path.basename(os.path.dirname(code.co_filename)) == "bench")
+    return _is_cpu_oom(exc) or isinstance(exc, (DistillError, WeightsError, RenderInputError, ImageError, OSError,
+                                              MemoryError, torch.OutOfMemoryError))
 
 
 def _is_cpu_oom(exc: BaseException) -> bool:

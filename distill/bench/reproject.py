@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import os
 
+from ..errors import DistillError
 from .render import _time  # median of `repeats` calls after one warm-up
 
 
@@ -60,11 +61,11 @@ def run(args: argparse.Namespace) -> int:
     from ..teacher import reproject
 
     if any(s <= 0 or s % 14 for s in args.sizes):
-        raise ValueError(f"--sizes {args.sizes}: give positive multiples of the patch size 14")
+        raise DistillError(f"--sizes {args.sizes}: give positive multiples of the patch size 14")
     if args.sources < 1 or args.targets < 1:
-        raise ValueError("--sources and --targets must be >= 1")
+        raise DistillError(f"--sources {args.sources} --targets {args.targets}: both must be >= 1")
     if args.repeats is not None and args.repeats < 1:
-        raise ValueError("--repeats must be >= 1")
+        raise DistillError(f"--repeats {args.repeats}: must be >= 1")
     env = ", ".join(f"{k}={os.environ[k]}" for k in ("OMP_WAIT_POLICY", "OMP_NUM_THREADS") if k in os.environ)
     print(f"reproject bench: S={args.sources} sources, T={args.targets} targets, B=1, scene seed {args.seed}, "
           f"median of {args.repeats or '5 (2 above 256 px)'} after one warm-up")
