@@ -422,53 +422,95 @@ class ColmapModel:
     tracks: list[np.ndarray]
 
 
-def read_colmap(folder) -> ColmapModel:
-    """Read a COLMAP model (binary or text; pycolmap) with PINHOLE or SIMPLE_PINHOLE cameras of one image size."""
+# COLMAP camera models this reader takes: the indices of (fx, fy, cx, cy) in the parameters, and where the distortion
+# parameters (all zero, or the model is refused) begin
+_UNDISTORTED = {"PINHOLE": ((0, 1, 2, 3), 4), "SIMPLE_PINHOLE": ((0, 0, 1, 2), 3), "SIMPLE_RADIAL": ((0, 0, 1, 2), 3),
+                "RADIAL": ((0, 0, 1, 2), 3), "OPENCV": ((0, 1, 2, 3), 4), "FULL_OPENCV": ((0, 1, 2, 3), 4)}
+
+
+@dataclass(frozen=True)
+class ColmapViews:
+    """The images of a COLMAP model in image-id order: names, camera ids, K [N, 3, 3] float64 (OpenCV, pixel
+    centres at integers), cam_from_world [N, 3, 4] float64 and sizes [(height, width)] (each image its own)."""
+
+    names: list[str]
+    camera_ids: list[int]
+    K: np.ndarray
+    cam_from_world: np.ndarray
+    sizes: list[tuple[int, int]]
+
+
+def _read_reconstruction(d: Path):
+    """pycolmap's Reconstruction of the model in folder `d` (binary, else text). A model without points3D (cameras
+    made by hand) is read as one without points, as COLMAP's own empty points3D file would give."""
     import pycolmap
 
-    d = Path(folder)
-    if not any((d / f"cameras.{e}").exists() for e in ("bin", "txt")):
-        raise ExportError(f"{d}: no COLMAP model (cameras.bin or cameras.txt); pass the folder that holds it")
-    try:
-        rec = pycolmap.Reconstruction(str(d))
-    except Exception as exc:  # noqa: BLE001 - pycolmap raises RuntimeError / ValueError for bad files
-        raise ExportError(f"{d}: unreadable COLMAP model ({str(exc).strip()[:120]})") from None
+    ext = next((e for e in ("bin", "txt") if (d / f"cameras.{e}").is_file() and (d / f"images.{e}").is_file()), None)
+    if ext is None:
+        raise ExportError(f"{d}: no COLMAP model (cameras and images .bin or .txt); pass the folder that holds it")
+    with tempfile.TemporaryDirectory(prefix="distill-colmap-") as tmp:
+        src = d
+        if not (d / f"points3D.{ext}").is_file():
+            src = Path(tmp)
+            for f in d.glob(f"*.{ext}"):
+                os.symlink(f.resolve(), src / f.name)
+            (src / f"points3D.{ext}").write_bytes(struct.pack("<Q", 0) if ext == "bin" else b"")
+        try:
+            return pycolmap.Reconstruction(str(src))
+        except Exception as exc:  # noqa: BLE001 - pycolmap raises RuntimeError / ValueError for bad files
+            raise ExportError(f"{d}: unreadable COLMAP model ({str(exc).strip()[:120]})") from None
+
+
+def _views(rec, d: Path) -> ColmapViews:
     ids = sorted(rec.images)
     if not ids:
         raise ExportError(f"{d}: the COLMAP model holds no images")
-    Ks, Es, sizes, cam_ids = [], [], set(), []
+    Ks, Es, sizes = [], [], []
     for i in ids:
         im = rec.images[i]
         cam = rec.cameras[im.camera_id]
-        model = cam.model.name
-        if model not in ("PINHOLE", "SIMPLE_PINHOLE"):
-            raise ExportError(f"{d}: camera {im.camera_id} is {model}; this reader takes PINHOLE or SIMPLE_PINHOLE")
-        fx, fy, cx, cy = (cam.params if model == "PINHOLE" else np.asarray(cam.params)[[0, 0, 1, 2]])
+        model, p = cam.model.name, np.asarray(cam.params, dtype=np.float64)
+        if model not in _UNDISTORTED or np.any(p[_UNDISTORTED[model][1]:] != 0):
+            raise ExportError(f"{d}: camera {im.camera_id} is {model} with parameters {p.tolist()}; this reader takes "
+                              "models without distortion: undistort the model first (colmap image_undistorter)")
+        fx, fy, cx, cy = p[list(_UNDISTORTED[model][0])]
         Ks.append([[fx, 0.0, cx - 0.5], [0.0, fy, cy - 0.5], [0.0, 0.0, 1.0]])
         Es.append(im.cam_from_world().matrix())
-        sizes.add((cam.height, cam.width))
-        cam_ids.append(im.camera_id)
-    if len(sizes) > 1:
-        raise ExportError(f"{d}: images of different sizes {sorted(sizes)[:2]}; this reader needs one size")
-    h, w = sizes.pop()
-    row = {i: k for k, i in enumerate(ids)}
+        sizes.append((int(cam.height), int(cam.width)))
+    return ColmapViews([rec.images[i].name for i in ids], [int(rec.images[i].camera_id) for i in ids],
+                       np.asarray(Ks, dtype=np.float64), np.asarray(Es, dtype=np.float64), sizes)
+
+
+def read_colmap_views(folder) -> ColmapViews:
+    """The images (cameras, names, sizes) of a COLMAP model, binary or text (pycolmap), of any sizes."""
+    d = Path(folder)
+    return _views(_read_reconstruction(d), d)
+
+
+def read_colmap(folder) -> ColmapModel:
+    """Read a COLMAP model (binary or text; pycolmap) of cameras without distortion and of one image size, with
+    its points and tracks."""
+    d = Path(folder)
+    rec = _read_reconstruction(d)
+    v = _views(rec, d)
+    if len(set(v.sizes)) > 1:
+        raise ExportError(f"{d}: images of different sizes {sorted(set(v.sizes))[:2]}; this reader needs one size")
+    h, w = v.sizes[0]
+    row = {i: k for k, i in enumerate(sorted(rec.images))}
     pids = sorted(rec.points3D)
     pts = [rec.points3D[p] for p in pids]
-    cams = Camera(torch.tensor(np.asarray(Ks), dtype=torch.float32), torch.tensor(np.asarray(Es), dtype=torch.float32),
-                  w, h)
-    return ColmapModel(cams, [rec.images[i].name for i in ids], cam_ids,
+    cams = Camera(torch.tensor(v.K, dtype=torch.float32), torch.tensor(v.cam_from_world, dtype=torch.float32), w, h)
+    return ColmapModel(cams, v.names, v.camera_ids,
                        np.asarray([p.xyz for p in pts], dtype=np.float64).reshape(-1, 3),
                        np.asarray([p.color for p in pts], dtype=np.uint8).reshape(-1, 3),
                        [np.asarray([row[e.image_id] for e in p.track.elements], dtype=np.int64) for p in pts])
 
 
 def _one_size(read, path: Path):
-    """distill.known_cameras' reader `read` at `path`, its errors as ExportError, refusing mixed image sizes."""
-    from .known_cameras import CamerasError
-
+    """distill.known_cameras' reader `read` at `path`, its errors (and the transforms.json validation's) as ExportError, refusing mixed image sizes."""
     try:
         known = read(path)
-    except CamerasError as exc:
+    except DistillError as exc:
         raise ExportError(str(exc)) from None
     if len(set(known.sizes)) > 1:
         raise ExportError(f"{path}: images of different sizes {sorted(set(known.sizes))[:2]}; this reader needs one "

@@ -28,6 +28,7 @@ from .images import as_float, open_image
 GL_FROM_CV = torch.diag(torch.tensor([1.0, -1.0, -1.0, 1.0]))
 DEPTH_PNG_SCALE = 1e-3                        # metres per unit of a 16-bit depth PNG (millimetres), as nerfstudio
 EXACT_DEPTH_KEY = "vggt_distill_depth_path"   # a frame's float32 .npy depth in scene units
+DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")
 
 
 @dataclass
@@ -194,22 +195,22 @@ def _check_frame(fr, i: int, doc: dict, tf: Path) -> str:
             raise DistillError(f"{tf}: {where} camera_angle_x={a} is not below pi radians; it is in radians")
     else:
         raise DistillError(f"{tf}: {where} has no intrinsics (fl_x or camera_angle_x); add them")
+    for k in ("w", "h"):
+        if get(k) is not None:
+            _number(get(k), tf, where, k, positive=True)
+    for k in DISTORTION_KEYS:
+        if k in fr and _number(fr[k], tf, where, k) != 0:
+            raise DistillError(f"{tf}: {where} distortion {k}={fr[k]} is not supported; undistort the images first")
     for k in ("depth_file_path", EXACT_DEPTH_KEY, "mask_path"):
         if k in fr and not isinstance(fr[k], str):
             raise DistillError(f"{tf}: {where} {k} must be a path string, got {fr[k]!r}")
     return where
 
 
-def load_dataset(path, background=(1.0, 1.0, 1.0), max_frames: int | None = None,
-                 allow_outside: bool = False) -> Dataset:
-    """Read a folder (or file) with a nerfstudio or Blender-synthetic `transforms.json` into OpenCV cameras.
-
-    RGBA images are composited on `background`. Depth (the exact .npy of EXACT_DEPTH_KEY, else
-    `depth_file_path` with the file's depth_unit_scale_factor: see _read_depth) and masks (`mask_path`) are read
-    when listed. Distortion coefficients other than zero are refused. The whole file is validated before any image
-    is read (each error names the frame and the key); files it names must lie inside the dataset's folder unless
-    `allow_outside`.
-    """
+def read_transforms(path, max_frames: int | None = None) -> tuple[Path, dict, list[dict], list[str]]:
+    """The transforms.json at `path` (the file, or a folder holding one) validated whole before anything it names
+    is read: (the file, its document, its first `max_frames` frames, each frame's name for messages). Every error
+    names the frame and the key (types, shapes, finiteness, intrinsics); distortion other than zero is refused."""
     p = Path(path)
     tf = p / "transforms.json" if p.is_dir() else p
     if not tf.exists():
@@ -222,15 +223,28 @@ def load_dataset(path, background=(1.0, 1.0, 1.0), max_frames: int | None = None
         raise DistillError(f"{tf}: not valid JSON ({exc})") from None
     if not isinstance(doc, dict):
         raise DistillError(f"{tf}: is a JSON {type(doc).__name__}, not an object with 'frames'")
-    root = tf.parent
     frames = doc.get("frames") or []
     if not isinstance(frames, list) or not frames:
         raise DistillError(f"{tf}: lists no frames ('frames' must be a non-empty list)")
-    for k in ("k1", "k2", "k3", "k4", "p1", "p2"):
+    for k in DISTORTION_KEYS:
         if k in doc and _number(doc[k], tf, "the file's", k) != 0:
             raise DistillError(f"{tf}: distortion {k}={doc[k]} is not supported; undistort the images first")
     frames = frames[:max_frames] if max_frames else frames
-    where = [_check_frame(fr, i, doc, tf) for i, fr in enumerate(frames)]
+    return tf, doc, frames, [_check_frame(fr, i, doc, tf) for i, fr in enumerate(frames)]
+
+
+def load_dataset(path, background=(1.0, 1.0, 1.0), max_frames: int | None = None,
+                 allow_outside: bool = False) -> Dataset:
+    """Read a folder (or file) with a nerfstudio or Blender-synthetic `transforms.json` into OpenCV cameras.
+
+    RGBA images are composited on `background`. Depth (the exact .npy of EXACT_DEPTH_KEY, else
+    `depth_file_path` with the file's depth_unit_scale_factor: see _read_depth) and masks (`mask_path`) are read
+    when listed. Distortion coefficients other than zero are refused. The whole file is validated before any image
+    is read (each error names the frame and the key); files it names must lie inside the dataset's folder unless
+    `allow_outside`.
+    """
+    tf, doc, frames, where = read_transforms(path, max_frames)
+    root = tf.parent
     depth_keys = [EXACT_DEPTH_KEY if EXACT_DEPTH_KEY in fr else "depth_file_path" for fr in frames]
     paths = [(_resolve(_inside(root, fr["file_path"], tf, w, "file_path", allow_outside)),
               *(_inside(root, fr[k], tf, w, k, allow_outside) if k in fr else None

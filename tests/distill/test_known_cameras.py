@@ -144,3 +144,29 @@ def test_reconstruct_with_given_cameras(tmp_path):
     bad = _h.cli("reconstruct", photos, "--weights", shipped_weights()[0], "--out", tmp_path / "o2",
                  "--cameras", tmp_path / "nothing")
     _h.assert_one_line_error(bad, "--cameras")
+
+
+@pytest.mark.parametrize("edit, needles", [
+    (lambda d: d["frames"][1]["transform_matrix"][2].__setitem__(1, float("nan")), ("frame 1", "transform_matrix")),
+    (lambda d: d["frames"][2].pop("transform_matrix"), ("frame 2", "no 'transform_matrix'")),
+])
+def test_reconstruct_refuses_bad_transforms_json_cameras_by_frame_and_key(tmp_path, capsys, edit, needles):
+    from PIL import Image
+
+    from distill.cli import main
+    from distill.weights import shipped_weights
+
+    cams, names = _cams(), ["a.png", "b.png", "c.png"]
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for n in names:
+        Image.new("RGB", (160, 120), (90, 120, 150)).save(photos / n)
+    tf = write_transforms_json(tmp_path / "transforms.json", cams, names, image_dir=photos)
+    doc = json.loads(tf.read_text())
+    edit(doc)
+    tf.write_text(json.dumps(doc))
+    rc = main(["reconstruct", str(photos), "--weights", str(shipped_weights()[0]), "--out", str(tmp_path / "out"),
+               "--device", "cpu", "--cameras", str(tf)])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and "Traceback" not in err, (rc, err)
+    assert all(n in err for n in needles) and "transforms.json" in err, err
