@@ -507,7 +507,8 @@ def read_colmap(folder) -> ColmapModel:
 
 
 def _one_size(read, path: Path):
-    """distill.known_cameras' reader `read` at `path`, its errors (and the transforms.json validation's) as ExportError, refusing mixed image sizes."""
+    """distill.known_cameras' reader `read` at `path`, its errors (the transforms.json validation's included) as
+    ExportError, refusing mixed image sizes."""
     try:
         known = read(path)
     except DistillError as exc:

@@ -1,5 +1,6 @@
 """Known cameras for the source views: read from a nerfstudio transforms.json (validated as distill.data reads it)
-or a COLMAP model (text or binary, through pycolmap as distill.export reads it), matched to the input frames by file name, and carried through VGGT's preprocessing.
+or a COLMAP model (text or binary, through pycolmap as distill.export reads it), matched to the input frames by
+file name, and carried through VGGT's preprocessing.
 
 Users often have cameras from COLMAP or a capture rig. `read_known_cameras` reads them (OpenCV convention, pixel
 centres at integers, intrinsics of each image at the size the model was made for); `for_frames` picks the

@@ -37,8 +37,9 @@ def test_bench_reproject_bad_size(capsys):
     assert "multiples" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("args, needle", [(["reproject", "--sizes", "28", "--repeats", "0", "--no-model"], "--repeats 0"),
-                                          (["model", "--frames", "0", "--size", "28"], "--frames [0]")])
+@pytest.mark.parametrize("args, needle", [
+    (["reproject", "--sizes", "28", "--repeats", "0", "--no-model"], "--repeats 0"),
+    (["model", "--frames", "0", "--size", "28"], "--frames [0]")])
 def test_bench_bad_flags_are_one_line_naming_the_flag(capsys, args, needle):
     assert main(["bench", *args]) == 2
     err = capsys.readouterr().err.strip()
