@@ -2,7 +2,7 @@
 # weights, for one or more CUDA GPUs. Data: nerfstudio-format scene folders (DL3DV and most captures: each
 # scene a folder with transforms.json and its images; depth is optional, see data.path in distill.config).
 #   distill train configs/vggt1b_nvs.yaml model.init=/path/to/vggt-1b/model.pt data.path=/data/dl3dv_ns
-#   torchrun --standalone --nproc_per_node=8 -m distill.train configs/vggt1b_nvs.yaml model.init=... data.path=...
+#   torchrun --standalone --nproc_per_node=8 -m distill train configs/vggt1b_nvs.yaml model.init=... data.path=...
 # Aggregator frozen (the official geometry stays as released; DDP then syncs the heads' gradients only).
 # Unfreezing it (model.freeze_aggregator=false) trains all 1.26B parameters: DDP keeps a full copy per GPU
 # (about 20 GB of weights, gradients and AdamW state in fp32 before activations); FSDP is not wired in yet.

@@ -215,7 +215,7 @@ def evaluate(model, data_path, settings: EvalSettings | None = None, device: str
     from model.nvs import interpolate_cameras
 
     from .teacher import reproject, reproject_outputs
-    from .train import collate, load_scenes, make_sample
+    from .data.sampling import collate, load_scenes, make_sample
 
     st = settings or EvalSettings()
     if st.geometry not in ("predicted", "oracle"):

@@ -343,7 +343,7 @@ def evaluate_geometry(model, data_path, settings: GeometrySettings | None = None
     (`distill.train.make_sample`)."""
     from tqdm import tqdm
 
-    from .train import load_scenes, make_sample
+    from .data.sampling import load_scenes, make_sample
 
     st = settings or GeometrySettings()
     if st.views < 2:

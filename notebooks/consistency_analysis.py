@@ -39,7 +39,7 @@ import torch
 from distill import losses
 from distill.data import make_scene
 from distill.teacher import ReprojectionTeacher
-from distill.train import Scene as TrainScene, ViewSampler, collate, make_sample
+from distill.data.sampling import Scene as TrainScene, ViewSampler, collate, make_sample
 from model.nvs import VGGTNVS
 from renderers import GLRenderer
 

@@ -160,7 +160,7 @@ def section_train(dry: bool) -> list[str]:
         data, out = Path(tmp) / "data", Path(tmp) / "run"
         _cli("render-dataset", "--scenes", "4", "--views", "8", "--size", "126", "126", "--renderer", "gl",
              "--out", str(data), timeout=300)
-        cmd = [sys.executable, "-m", "distill.train", str(ROOT / "configs" / "tiny_nvs.yaml"), f"data.path={data}",
+        cmd = [sys.executable, "-m", "distill", "train", str(ROOT / "configs" / "tiny_nvs.yaml"), f"data.path={data}",
                f"out={out}", "steps=1000000", "checkpoint_every=1000000", f"device={'cpu' if dry else 'cuda'}",
                "--no-progress"]
         proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)

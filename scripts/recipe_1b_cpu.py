@@ -68,7 +68,7 @@ def step_losses_in_subprocess(data: Path, out: Path, nproc: int) -> tuple[list[f
     launcher = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}"] \
         if nproc > 1 else [sys.executable]
     t0 = time.perf_counter()
-    proc = subprocess.run([*launcher, "-m", "distill.train", str(CONFIG), *OVERRIDES, f"data.path={data}",
+    proc = subprocess.run([*launcher, "-m", "distill", "train", str(CONFIG), *OVERRIDES, f"data.path={data}",
                            f"out={out}", "--no-progress", "--overwrite"], env=env(), capture_output=True, text=True)
     if proc.returncode != 0:
         raise SystemExit(f"training with {nproc} process(es) failed:\n{proc.stderr[-3000:]}")
@@ -82,7 +82,8 @@ def objective_losses(data: Path) -> dict:
     import torch
 
     from distill.config import load_config
-    from distill.train import build_model, collate, load_scenes, make_objective, make_sample
+    from distill.data import collate, load_scenes, make_sample
+    from distill.train import build_model, make_objective
 
     torch.set_num_threads(1)
     cfg = load_config(CONFIG, OVERRIDES + [f"data.path={data}", "out=/tmp/unused"])

@@ -4,7 +4,7 @@ Examples:
   distill train configs/tiny_nvs.yaml data.path=data/train steps=2000
   distill train configs/tiny_nvs.yaml data.path=data/train --resume      # continue after a crash or kill
   distill train configs/tiny_nvs.yaml data.path=data/train steps=4000 --extend   # a finished run, longer
-  python -m torch.distributed.run --standalone --nproc_per_node=2 -m distill.train configs/tiny_nvs.yaml
+  python -m torch.distributed.run --standalone --nproc_per_node=2 -m distill train configs/tiny_nvs.yaml
 Writes checkpoint.pt, metrics.jsonl, config.yaml and model/ (the final weights) into `out`.
 """
 from __future__ import annotations

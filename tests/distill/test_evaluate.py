@@ -112,7 +112,7 @@ def test_object_masks_match_a_render_without_the_ground():
     """The object pixels (true surface above the ground plane) are where a render of the objects alone is the
     front-most surface: an independent answer from the renderer."""
     from distill.evaluate import object_masks
-    from distill.train import Scene
+    from distill.data.sampling import Scene
     from renderers import Scene as RScene
 
     proc = make_scene(4)

@@ -153,7 +153,7 @@ def test_a_stale_lock_after_a_crash_is_detected_and_taken_over(tmp_path):
 
 # ------------------------------------------------------------------------------------------ 4: crash leftovers
 def test_temporary_scene_folders_are_never_read_as_scenes(tmp_path, scene):
-    from distill.train import load_scenes
+    from distill.data import load_scenes
 
     import shutil
     shutil.copytree(scene, tmp_path / "scene_0000")
@@ -364,7 +364,7 @@ def test_max_scenes_minus_one_is_refused_not_dropping_a_scene(tmp_path, scene):
     import shutil
 
     from distill.errors import DistillError
-    from distill.train import load_scenes
+    from distill.data import load_scenes
 
     for name in ("scene_0000", "scene_0001"):
         shutil.copytree(scene, tmp_path / name)

@@ -12,7 +12,8 @@ sys.path.insert(0, str(ROOT / "scripts"))
 import recipe_1b_cpu as recipe  # noqa: E402
 
 from distill.config import load_config  # noqa: E402
-from distill.train import build_model, collate, load_scenes, make_objective, make_sample  # noqa: E402
+from distill.data import collate, load_scenes, make_sample  # noqa: E402
+from distill.train import build_model, make_objective  # noqa: E402
 
 
 def test_the_recipe_config_is_the_1b_head_recipe():

@@ -1,4 +1,5 @@
-"""distill.config and distill.train: typed overrides, schedule, sampling, exact resume (also after kill -9), DDP."""
+"""distill.config, distill.data.sampling and distill.train: typed overrides, schedule, sampling, exact resume (also
+after kill -9), DDP."""
 import json
 import math
 import os
@@ -14,7 +15,8 @@ import torch
 from distill.config import ConfigError, TrainConfig, apply_override, load_config
 from distill.data import load_dataset, write_scene_dataset
 from distill.errors import DistillError
-from distill.train import ViewSampler, load_scenes, lr_factor, make_sample, train
+from distill.data import ViewSampler, load_scenes, make_sample
+from distill.train import lr_factor, train
 from renderers import Camera
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -219,7 +221,7 @@ def _write_yaml(tmp_path, data, steps):
 
 def test_nvs_resume_after_sigkill_matches_uninterrupted_run(data, tmp_path):
     cfg = _write_yaml(tmp_path, data, steps=7)
-    cmd = lambda out, *x: [sys.executable, "-m", "distill.train", str(cfg), f"out={out}", "--no-progress", *x]  # noqa
+    cmd = lambda out, *x: [sys.executable, "-m", "distill", "train", str(cfg), f"out={out}", "--no-progress", *x]  # noqa
     full = subprocess.run(cmd(tmp_path / "full"), env=_env(), capture_output=True, text=True, timeout=300)
     assert full.returncode == 0, full.stderr
     killed = tmp_path / "killed"
@@ -248,11 +250,11 @@ def test_nvs_resume_after_sigkill_matches_uninterrupted_run(data, tmp_path):
 
 def test_ddp_two_processes_match_one_process(data, tmp_path):
     cfg = _write_yaml(tmp_path, data, steps=3)
-    one = subprocess.run([sys.executable, "-m", "distill.train", str(cfg), f"out={tmp_path / 'one'}",
+    one = subprocess.run([sys.executable, "-m", "distill", "train", str(cfg), f"out={tmp_path / 'one'}",
                           "--no-progress"], env=_env(), capture_output=True, text=True, timeout=300)
     assert one.returncode == 0, one.stderr
     two = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
-                          "-m", "distill.train", str(cfg), f"out={tmp_path / 'two'}", "--no-progress"],
+                          "-m", "distill", "train", str(cfg), f"out={tmp_path / 'two'}", "--no-progress"],
                          env=_env(), capture_output=True, text=True, timeout=300)
     assert two.returncode == 0, two.stderr[-3000:]
     a, b = _losses(tmp_path / "one"), _losses(tmp_path / "two")
@@ -282,8 +284,8 @@ def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
 
 
 def test_command_line_entry_reports_errors_in_one_line(tmp_path, capsys):
-    from distill.train import main
-    assert main([str(tmp_path / "missing.yaml")]) == 2
+    from distill.cli import main
+    assert main(["train", str(tmp_path / "missing.yaml")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "config file not found" in err[0]
 
@@ -372,7 +374,8 @@ def test_warp_training_updates_the_blend_and_saves_a_warp_model(data, tmp_path):
     """model.warp: the model blends warped source pixels (by the data's cameras), its blend network trains, and
     the saved weights load back as an nvs_warp model whose outputs match the trained one."""
     from model.nvs import VGGTNVS
-    from distill.train import build_model, collate, make_sample
+    from distill.data import collate, make_sample
+    from distill.train import build_model
 
     cfg = _cfg(data, tmp_path / "w", **{"model.warp": True, "loss.target_depth": 0.1, "steps": 3})
     torch.manual_seed(cfg.seed)
