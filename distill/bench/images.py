@@ -24,7 +24,7 @@ import json, sys, time
 from pathlib import Path
 import torch
 from model import preprocess_images
-from distill.commands.reconstruct import read_frames
+from distill.pipeline import read_frames
 torch.set_num_threads(1)
 def kb(key):
     return next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith(key + ":"))

@@ -21,12 +21,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .. import pipeline as pl
 from ..errors import DistillError
+from ..fsio import guarded_output
 from ..weights import shipped_weights
-from ..fsio import atomic_folder, guarded_output
-from .reconstruct import (Progress, add_common, build_outputs, check_prediction, finish, generate_views, load_model,
-                          predict, resolve_device, save_png, warn_untrusted)
-
+from .reconstruct import add_common, resolve_device
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -97,13 +96,13 @@ def _run(args: argparse.Namespace) -> int:
     from ..data import make_scene
     from ..geometry import GeometrySource
 
-    progress = Progress(8 + generate + (geometry == "model"), "demo")  # + loading weights, + VGGT prediction
+    progress = pl.Progress(8 + generate + (geometry == "model"), "demo")  # + loading weights, + VGGT prediction
     if why:
         print(f"demo: {why}", flush=True)
     model = is_nvs = None
     if generate:  # a bad weights file fails before any rendering
         with progress.stage(f"loading weights {weights}"):
-            model, is_nvs = load_model(weights, config, device, 8)
+            model, is_nvs = pl.load_model(weights, config, device, 8)
         progress.total += int(is_nvs)  # + generating the novel views
     proc = make_scene(args.seed, lights="area")  # an area light: shadows that only Mitsuba simulates
     cams = proc.orbit(s["views"], size, size)
@@ -129,17 +128,17 @@ def _run(args: argparse.Namespace) -> int:
     if geometry == "model":
         with progress.stage(f"VGGT ({type(model).__name__}) on {s['views']} views ({device})"):
             images = rgb.permute(0, 3, 1, 2).contiguous()
-            pred = predict(model, images.to(device))
-            check_prediction(pred, weights)
+            pred = pl.predict(model, images.to(device))
+            pl.check_prediction(pred, weights)
             src = GeometrySource.from_vggt(pred, images)
         path = _rescale_path(path, truth_src, src)
         if is_nvs:
-            generated = lambda: generate_views(model, images.to(device), path, geometry=src)  # noqa: E731
+            generated = lambda: pl.generate_views(model, images.to(device), path, geometry=src)  # noqa: E731
     else:
         src = truth_src
         if generate and is_nvs:  # the generative head at the true canonical cameras
             images = rgb.permute(0, 3, 1, 2).contiguous()
-            generated = lambda: generate_views(model, images.to(device), path,  # noqa: E731
+            generated = lambda: pl.generate_views(model, images.to(device), path,  # noqa: E731
                                                source_cameras=truth_src.cameras, geometry=truth_src)
     k = s["truth"]
     idx = sorted({round(i * (s["frames"] - 1) / max(k - 1, 1)) for i in range(k)})
@@ -150,45 +149,38 @@ def _run(args: argparse.Namespace) -> int:
     if geometry == "model":
         target = target * _scale(truth_src, src)
     notes = [f"Geometry: oracle — {why}." if why else f"Geometry: {geometry}."]
-    distrust = warn_untrusted(src, "demo") if geometry == "model" else []
+    distrust = pl.warn_untrusted(src, "demo") if geometry == "model" else []
     notes[:0] = [f"Untrusted geometry: {w}." for w in distrust]
     if generated is None:
         notes.append("Novel views: the teacher's reprojection of the baked mesh (no generative-head weights "
                      "shipped yet), not the generative head.")
-    with atomic_folder(args.out) as tmp:
-        rep, metrics = build_outputs(
-            tmp, src, [f"{i:04d}.png" for i in range(s["views"])], path, progress, faces=s["faces"],
-            texture=s["texture"], seed=args.seed, conf_percentile=10.0 if geometry == "model" else 0.0,
-            generated=generated, truth=(idx, truth), poisson_depth=s["poisson_depth"],
-            title=f"vggt-distill demo: procedural scene {args.seed} ({', '.join(proc.shapes)})",
-            subtitle=f"{s['views']} Mitsuba views of {size}², geometry: {geometry}"
-                     + f", novel views: {'generated (' + str(weights) + ')' if generated else 'teacher'}"
-                     + f", {s['frames']} novel views",
-            view={"eye": [0.0, 0.0, 0.0], "up": (up / up.norm()).tolist(),
-                  "target": target[:3].tolist()}, notes=notes)
-        for n, j in enumerate(idx):
-            save_png(tmp / "views" / f"truth_{j:03d}.png", truth[n])
-        rep.heading("Ground truth at novel cameras", "Mitsuba renders of the true scene (not seen by any step)")
-        rep.images([(f"views/truth_{j:03d}.png", f"truth, novel {j}") for j in idx])
-        rep.images([(f"views/novel_{j:03d}.png", f"shown, novel {j}") for j in idx])
-        rep.heading("Render plan (renderers.plan)")
-        rep.preformatted(rplan.explain())
-        metrics.update(geometry_warnings=distrust, scene_seed=args.seed, shapes=proc.shapes, size=size, geometry_reason=why or geometry,
-                       weights=str(weights) if generate else None, device=str(device),
-                       plan={"backend": rplan.backend, "integrator": rplan.integrator, "max_depth": rplan.max_depth,
-                             "spp": rplan.spp, "reasons": list(rplan.reasons)}, quick=bool(args.quick))
-        finish(tmp, rep, metrics, progress)
+    result = pl.reconstruct(
+        args.out, src, [f"{i:04d}.png" for i in range(s["views"])], path, progress,
+        pl.OutputSettings(faces=s["faces"], texture=s["texture"], seed=args.seed,
+                          conf_percentile=10.0 if geometry == "model" else 0.0, poisson_depth=s["poisson_depth"]),
+        generated=generated, truth=(idx, truth),
+        truth_caption="Mitsuba renders of the true scene (not seen by any step)",
+        title=f"vggt-distill demo: procedural scene {args.seed} ({', '.join(proc.shapes)})",
+        subtitle=f"{s['views']} Mitsuba views of {size}², geometry: {geometry}"
+                 + f", novel views: {'generated (' + str(weights) + ')' if generated else 'teacher'}"
+                 + f", {s['frames']} novel views",
+        view={"eye": [0.0, 0.0, 0.0], "up": (up / up.norm()).tolist(), "target": target[:3].tolist()},
+        notes=notes, warnings=distrust, texts=[("Render plan (renderers.plan)", rplan.explain())],
+        context=dict(scene_seed=args.seed, shapes=proc.shapes, size=size, geometry_reason=why or geometry,
+                     weights=str(weights) if generate else None, device=str(device),
+                     plan={"backend": rplan.backend, "integrator": rplan.integrator, "max_depth": rplan.max_depth,
+                           "spp": rplan.spp, "reasons": list(rplan.reasons)}, quick=bool(args.quick)))
     print(f"demo: scene {args.seed} ({', '.join(proc.shapes)}), geometry {geometry}, "
-          f"novel views: {metrics['novel_views_source']} -> {args.out}/report.html ({progress.elapsed:.1f} s)")
-    rows = metrics["novel_vs_ground_truth"]
+          f"novel views: {result.novel_views_source} -> {args.out}/report.html ({progress.elapsed:.1f} s)")
+    rows = result.novel_vs_ground_truth
     if generated is not None:
         print("demo: generated novel views vs truth: "
               + ", ".join(f"{label} {np.nanmean([r[key] for r in rows]):.1f} dB" for key, label in (
                   ("generated_psnr_db_whole_image", "whole image"), ("generated_psnr_db_visible", "visible"),
                   ("generated_psnr_db_disoccluded", "disoccluded"))))
-    print(f"demo: teacher (baked mesh, {metrics['mesh_faces']} faces) vs truth at novel views (valid px): "
+    print(f"demo: teacher (baked mesh, {result.mesh_faces} faces) vs truth at novel views (valid px): "
           + ", ".join(f"{r['teacher_psnr_db_valid']:.1f}" for r in rows) + " dB; self-consistency (bake vs its "
-          f"own source views): {metrics['reprojection_psnr_db_mean']:.1f} dB")
+          f"own source views): {result.reprojection_psnr_db_mean:.1f} dB")
     return 0
 
 

@@ -13,23 +13,12 @@ The output folder is written complete or not at all; an existing one is refused 
 from __future__ import annotations
 
 import argparse
-import json
-import sys
-import time
-from contextlib import contextmanager
 from pathlib import Path
-from typing import Callable, Sequence
 
-import numpy as np
 import torch
 
-from ..data.images import read_photo
 from ..errors import DistillError
-from ..fsio import atomic_folder, guarded_output, regular_file
-from ..metrics import psnr
-
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".webp", ".tif", ".tiff")
-VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v", ".gif")
+from ..fsio import guarded_output
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -65,8 +54,6 @@ def add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
 
 
-# ----------------------------------------------------------------------------- small helpers
-
 def resolve_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -83,442 +70,13 @@ def resolve_device(name: str) -> torch.device:
     return dev
 
 
-class Progress:
-    """Numbered stages on stdout with their time (stderr stays for the one-line error)."""
-
-    def __init__(self, total: int, name: str):
-        self.total, self.name, self.i, self.times = total, name, 0, {}
-        self.t0 = time.perf_counter()
-
-    @contextmanager
-    def stage(self, what: str):
-        self.i += 1
-        print(f"{self.name} [{self.i}/{self.total}] {what} ...", flush=True)
-        t = time.perf_counter()
-        yield
-        dt = time.perf_counter() - t
-        self.times[what] = round(dt, 2)
-        print(f"{self.name} [{self.i}/{self.total}] {what}: {dt:.1f} s", flush=True)
-
-    @property
-    def elapsed(self) -> float:
-        return time.perf_counter() - self.t0
-
-
-def to_uint8(img: torch.Tensor) -> np.ndarray:
-    """[..., 3] float in [0, 1] -> uint8."""
-    return (img.detach().float().cpu().clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)
-
-
-def save_png(path: Path, img: torch.Tensor) -> None:
-    from PIL import Image
-    Image.fromarray(to_uint8(img)).save(path)
-
-
-def colorize(x: torch.Tensor, valid: torch.Tensor | None = None, cmap: str = "turbo", invert: bool = False) -> torch.Tensor:
-    """[H, W] scalar map -> [H, W, 3] colours (2nd..98th percentile of the valid values), black where invalid."""
-    from matplotlib import colormaps
-
-    valid = (x > 0) if valid is None else valid
-    v = x[valid]
-    lo, hi = (float(torch.quantile(v.float(), 0.02)), float(torch.quantile(v.float(), 0.98))) if v.numel() else (0, 1)
-    t = ((x - lo) / max(hi - lo, 1e-12)).clamp(0, 1)
-    t = 1 - t if invert else t
-    rgb = torch.from_numpy(colormaps[cmap](t.numpy())[..., :3]).float()
-    return torch.where(valid[..., None], rgb, torch.zeros(3))
-
-
-def write_gif(path: Path, frames: Sequence[torch.Tensor], fps: float = 10.0) -> None:
-    import imageio.v3 as iio
-    iio.imwrite(path, np.stack([to_uint8(f) for f in frames]), extension=".gif", duration=int(1000 / fps), loop=0)
-
-
-# ----------------------------------------------------------------------------- input
-
-def read_frames(source: Path, max_frames: int) -> tuple[list, list[str]]:
-    """PIL images and names from a folder of images or a video, at most `max_frames`, evenly spaced."""
-    if max_frames < 1:
-        raise DistillError(f"--max-frames: {max_frames}; pass at least 1")
-    if not source.exists():
-        raise DistillError(f"{source}: no such file or folder; pass a folder of images or a video file")
-    if source.is_dir():
-        files = sorted(f for f in source.iterdir() if not f.is_dir() and f.suffix.lower() in IMAGE_SUFFIXES)
-        if not files:
-            raise DistillError(f"{source}: the folder holds no images ({' '.join(IMAGE_SUFFIXES)}); "
-                               "point at the folder that has the photos")
-        files = [files[i] for i in _spaced(len(files), max_frames)]
-        return [read_photo(f) for f in files], [f.name for f in files]
-    if source.suffix.lower() in IMAGE_SUFFIXES:
-        return [read_photo(source)], [source.name]
-    if source.suffix.lower() not in VIDEO_SUFFIXES:
-        raise DistillError(f"{source}: neither an image folder nor a video ({' '.join(VIDEO_SUFFIXES)})")
-    frames = _read_video(source)
-    frames = [frames[i] for i in _spaced(len(frames), max_frames)]
-    from PIL import Image
-    return [Image.fromarray(f) for f in frames], [f"{source.stem}_{i:04d}.png" for i in range(len(frames))]
-
-
-def _spaced(n: int, k: int) -> list[int]:
-    return list(range(n)) if n <= k else sorted({round(i * (n - 1) / (k - 1)) for i in range(k)}) if k > 1 else [0]
-
-
-def _read_video(path: Path) -> list[np.ndarray]:
-    if regular_file(path, "video").stat().st_size == 0:
-        raise DistillError(f"{path}: the video file is empty (no frames); pass a video with frames")
-    import imageio.v3 as iio
-    if path.suffix.lower() != ".gif":
-        try:
-            import imageio_ffmpeg  # noqa: F401
-        except ImportError:
-            try:
-                import av  # noqa: F401
-            except ImportError:
-                raise DistillError(f"{path}: reading video needs imageio's ffmpeg plugin "
-                                   "(pip install imageio[ffmpeg]) or PyAV; or extract the frames to a folder "
-                                   "and pass that") from None
-    try:
-        frames = [np.asarray(f)[..., :3] if np.asarray(f).ndim == 3 else np.repeat(np.asarray(f)[..., None], 3, -1)
-                  for f in iio.imiter(path)]
-    except Exception as exc:  # noqa: BLE001 - video backends raise many types for a bad file
-        raise DistillError(f"{path}: unreadable video ({type(exc).__name__}: {str(exc).strip()[:120]}); "
-                           "re-encode it or extract the frames to a folder") from None
-    if not frames:
-        raise DistillError(f"{path}: the video has no frames; pass a video with frames or a folder of images")
-    return [f.astype(np.uint8) for f in frames]
-
-
-# ----------------------------------------------------------------------------- model
-
-def _state_keys(weights_file: Path) -> list[str]:
-    if weights_file.suffix == ".safetensors":
-        try:
-            from safetensors import safe_open
-            with safe_open(str(weights_file), "pt") as f:
-                return list(f.keys())
-        except Exception:  # noqa: BLE001 - the loader below reports the bad file properly
-            return []
-    from model.weights import read_state_dict
-    return list(read_state_dict(weights_file))
-
-
-def load_model(weights: Path, config: str | None, device: torch.device, chunk: int):
-    """(model, is_nvs): a VGGTNVS when the checkpoint holds `nvs.*` weights, else a VGGT. WeightsError on a bad file."""
-    from model import VGGT
-    from model.nvs import NEW_PREFIX, VGGTNVS
-    from model.weights import find_weights
-
-    from ..weights import from_pretrained
-
-    weights_file, _ = find_weights(weights)
-    is_nvs = any(k.startswith(NEW_PREFIX) for k in _state_keys(weights_file))
-    cls = VGGTNVS if is_nvs else VGGT
-    model = from_pretrained(cls, weights, config, device)
-    for head in (model.depth_head, model.point_head):
-        if head is not None:
-            head.chunk_frames = max(1, int(chunk))
-    return model.eval(), is_nvs
-
-
-@torch.inference_mode()
-def predict(model, images: torch.Tensor) -> dict:
-    """images [S, 3, H, W] in [0, 1] on the model's device -> VGGT outputs on the CPU."""
-    if hasattr(model, "nvs"):
-        out = model(images[None], heads={"camera", "depth", "point"})
-    else:
-        out = model(images[None])
-    return {k: v.float().cpu() for k, v in out.items() if isinstance(v, torch.Tensor)}
-
-
-def downscale(images: torch.Tensor, width: int) -> torch.Tensor:
-    """[S, 3, H, W] preprocessed frames -> width `width`, height a multiple of 14 (antialiased; identity at W)."""
-    S, _, H, W = images.shape
-    if width >= W:
-        return images
-    h = max(14, round(H * width / W / 14) * 14)
-    return torch.nn.functional.interpolate(images, size=(h, width), mode="bilinear", antialias=True,
-                                           align_corners=False).clamp(0, 1)
-
-
-def check_prediction(out: dict, weights: Path, cameras_given: bool = False) -> None:
-    """Refuse predictions no geometry can come from (an untrained or foreign checkpoint), with a clear error.
-    cameras_given: known cameras replace the predicted ones, so only the depth must be usable."""
-    pose, depth = out["pose_enc"][0], out["depth"][0]
-    fov = pose[:, 7:]
-    bad = int((~torch.isfinite(pose)).any(-1).sum()) + int(((fov < 0.05) | (fov > 3.0)).any(-1).sum())
-    if bad and not cameras_given:
-        raise DistillError(f"{weights}: the model predicted invalid cameras for {bad} of {pose.shape[0]} frames "
-                           "(non-finite, or a field of view outside 3..170 degrees); the checkpoint is untrained or "
-                           "not a VGGT for photos like these")
-    if not (torch.isfinite(depth) & (depth > 0)).any():
-        raise DistillError(f"{weights}: the model predicted no finite positive depth; check the checkpoint")
-
-
-@torch.inference_mode()
-def generate_views(model, images: torch.Tensor, path, chunk: int = 8, source_cameras=None,
-                   geometry=None) -> torch.Tensor:
-    """VGGTNVS novel views: images [S, 3, H, W], path: T target cameras (first-camera frame) -> [T, H, W, 3].
-    source_cameras: a renderers.Camera of the S sources in the same frame when they are known (a model with
-    nvs_warp then warps by them); None: the model's own predicted cameras.
-    geometry: the GeometrySource the views must agree with; a model with nvs_condition="reprojection" is given
-    its depth maps rendered into every target camera (distill.teacher.reproject) and warps by its cameras."""
-    from ..teacher import reproject
-
-    dev = images.device
-    conditioned = getattr(model.config, "nvs_condition", "rays") == "reprojection" and geometry is not None
-    if conditioned and source_cameras is None:
-        source_cameras = geometry.cameras
-    src = None if source_cameras is None else (source_cameras.K.to(dev)[None].float(),
-                                               source_cameras.cam_from_world.to(dev)[None].float())
-    out = []
-    for a in range(0, len(path), chunk):
-        K = path.K[a:a + chunk].to(dev)[None].float()
-        E = path.cam_from_world[a:a + chunk].to(dev)[None].float()
-        kwargs = {}
-        if conditioned:
-            gc = geometry.cameras
-            conf = geometry.confidence[None] if geometry.kind == "vggt" else None
-            r = reproject(images[None].cpu(), geometry.depth[None], gc.K[None], gc.cam_from_world[None],
-                          K.cpu(), E.cpu(), conf)
-            kwargs["target_reprojection"] = r.to(dev).model_input()
-            kwargs["source_depth"] = geometry.depth[None].to(dev).float()
-        rgb = model(images[None], target_cameras=(K, E), source_cameras=src, heads={"rgb"}, **kwargs)["rgb"][0]
-        out.append(rgb.float().cpu().permute(0, 2, 3, 1))
-    return torch.cat(out)
-
-
-# ----------------------------------------------------------------------------- geometry -> outputs
-
-def build_outputs(tmp: Path, src, names: Sequence[str], path, progress: Progress, *, faces: int, texture: int,
-                  seed: int, conf_percentile: float, generated: Callable[[], torch.Tensor] | None,
-                  title: str, subtitle: str, view: dict | None = None, truth=None, notes: Sequence[str] = (),
-                  mesh_mode: str = "fused", poisson_depth: int = 8):
-    """Mesh, bake, exports, teacher and novel views of a GeometrySource into folder `tmp`; returns (report, metrics).
-
-    src: GeometrySource; names: one image name per source view; path: Camera of the novel views (src's frame);
-    generated: returns the generative head's views [T, H, W, 3] (None: the teacher's reprojection is shown);
-    truth: optional (indices into path, images [k, H, W, 3]) ground truth of some novel views.
-    """
-    from .. import export as ex
-    from ..bake import AtlasSettings, BakeSettings, bake
-    from ..geometry import FuseSettings, GeometryError, GridSettings, decimate, fuse_depth, mesh_from_depth
-    from ..report import Report
-    from ..teacher import teacher_render
-
-    S, H, W = src.depth.shape
-    q = max(0.0, min(conf_percentile, 99.0)) / 100.0
-    grid = GridSettings(conf_quantile=q)
-    metrics: dict = {"geometry": src.kind, "views": S, "image_size": [W, H]}
-    for sub in ("images", "views", "colmap"):
-        (tmp / sub).mkdir(exist_ok=True)
-    names = safe_names(names)
-    for i in range(S):
-        save_png(tmp / "images" / names[i], src.images[i])
-
-    what = "depth fusion (screened Poisson)" if mesh_mode == "fused" else "per-view depth grids"
-    with progress.stage(f"mesh: {what}, cleaning, decimation"):
-        mesh = None
-        if mesh_mode == "fused":
-            try:
-                mesh = fuse_depth(src.depth, src.cameras, src.confidence, src.images, grid=grid,
-                                  settings=FuseSettings(poisson_depth=poisson_depth, face_budget=faces,
-                                                        seed=seed))
-                metrics["mesh_kind"] = "fused (screened Poisson)"
-            except GeometryError as exc:
-                metrics["mesh_kind"] = f"per-view depth grids (Poisson failed: {str(exc)[:80]})"
-        if mesh is None:
-            mesh = decimate(mesh_from_depth(src.depth, src.cameras, src.confidence, src.images, settings=grid), faces)
-            metrics.setdefault("mesh_kind", "per-view depth grids, decimated")
-    with progress.stage(f"texture: xatlas atlas and {texture}² bake from {S} views"):
-        baked = bake(mesh, src.images, src.cameras, src.confidence, texture,
-                     BakeSettings(atlas=AtlasSettings(face_budget=faces)))
-    m = baked.mesh
-    metrics.update(mesh_vertices=int(m.vertices.shape[0]), mesh_faces=int(m.num_faces), texture_size=texture,
-                   texels_seen_fraction=float(baked.seen.float().mean()), atlas_s=baked.atlas_s, bake_s=baked.bake_s)
-
-    with progress.stage("exports: GLB, OBJ+MTL+PNG, PLY, COLMAP, transforms.json"):
-        up = ex.up_from_cameras(src.cameras)  # src's frame is the first camera's: glTF wants +Y up
-        ex.write_glb(tmp / "mesh.glb", m, up=up)
-        ex.write_obj(tmp / "mesh.obj", m)
-        valid = src.valid
-        thr = 0.0
-        if q > 0 and valid.any():
-            c = src.confidence[valid]
-            thr = float(torch.quantile(c[:: max(1, c.numel() // 200_000)].float(), q))
-        pts, cols, conf = ex.points_from_source(src, 200_000, seed, min_confidence=thr)
-        ex.write_ply_points(tmp / "points.ply", pts, cols, conf)
-        ex.write_colmap(tmp / "colmap", src.cameras, names, pts[:50_000], cols[:50_000], src.depth)
-        ex.write_transforms_json(tmp / "transforms.json", src.cameras, names, image_dir="images")
-        metrics.update(points=int(pts.shape[0]), confidence_threshold=thr)
-
-    with progress.stage(f"teacher renders at {S} source and {len(path)} novel cameras"):
-        t_src = teacher_render(baked, src.cameras)
-        t_path = teacher_render(baked, path)
-        per_view = []
-        for i in range(S):
-            vis = t_src.valid[i] & src.valid[i]
-            per_view.append({"view": names[i], "valid_fraction": float(vis.float().mean()),
-                             "reprojection_psnr_db": psnr(t_src.rgb[i], src.images[i], vis)})
-        metrics["source_views"] = per_view
-        metrics["reprojection_psnr_db_mean"] = float(np.nanmean([r["reprojection_psnr_db"] for r in per_view]))
-        metrics["novel_valid_fraction_mean"] = float(t_path.valid.float().mean())
-
-    label = "teacher reprojection (no generative-head weights: the baked mesh rendered at the novel cameras)"
-    novel = t_path.rgb
-    if generated is not None:
-        with progress.stage(f"generative head: {len(path)} novel views"):
-            novel = generated()
-        label = "generated by the VGGTNVS head"
-        metrics["novel_consistency_psnr_db"] = psnr(novel, t_path.rgb, t_path.valid)
-    metrics["novel_views_source"] = "vggtnvs" if generated is not None else "teacher_reprojection"
-    if truth is not None:
-        idx, gt = truth
-        rows = []
-        for k, j in enumerate(idx):
-            hit = t_path.valid[j]
-            row = {"novel_view": int(j)}
-            if generated is not None:  # the generated views first: the whole image, what the teacher sees, the rest
-                row.update(generated_psnr_db_whole_image=psnr(novel[j], gt[k]),
-                           generated_psnr_db_visible=psnr(novel[j], gt[k], hit),
-                           generated_psnr_db_disoccluded=psnr(novel[j], gt[k], ~hit))
-            row.update(teacher_psnr_db_valid=psnr(t_path.rgb[j], gt[k], hit),
-                       teacher_valid_fraction=float(hit.float().mean()))
-            rows.append(row)
-        metrics["novel_vs_ground_truth"] = rows
-
-    with progress.stage("report: strips, fly-through GIF and MP4, report.html"):
-        for i in range(len(path)):
-            save_png(tmp / "views" / f"novel_{i:03d}.png", novel[i])
-        pick = sorted({round(i * (len(path) - 1) / 7) for i in range(8)}) if len(path) > 8 else list(range(len(path)))
-        save_png(tmp / "novel_strip.png", torch.cat([novel[i] for i in pick], 1))
-        write_gif(tmp / "flythrough.gif", list(novel))
-        ex.write_mp4(tmp / "flythrough.mp4", list(novel))
-        for i in range(S):
-            save_png(tmp / "views" / f"depth_{i:02d}.png", colorize(src.depth[i], src.valid[i], invert=True))
-            save_png(tmp / "views" / f"teacher_{i:02d}.png", t_src.rgb[i])
-        rep = Report(title, subtitle)
-        for n in notes:
-            rep.paragraph(n, "warn")
-        rep.heading("Textured mesh (mesh.glb)", f"{metrics['mesh_faces']} faces, {metrics['mesh_vertices']} vertices, "
-                    f"{texture}² texture baked from {S} views; {metrics['mesh_kind']}")
-        rep.viewer((tmp / "mesh.glb").read_bytes(), ex.gltf_view(view or {}, up))
-        rep.heading("Novel views", label)
-        rep.images([(f"views/novel_{i:03d}.png", f"novel {i}") for i in pick])
-        rep.images([("flythrough.gif", f"fly-through, {len(path)} frames")], "strip wide")
-        rep.heading("Source views", "input · depth (near = red) · teacher render of the baked mesh at the same camera")
-        rep.images([(f"images/{names[i]}", f"input {names[i]}") for i in range(S)])
-        rep.images([(f"views/depth_{i:02d}.png", f"depth {i}") for i in range(S)])
-        rep.images([(f"views/teacher_{i:02d}.png", f"teacher {i}") for i in range(S)])
-        rep.heading("Metrics")
-        rep.table(per_view, "reprojection of the baked mesh into the source views (PSNR on the teacher's valid pixels)")
-        if truth is not None:
-            rep.table(metrics["novel_vs_ground_truth"], "novel views against ground truth renders (visible: the "
-                      "pixels the teacher render of the baked mesh covers; disoccluded: the rest)")
-        summary = {k: v for k, v in metrics.items() if not isinstance(v, (list, dict))}
-        rep.key_values(summary, "summary")
-    return rep, metrics
-
-
-def finish(tmp: Path, rep, metrics: dict, progress: Progress) -> None:
-    metrics["stage_seconds"] = progress.times
-    metrics["wall_seconds"] = round(progress.elapsed, 2)
-    rows = metrics.get("novel_vs_ground_truth") or []
-    head = {}
-    if rows and "generated_psnr_db_whole_image" in rows[0]:  # what a user came for: the generated views vs truth
-        for key, label in (("generated_psnr_db_whole_image", "generated vs truth (whole image)"),
-                           ("generated_psnr_db_visible", "generated vs truth (visible)"),
-                           ("generated_psnr_db_disoccluded", "generated vs truth (disoccluded)")):
-            head[label] = f"{float(np.nanmean([r[key] for r in rows])):.1f} dB"
-    rep.summary = {**head, "geometry": metrics["geometry"],
-                   "novel views": metrics["novel_views_source"].replace("_", " "), "mesh faces": metrics["mesh_faces"]}
-    if rows:
-        v = [r["teacher_psnr_db_valid"] for r in rows]
-        rep.summary["teacher (baked mesh) vs truth at novel views (valid px)"] = f"{float(np.nanmean(v)):.1f} dB"
-    rep.summary["self-consistency: bake vs its own source views"] = f"{metrics['reprojection_psnr_db_mean']:.1f} dB"
-    if metrics.get("geometry_warnings"):
-        rep.summary = {"untrusted geometry": f"{len(metrics['geometry_warnings'])} warning(s), see the notes",
-                       **rep.summary}
-    rep.summary["wall time"] = f"{metrics['wall_seconds']:.0f} s"
-    rep.table([{"stage": k, "seconds": v} for k, v in progress.times.items()], "time per stage")
-    rep.heading("Files")
-    files = sorted(str(p.relative_to(tmp)) for p in tmp.rglob("*") if p.is_file() and p.parent.name != "views")
-    rep.files(files + ["metrics.json", "report.html"])
-    (tmp / "metrics.json").write_text(json.dumps(metrics, indent=1, default=float))
-    rep.write(tmp / "report.html")
-
-
-def warn_untrusted(src, command: str) -> list[str]:
-    """GeometrySource.trust_warnings, each printed as one line on stderr; the caller shows them in the report
-    (headline and notes) and goes on: what the user asked for is still made."""
-    found = src.trust_warnings()
-    for w in found:
-        print(f"{command}: warning: untrusted geometry: {w}", file=sys.stderr, flush=True)
-    return found
-
-
-def use_known_cameras(src, known, names: Sequence[str], frames, mode: str, padded: tuple[int, int]):
-    """(source in the given cameras, a one-line note, rows of how far the predicted cameras were from them)."""
-    from ..geometry_eval import pose_metrics, relative_pose_errors
-
-    H, W = src.depth.shape[-2:]
-    K, E = known.for_frames(names, [(im.size[1], im.size[0]) for im in frames], mode, padded, (H, W))
-    predicted = src.cameras
-    given, scale = src.with_cameras(K, E)
-    kind = "transforms.json" if known.source.endswith(".json") else "COLMAP"
-    rows = None
-    note = (f"Cameras: given ({kind}, {known.source}), moved to the first one as the world and scaled by {scale:.4g} "
-            "to the predicted depth's (VGGT's) scale; fusion, bake, teacher and warp use them.")
-    if len(names) > 1:
-        rot, trans = relative_pose_errors(predicted.cam_from_world, given.cameras.cam_from_world)
-        m = pose_metrics(rot, trans)
-        fp = (predicted.K[:, 0, 0] / given.cameras.K[:, 0, 0].clamp_min(1e-9) - 1).abs()
-        rows = [{"pairs": int(rot.numel()), "rotation error median (deg)": float(rot.median()),
-                 "translation direction error median (deg)": float(trans.median()),
-                 "RRA@15": m["rra15"], "RTA@15": m["rta15"], "AUC@5": m["auc5"], "AUC@15": m["auc15"],
-                 "AUC@30": m["auc30"], "focal length error median (%)": float(fp.median()) * 100}]
-        note += (f" Predicted cameras against them: AUC@30 {m['auc30']:.1f}, median rotation error "
-                 f"{float(rot.median()):.1f} deg, median focal error {float(fp.median()) * 100:.1f} %.")
-    return given, note, rows
-
-
-def safe_names(names: Sequence[str]) -> list[str]:
-    """Unique PNG names without whitespace or URL-special characters (COLMAP splits on spaces; the page links them)."""
-    import re
-    stems = [re.sub(r"[^A-Za-z0-9._-]+", "_", Path(n).stem) or "frame" for n in names]
-    if len(set(stems)) < len(stems):
-        stems = [f"{i:04d}_{s}" for i, s in enumerate(stems)]
-    return [f"{s}.png" for s in stems]
-
-
-def path_through(cameras, steps: int, loop: bool = False):
-    """Novel cameras interpolated through `cameras` (slerp rotations, linear centres and K)."""
-    from renderers import Camera
-    from model.nvs import interpolate_cameras
-
-    E, K = cameras.cam_from_world.detach().float(), cameras.K.detach().float()
-    if loop and len(cameras) > 2:
-        E, K = torch.cat([E, E[:1]]), torch.cat([K, K[:1]])
-    if E.shape[0] == 1:  # one photo: a small sideways sweep around it
-        from model.nvs import offset_cameras
-        off = torch.linspace(-0.1, 0.1, max(2, steps))[:, None] * torch.tensor([1.0, 0.0, 0.0])
-        return Camera(K.expand(off.shape[0], 3, 3).contiguous(), offset_cameras(E[0], off), cameras.width,
-                      cameras.height)
-    E2, K2 = interpolate_cameras(E, K, max(1, steps))
-    return Camera(K2, E2, cameras.width, cameras.height)
-
-
-# ----------------------------------------------------------------------------- command
-
 def run(args: argparse.Namespace) -> int:
     with guarded_output(args.out, (args.input, args.weights, args.cameras), overwrite=args.overwrite,
                         command="reconstruct"):
         return _run(args)
 
 
-def _run(args: argparse.Namespace) -> int:
-    from model import preprocess_images
-
-    from ..geometry import GeometrySource
-
+def _check(args: argparse.Namespace) -> None:
     for flag, v, lo in (("--chunk", args.chunk, 1), ("--faces", args.faces, 100), ("--path-steps", args.path_steps, 1)):
         if v < lo:
             raise DistillError(f"{flag}: {v}; pass at least {lo}")
@@ -526,35 +84,31 @@ def _run(args: argparse.Namespace) -> int:
         raise DistillError(f"--texture: {args.texture} is outside 16..8192 texels; use 512..4096")
     if args.resolution % 14 or not 28 <= args.resolution <= 518:
         raise DistillError(f"--resolution: {args.resolution} must be a multiple of 14 in 28..518")
+
+
+def _run(args: argparse.Namespace) -> int:
+    from .. import pipeline as pl
+
+    _check(args)
     device = resolve_device(args.device)
     torch.manual_seed(args.seed)
-    frames, names = read_frames(args.input, args.max_frames)          # bad input fails before any work
+    frames, names = pl.read_frames(args.input, args.max_frames)      # bad input fails before any work
     known = None
     if args.cameras is not None:
         from ..known_cameras import read_known_cameras
         known = read_known_cameras(args.cameras)                     # a bad camera file fails before any work too
         known.for_frames(names, [(im.size[1], im.size[0]) for im in frames], args.mode)
     sizes = sorted({im.size for im in frames})
-    progress = Progress(8, "reconstruct")
+    progress = pl.Progress(8, "reconstruct")
     with progress.stage(f"loading weights {args.weights}"):
-        model, is_nvs = load_model(args.weights, args.config, device, args.chunk)
+        model, is_nvs = pl.load_model(args.weights, args.config, device, args.chunk)
     progress.total += int(is_nvs)
-    with progress.stage(f"preprocessing {len(frames)} frames ({args.mode}, as upstream)"):
-        images = preprocess_images(frames, mode=args.mode)            # [S, 3, H, W]; mixed sizes padded
-        padded = tuple(images.shape[-2:])
-        images = downscale(images, args.resolution)
-    with progress.stage(f"VGGT on {images.shape[0]} frames of {images.shape[3]}x{images.shape[2]} ({device})"):
-        out = predict(model, images.to(device))
-        check_prediction(out, args.weights, cameras_given=known is not None)
-        if known is not None:  # the predicted cameras only feed the comparison: keep them decodable
-            out["pose_enc"] = torch.nan_to_num(out["pose_enc"])
-            out["pose_enc"][..., 7:] = out["pose_enc"][..., 7:].clamp(0.05, 3.0)
-        src = GeometrySource.from_vggt(out, images)
-    camera_note, camera_rows = None, None
-    if known is not None:
-        src, camera_note, camera_rows = use_known_cameras(src, known, names, frames, args.mode, padded)
-    path = path_through(src.cameras, args.path_steps)
-    generated = (lambda: generate_views(model, images.to(device), path, args.chunk, geometry=src)) if is_nvs else None
+    src, images, camera_note, camera_rows = pl.photo_geometry(
+        model, frames, names, progress, weights=args.weights, device=device, mode=args.mode,
+        resolution=args.resolution, known=known)
+    path = pl.path_through(src.cameras, args.path_steps)
+    generated = ((lambda: pl.generate_views(model, images.to(device), path, args.chunk, geometry=src))
+                 if is_nvs else None)
     notes = [] if is_nvs else ["Novel views are the teacher's reprojection of the baked mesh: these weights have no "
                                "generative (VGGTNVS) head."]
     if len(sizes) > 1:
@@ -562,26 +116,26 @@ def _run(args: argparse.Namespace) -> int:
     if camera_note:
         notes.append(camera_note)
         print(f"reconstruct: {camera_note}", flush=True)
-    distrust = warn_untrusted(src, "reconstruct")
+    distrust = pl.warn_untrusted(src, "reconstruct")
     notes[:0] = [f"Untrusted geometry: {w}." for w in distrust]
-    with atomic_folder(args.out) as tmp:
-        rep, metrics = build_outputs(
-            tmp, src, names, path, progress, faces=args.faces, texture=args.texture, seed=args.seed,
-            conf_percentile=args.conf_percentile, generated=generated,
-            title=f"vggt-distill reconstruct: {args.input.name}",
-            subtitle=f"{len(frames)} frames of {images.shape[3]}x{images.shape[2]}, weights {args.weights} "
-                     f"({type(model).__name__}, embed_dim {model.config.embed_dim}, depth {model.config.depth})",
-            view={"eye": [0, 0, 0], "up": [0, -1, 0]}, notes=notes, mesh_mode=args.mesh)
-        metrics.update(input=str(args.input), weights=str(args.weights), device=str(device), seed=args.seed,
-                       input_sizes=[list(s) for s in sizes], frames=names,
-                       cameras="given" if known is not None else "predicted", geometry_warnings=distrust)
-        if known is not None:
-            metrics.update(cameras_file=str(args.cameras), predicted_vs_given_cameras=camera_rows)
-            if camera_rows:
-                rep.table(camera_rows, "the model's predicted cameras against the given ones (all pairs; AUC as "
-                          "VGGT's protocol, distill.geometry_eval)")
-        finish(tmp, rep, metrics, progress)
-    print(f"reconstruct: {len(frames)} frame{'s' if len(frames) > 1 else ''} -> {args.out}/report.html ({progress.elapsed:.1f} s); "
-          f"mesh {metrics['mesh_faces']} faces; self-consistency (bake vs its own source views, not accuracy) "
-          f"{metrics['reprojection_psnr_db_mean']:.1f} dB")
+    context = dict(input=str(args.input), weights=str(args.weights), device=str(device), seed=args.seed,
+                   input_sizes=[list(s) for s in sizes], frames=names,
+                   cameras="given" if known is not None else "predicted")
+    tables = []
+    if known is not None:
+        context.update(cameras_file=str(args.cameras), predicted_vs_given_cameras=camera_rows)
+        if camera_rows:
+            tables.append((camera_rows, "the model's predicted cameras against the given ones (all pairs; AUC as "
+                           "VGGT's protocol, distill.geometry_eval)"))
+    result = pl.reconstruct(
+        args.out, src, names, path, progress,
+        pl.OutputSettings(faces=args.faces, texture=args.texture, seed=args.seed,
+                          conf_percentile=args.conf_percentile, mesh_mode=args.mesh),
+        generated=generated, title=f"vggt-distill reconstruct: {args.input.name}",
+        subtitle=f"{len(frames)} frames of {images.shape[3]}x{images.shape[2]}, weights {args.weights} "
+                 f"({type(model).__name__}, embed_dim {model.config.embed_dim}, depth {model.config.depth})",
+        view={"eye": [0, 0, 0], "up": [0, -1, 0]}, notes=notes, warnings=distrust, tables=tables, context=context)
+    print(f"reconstruct: {len(frames)} frame{'s' if len(frames) > 1 else ''} -> {args.out}/report.html "
+          f"({progress.elapsed:.1f} s); mesh {result.mesh_faces} faces; self-consistency (bake vs its own source "
+          f"views, not accuracy) {result.reprojection_psnr_db_mean:.1f} dB")
     return 0

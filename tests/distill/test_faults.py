@@ -200,7 +200,7 @@ def test_sigterm_unwinds_like_ctrl_c(tmp_path, scene):
 
 # ------------------------------------------------------------------------------------------ 5-7: image files
 def test_16_bit_pngs_are_scaled_not_clipped(tmp_path):
-    from distill.commands.reconstruct import read_frames
+    from distill.pipeline import read_frames
     from distill.data import load_dataset
 
     ramp = np.linspace(0, 65535, 30 * 30).reshape(30, 30).astype(np.uint16)
@@ -217,7 +217,7 @@ def test_16_bit_pngs_are_scaled_not_clipped(tmp_path):
 def test_exif_orientation_is_applied(tmp_path):
     from PIL import ImageOps
 
-    from distill.commands.reconstruct import read_frames
+    from distill.pipeline import read_frames
 
     img = Image.new("RGB", (40, 20), (255, 0, 0))
     img.paste((0, 0, 255), (20, 0, 40, 20))
@@ -240,7 +240,7 @@ def test_preprocessing_memory_is_bounded_and_exact(tmp_path):
     assert torch.equal(preprocess_image(Image.fromarray(big)), torch.tensor(want).permute(2, 0, 1) / 255.0)
     Image.fromarray(big).save(tmp_path / "p.png")
     child = ("import sys, json; from pathlib import Path; import torch; torch.set_num_threads(1)\n"
-             "from model import preprocess_images\nfrom distill.commands.reconstruct import read_frames\n"
+             "from model import preprocess_images\nfrom distill.pipeline import read_frames\n"
              "kb = lambda k: next(int(l.split()[1]) for l in open('/proc/self/status') if l.startswith(k + ':'))\n"
              "open('/proc/self/clear_refs', 'w').write('5'); base = kb('VmRSS')\n"
              "preprocess_images(read_frames(Path(sys.argv[1]), 1)[0])\nprint((kb('VmHWM') - base) / 1024)\n")

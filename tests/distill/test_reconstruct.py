@@ -122,7 +122,7 @@ def test_reconstruct_bad_inputs_one_line(inputs, tmp_path):
     driver = ("import contextlib, io, json, sys, traceback\n"
               "from distill.cli import main\n"
               "res = []\n"
-              "import torch, distill.commands.reconstruct as recon\n"
+              "import torch, distill.pipeline as recon\n"
               "real_predict = recon.predict\n"
               "def oom(*a, **k): raise torch.OutOfMemoryError('CUDA out of memory. Tried to allocate 20.00 GiB')\n"
               "for argv, simulate_oom in json.loads(sys.argv[1]):\n"
@@ -155,7 +155,7 @@ def test_generative_checkpoint_is_detected_and_generates(tmp_path):
     from model import VGGT
     from model.nvs import VGGTNVS
 
-    from distill.commands.reconstruct import generate_views, load_model, path_through, predict
+    from distill.pipeline import generate_views, load_model, path_through, predict
     from distill.geometry import GeometrySource
 
     torch.manual_seed(0)
@@ -178,7 +178,7 @@ def test_video_frames_and_even_spacing(tmp_path):
     import imageio.v3 as iio
     import numpy as np
 
-    from distill.commands.reconstruct import read_frames
+    from distill.pipeline import read_frames
     frames = np.stack([np.full((20, 30, 3), 10 * i, np.uint8) for i in range(9)])
     iio.imwrite(tmp_path / "clip.gif", frames, extension=".gif", duration=50, loop=0)
     ims, names = read_frames(tmp_path / "clip.gif", max_frames=3)
@@ -191,7 +191,7 @@ def test_mp4_video_through_ffmpeg(tmp_path):
     import imageio.v3 as iio
     import numpy as np
 
-    from distill.commands.reconstruct import read_frames
+    from distill.pipeline import read_frames
     frames = np.stack([np.full((32, 48, 3), 25 * i, np.uint8) for i in range(8)])
     iio.imwrite(tmp_path / "clip.mp4", frames, fps=8, codec="libx264", macro_block_size=16)
     ims, _ = read_frames(tmp_path / "clip.mp4", max_frames=4)
