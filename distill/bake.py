@@ -271,12 +271,6 @@ def bake(mesh: Mesh, images, cameras: Camera, confidence=None, size: int = 1024,
     return BakeResult(out, cmap, seen, t1 - t0, time.perf_counter() - t1)
 
 
-def bake_texture(mesh: Mesh, images, cameras: Camera, confidence=None, size: int = 1024,
-                 settings: BakeSettings | None = None) -> Mesh:
-    """`bake(...).mesh`: the mesh with uv [V', 2] and a baked texture [size, size, 3] (see `bake`)."""
-    return bake(mesh, images, cameras, confidence, size, settings).mesh
-
-
 def _as(x, name: str) -> torch.Tensor:
     if x is None:
         raise BakeError(f"{name}: got None; pass an array")

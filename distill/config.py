@@ -280,8 +280,3 @@ def load_config(path: str | Path | None, overrides: list[str] = ()) -> TrainConf
     for text in overrides:
         apply_override(cfg, text)
     return cfg.validate()
-
-
-def config_from_dict(data: dict) -> TrainConfig:
-    """The inverse of `to_dict` (used to read the config stored in a checkpoint)."""
-    return _build(TrainConfig, data)

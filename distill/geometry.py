@@ -69,38 +69,13 @@ def unproject(depth: torch.Tensor, cameras: Camera) -> torch.Tensor:
 
 # ----------------------------------------------------------------------------- pose decoding
 
-def _quat_xyzw_to_matrix(q: torch.Tensor) -> torch.Tensor:
-    """q [..., 4] XYZW (VGGT's pose encoding), any norm → R [..., 3, 3]."""
-    q = q / q.abs().amax(-1, keepdim=True).clamp_min(torch.finfo(q.dtype).tiny)  # no under/overflow when squared
-    i, j, k, r = torch.unbind(q, -1)
-    two_s = 2.0 / (q * q).sum(-1).clamp_min(1e-12)
-    o = torch.stack([1 - two_s * (j * j + k * k), two_s * (i * j - k * r), two_s * (i * k + j * r),
-                     two_s * (i * j + k * r), 1 - two_s * (i * i + k * k), two_s * (j * k - i * r),
-                     two_s * (i * k - j * r), two_s * (j * k + i * r), 1 - two_s * (i * i + j * j)], -1)
-    return o.reshape(q.shape[:-1] + (3, 3))
-
-
 def decode_pose_encoding(pose_enc: torch.Tensor, height: int, width: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """pose_enc [S, 9] (t, quaternion XYZW, fov_h, fov_w) → (cam_from_world [S, 3, 4], K [S, 3, 3]).
+    """pose_enc [S, 9] (t, quaternion XYZW, fov_h, fov_w) → (cam_from_world [S, 3, 4], K [S, 3, 3]) in fp32, by
+    model.decode_pose (principal point at (W/2, H/2) as VGGT places it)."""
+    from model import decode_pose
 
-    Uses the model package's decoder when it has one (so both agree exactly); otherwise the same formula:
-    f = (size / 2) / tan(fov / 2), principal point (W/2, H/2) as VGGT places it.
-    """
-    try:  # the model package owns the reference implementation
-        from model import decode_pose
-    except ImportError:
-        decode_pose = None
-    if decode_pose is not None:
-        cam_from_world, K = decode_pose(pose_enc.float(), (height, width))
-        return cam_from_world.float(), K.float()
-    t = pose_enc[:, :3]
-    R = _quat_xyzw_to_matrix(pose_enc[:, 3:7])
-    fov_h, fov_w = pose_enc[:, 7], pose_enc[:, 8]
-    fy = (height / 2.0) / torch.tan(fov_h / 2.0).clamp_min(1e-6)
-    fx = (width / 2.0) / torch.tan(fov_w / 2.0).clamp_min(1e-6)
-    K = torch.zeros(pose_enc.shape[0], 3, 3)
-    K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2], K[:, 2, 2] = fx, fy, width / 2.0, height / 2.0, 1.0
-    return torch.cat([R, t[:, :, None]], -1).float(), K
+    cam_from_world, K = decode_pose(pose_enc.float(), (height, width))
+    return cam_from_world.float(), K.float()
 
 
 def _orthonormalise(R: torch.Tensor) -> torch.Tensor:

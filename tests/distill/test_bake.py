@@ -9,7 +9,7 @@ from renderers import GLRenderer, Mesh, Scene
 from renderers import primitives
 
 from distill._synthetic import box_over_ground, orbit_cameras
-from distill.bake import (AtlasError, AtlasSettings, BakeError, BakeSettings, bake, bake_texture, pull_push,
+from distill.bake import (AtlasError, AtlasSettings, BakeError, BakeSettings, bake, pull_push,
                           spatial_chunks, uv_atlas)
 from distill.geometry import FuseSettings, GeometrySource, fuse_depth
 
@@ -83,12 +83,12 @@ def test_bake_inputs_are_checked(rig):
     scene, cams, _, res, _ = rig
     mesh = merged(scene)
     with pytest.raises(BakeError, match="cameras"):
-        bake_texture(mesh, res.rgb, cams[:3], size=64)
+        bake(mesh, res.rgb, cams[:3], size=64)
     with pytest.raises(BakeError, match="size"):
-        bake_texture(mesh, res.rgb, cams, size=10)
+        bake(mesh, res.rgb, cams, size=10)
     far = Mesh(mesh.vertices + torch.tensor([100.0, 0, 0]), mesh.faces, name="elsewhere")
     with pytest.raises(BakeError, match="elsewhere: no texel is visible"):
-        bake_texture(far, res.rgb, cams, size=64)
+        bake(far, res.rgb, cams, size=64)
 
 
 def test_round_trip_on_true_geometry(rig):

@@ -1,5 +1,4 @@
 """distill.geometry: oracle / VGGT sources, grid triangulation that never bridges discontinuities, fusion."""
-import sys
 
 import pytest
 import torch
@@ -8,8 +7,8 @@ from renderers import Camera, GLRenderer
 
 from distill._synthetic import box_over_ground, orbit_cameras
 from distill.errors import DistillError
-from distill.geometry import (FuseSettings, GeometryError, GeometrySource, GridSettings, decimate,
-                              decode_pose_encoding, fuse_depth, mesh_from_depth, unproject)
+from distill.geometry import (FuseSettings, GeometryError, GeometrySource, GridSettings, decimate, fuse_depth,
+                              mesh_from_depth, unproject)
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +37,7 @@ def test_oracle_frame_is_first_camera_at_unit_mean_distance(views):
     assert torch.allclose(pw @ T[:3, :3].T + T[:3, 3], src.points[src.valid], atol=1e-4)
 
 
-def test_from_vggt_decodes_cameras_and_keeps_confidence(views, monkeypatch):
+def test_from_vggt_decodes_cameras_and_keeps_confidence(views):
     from model import encode_pose
 
     _, cams, res = views
@@ -53,11 +52,6 @@ def test_from_vggt_decodes_cameras_and_keeps_confidence(views, monkeypatch):
     assert torch.allclose(vg.cameras.K, K, atol=1e-4)
     assert torch.allclose(vg.points, unproject(src.depth, vg.cameras), atol=1e-5)
     assert torch.equal(vg.confidence[vg.valid], conf[0][vg.valid])
-    # the fallback formula (used when the model package is absent) agrees with model.decode_pose
-    E_m, K_m = decode_pose_encoding(pose, H, W)
-    monkeypatch.setitem(sys.modules, "model", None)
-    E_fb, K_fb = decode_pose_encoding(pose, H, W)
-    assert torch.allclose(E_fb, E_m, atol=1e-6) and torch.allclose(K_fb, K_m, atol=1e-5)
     with pytest.raises(DistillError, match="pose_enc"):
         GeometrySource.from_vggt({"pose_enc": pose, "depth": out["depth"], "depth_conf": conf}, res.rgb)
 
