@@ -26,7 +26,8 @@ VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v", ".gif")
 # ----------------------------------------------------------------------------- console and images
 
 class Progress:
-    """Numbered stages on stdout with their time (stderr stays for the one-line error)."""
+    """Numbered stages on stdout with their time (stderr stays for the one-line error and the progress bars).
+    `total` is the whole run's stage count, fixed before the first stage so the counter never jumps."""
 
     def __init__(self, total: int, name: str):
         self.total, self.name, self.i, self.times = total, name, 0, {}
@@ -141,16 +142,26 @@ def _state_keys(weights_file: Path) -> list[str]:
     return list(read_state_dict(weights_file))
 
 
-def load_model(weights: Path, config: str | None, device: torch.device, chunk: int):
-    """(model, is_nvs): a VGGTNVS when the checkpoint holds `nvs.*` weights, else a VGGT. WeightsError on a bad file."""
-    from model import VGGT
-    from model.nvs import NEW_PREFIX, VGGTNVS
+def has_generative_head(weights: Path) -> bool:
+    """Whether the checkpoint holds VGGTNVS (`nvs.*`) weights; WeightsError on a bad file. Known before loading,
+    so a run counts its stages (the generative head's included) from the start."""
+    from model.nvs import NEW_PREFIX
     from model.weights import find_weights
+
+    weights_file, _ = find_weights(weights)
+    return any(k.startswith(NEW_PREFIX) for k in _state_keys(weights_file))
+
+
+def load_model(weights: Path, config: str | None, device: torch.device, chunk: int, is_nvs: bool | None = None):
+    """(model, is_nvs): a VGGTNVS when the checkpoint holds `nvs.*` weights, else a VGGT. WeightsError on a bad file.
+    is_nvs: has_generative_head(weights) when the caller already asked (the checkpoint is then read once less)."""
+    from model import VGGT
+    from model.nvs import VGGTNVS
 
     from .weights import from_pretrained
 
-    weights_file, _ = find_weights(weights)
-    is_nvs = any(k.startswith(NEW_PREFIX) for k in _state_keys(weights_file))
+    if is_nvs is None:
+        is_nvs = has_generative_head(weights)
     cls = VGGTNVS if is_nvs else VGGT
     model = from_pretrained(cls, weights, config, device)
     for head in (model.depth_head, model.point_head):
@@ -195,12 +206,15 @@ def check_prediction(out: dict, weights: Path, cameras_given: bool = False) -> N
 
 @torch.inference_mode()
 def generate_views(model, images: torch.Tensor, path, chunk: int = 8, source_cameras=None,
-                   geometry=None) -> torch.Tensor:
+                   geometry=None, progress: bool | None = None) -> torch.Tensor:
     """VGGTNVS novel views: images [S, 3, H, W], path: T target cameras (first-camera frame) -> [T, H, W, 3].
     source_cameras: a renderers.Camera of the S sources in the same frame when they are known (a model with
     nvs_warp then warps by them); None: the model's own predicted cameras.
     geometry: the GeometrySource the views must agree with; a model with nvs_condition="reprojection" is given
-    its depth maps rendered into every target camera (distill.teacher.reproject) and warps by its cameras."""
+    its depth maps rendered into every target camera (distill.teacher.reproject) and warps by its cameras.
+    progress: a bar of the views on stderr (None: only when stderr is a terminal)."""
+    from tqdm import tqdm
+
     from .teacher import reproject
 
     dev = images.device
@@ -210,6 +224,8 @@ def generate_views(model, images: torch.Tensor, path, chunk: int = 8, source_cam
     src = None if source_cameras is None else (source_cameras.K.to(dev)[None].float(),
                                                source_cameras.cam_from_world.to(dev)[None].float())
     out = []
+    bar = tqdm(total=len(path), desc="generative head", unit="view", file=sys.stderr, leave=False,
+               disable=None if progress is None else not progress)
     for a in range(0, len(path), chunk):
         K = path.K[a:a + chunk].to(dev)[None].float()
         E = path.cam_from_world[a:a + chunk].to(dev)[None].float()
@@ -223,6 +239,8 @@ def generate_views(model, images: torch.Tensor, path, chunk: int = 8, source_cam
             kwargs["source_depth"] = geometry.depth[None].to(dev).float()
         rgb = model(images[None], target_cameras=(K, E), source_cameras=src, heads={"rgb"}, **kwargs)["rgb"][0]
         out.append(rgb.float().cpu().permute(0, 2, 3, 1))
+        bar.update(rgb.shape[0])
+    bar.close()
     return torch.cat(out)
 
 

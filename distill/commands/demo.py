@@ -96,14 +96,15 @@ def _run(args: argparse.Namespace) -> int:
     from ..data import make_scene
     from ..geometry import GeometrySource
 
-    progress = pl.Progress(8 + generate + (geometry == "model"), "demo")  # + loading weights, + VGGT prediction
+    is_nvs = generate and pl.has_generative_head(weights)  # a bad weights file fails before any rendering
+    # + loading weights, + VGGT prediction, + the generative head's views
+    progress = pl.Progress(8 + generate + (geometry == "model") + is_nvs, "demo")
     if why:
         print(f"demo: {why}", flush=True)
-    model = is_nvs = None
-    if generate:  # a bad weights file fails before any rendering
+    model = None
+    if generate:
         with progress.stage(f"loading weights {weights}"):
-            model, is_nvs = pl.load_model(weights, config, device, 8)
-        progress.total += int(is_nvs)  # + generating the novel views
+            model, _ = pl.load_model(weights, config, device, 8, is_nvs)
     proc = make_scene(args.seed, lights="area")  # an area light: shadows that only Mitsuba simulates
     cams = proc.orbit(s["views"], size, size)
     with progress.stage("planning the render (effect planner probes)"):
@@ -113,8 +114,8 @@ def _run(args: argparse.Namespace) -> int:
     renderer = rplan.renderer(args.seed)
     with progress.stage(f"rendering {s['views']} source views of {size}² ({rplan.backend}"
                         f"{' / ' + rplan.integrator if rplan.integrator else ''}, {rplan.spp} spp)"):
-        res = [renderer.render(proc.scene, cams[i]) for i in tqdm(range(s["views"]), unit="view", file=sys.stdout,
-                                                                   leave=False)]
+        res = [renderer.render(proc.scene, cams[i]) for i in tqdm(range(s["views"]), unit="view", file=sys.stderr,
+                                                                   leave=False, disable=None)]
     rgb = torch.stack([r.rgb for r in res]).clamp(0, 1)                 # [S, H, W, 3]
     depth, mask = torch.stack([r.depth for r in res]), torch.stack([r.mask for r in res])
     truth_src = GeometrySource.oracle(rgb, cams, depth, mask, normalize=True)

@@ -99,10 +99,10 @@ def _run(args: argparse.Namespace) -> int:
         known = read_known_cameras(args.cameras)                     # a bad camera file fails before any work too
         known.for_frames(names, [(im.size[1], im.size[0]) for im in frames], args.mode)
     sizes = sorted({im.size for im in frames})
-    progress = pl.Progress(8, "reconstruct")
+    is_nvs = pl.has_generative_head(args.weights)                   # a bad weights file fails before any work
+    progress = pl.Progress(8 + is_nvs, "reconstruct")                 # + the generative head's views
     with progress.stage(f"loading weights {args.weights}"):
-        model, is_nvs = pl.load_model(args.weights, args.config, device, args.chunk)
-    progress.total += int(is_nvs)
+        model, _ = pl.load_model(args.weights, args.config, device, args.chunk, is_nvs)
     src, images, camera_note, camera_rows = pl.photo_geometry(
         model, frames, names, progress, weights=args.weights, device=device, mode=args.mode,
         resolution=args.resolution, known=known)

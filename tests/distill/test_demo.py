@@ -191,8 +191,18 @@ def test_demo_writes_every_output(demo):
     glb = trimesh.load(out / "mesh.glb", force="mesh")
     assert len(glb.faces) == m["mesh_faces"]
     assert "[1/" in r.stdout and "report.html" in r.stdout  # progress and where the page is
+    assert_steady_counter(r.stdout, "demo")
     if m["geometry"] == "oracle":
         assert "oracle" in r.stdout
+
+
+def assert_steady_counter(stdout: str, command: str) -> None:
+    """Every `command [i/n] stage ...` line has the same n, and the stages count 1..n without a gap."""
+    import re
+    found = [(int(i), int(n)) for i, n in re.findall(rf"^{command} \[(\d+)/(\d+)\] .* \.\.\.$", stdout, re.M)]
+    totals = {n for _, n in found}
+    assert len(totals) == 1, f"the stage total changed during the run: {found}"
+    assert [i for i, _ in found] == list(range(1, totals.pop() + 1)), found
 
 
 def test_demo_report_in_headless_chromium(demo):

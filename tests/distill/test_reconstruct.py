@@ -55,6 +55,7 @@ def test_reconstruct_tiny_checkpoint_cpu(inputs):
     out = root / "out"
     r = cli("reconstruct", photos, "--weights", weights, "--out", out, "--device", "cpu", *FAST)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    _h.assert_steady_counter(r.stdout, "reconstruct")
     for name in ("report.html", "metrics.json", "mesh.glb", "mesh.obj", "mesh.mtl", "mesh.png", "points.ply",
                  "colmap/cameras.txt", "colmap/images.txt", "colmap/points3D.txt", "transforms.json",
                  "flythrough.gif", "flythrough.mp4", "novel_strip.png", "images/0.png", "images/photo_1.png"):
@@ -150,12 +151,12 @@ def test_reconstruct_bad_inputs_one_line(inputs, tmp_path):
     assert not (tmp_path / "never").exists()
 
 
-def test_generative_checkpoint_is_detected_and_generates(tmp_path):
+def test_generative_checkpoint_is_detected_and_generates(tmp_path, capsys):
     """A VGGTNVS checkpoint (nvs.* keys) loads as VGGTNVS and renders the novel path; a VGGT one does not."""
     from model import VGGT
     from model.nvs import VGGTNVS
 
-    from distill.pipeline import generate_views, load_model, path_through, predict
+    from distill.pipeline import generate_views, has_generative_head, load_model, path_through, predict
     from distill.geometry import GeometrySource
 
     torch.manual_seed(0)
@@ -164,13 +165,17 @@ def test_generative_checkpoint_is_detected_and_generates(tmp_path):
     model, is_nvs = load_model(tmp_path / "nvs", None, torch.device("cpu"), chunk=2)
     assert is_nvs and isinstance(model, VGGTNVS) and model.depth_head.chunk_frames == 2
     assert load_model(tmp_path / "vggt", None, torch.device("cpu"), chunk=2)[1] is False
+    assert has_generative_head(tmp_path / "nvs") and not has_generative_head(tmp_path / "vggt")
     images = torch.rand(2, 3, 28, 42, generator=torch.Generator().manual_seed(0))
     out = predict(model, images)
     src = GeometrySource.from_vggt(out, images)
     path = path_through(src.cameras, 3)
     assert len(path) == 4
-    rgb = generate_views(model, images, path, chunk=3)
+    capsys.readouterr()
+    rgb = generate_views(model, images, path, chunk=3, progress=True)
     assert rgb.shape == (4, 28, 42, 3) and torch.isfinite(rgb).all()
+    bar = capsys.readouterr()
+    assert "generative head" in bar.err and "/4 " in bar.err and not bar.out  # a bar of the 4 views on stderr
 
 
 def test_video_frames_and_even_spacing(tmp_path):
