@@ -15,7 +15,6 @@ Without a generative head the novel views are the teacher's reprojection of the 
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -90,10 +89,6 @@ def _run(args: argparse.Namespace) -> int:
            "no shipped tiny weights under distill/assets/weights/, so geometry is the oracle (ground-truth depth)")
     size = s["size"] or (126 if generate else 168)
 
-    from renderers import plan
-    from tqdm import tqdm
-
-    from ..data import make_scene
     from ..geometry import GeometrySource
 
     is_nvs = generate and pl.has_generative_head(weights)  # a bad weights file fails before any rendering
@@ -105,50 +100,31 @@ def _run(args: argparse.Namespace) -> int:
     if generate:
         with progress.stage(f"loading weights {weights}"):
             model, _ = pl.load_model(weights, config, device, 8, is_nvs)
-    proc = make_scene(args.seed, lights="area")  # an area light: shadows that only Mitsuba simulates
-    cams = proc.orbit(s["views"], size, size)
-    with progress.stage("planning the render (effect planner probes)"):
-        rplan = plan(proc.scene, cams, outputs=("rgb", "depth", "mask"), noise_target=args.noise_target,
-                     max_spp=s["max_spp"], probe_size=s["probe_size"], probe_spp=s["probe_spp"], seed=args.seed)
-    print("\n".join("  " + ln for ln in rplan.explain().splitlines()), flush=True)
-    renderer = rplan.renderer(args.seed)
-    with progress.stage(f"rendering {s['views']} source views of {size}² ({rplan.backend}"
-                        f"{' / ' + rplan.integrator if rplan.integrator else ''}, {rplan.spp} spp)"):
-        res = [renderer.render(proc.scene, cams[i]) for i in tqdm(range(s["views"]), unit="view", file=sys.stderr,
-                                                                   leave=False, disable=None)]
-    rgb = torch.stack([r.rgb for r in res]).clamp(0, 1)                 # [S, H, W, 3]
-    depth, mask = torch.stack([r.depth for r in res]), torch.stack([r.mask for r in res])
-    truth_src = GeometrySource.oracle(rgb, cams, depth, mask, normalize=True)
-
-    # novel cameras: the source views' orbit (30 degrees up), offset by half a source step plus half a frame
-    # step so that (for the defaults) none coincides with a source view; the shipped tiny weights saw only such
-    # rings in training (distill render-dataset orbits), no other elevation
-    path_world = proc.orbit(s["frames"], size, size, start_deg=180.0 / s["views"] + 180.0 / s["frames"])
-    path = truth_src.to_canonical(path_world)
+    sv = pl.render_scene(args.seed, s["views"], size, s["frames"], progress, noise_target=args.noise_target,
+                         max_spp=s["max_spp"], probe_size=s["probe_size"], probe_spp=s["probe_spp"])
+    proc, rplan, truth_src, path = sv.scene, sv.plan, sv.truth, sv.path
+    images = sv.rgb.permute(0, 3, 1, 2).contiguous()
     generated = None
     if geometry == "model":
         with progress.stage(f"VGGT ({type(model).__name__}) on {s['views']} views ({device})"):
-            images = rgb.permute(0, 3, 1, 2).contiguous()
             pred = pl.predict(model, images.to(device))
             pl.check_prediction(pred, weights)
             src = GeometrySource.from_vggt(pred, images)
-        path = _rescale_path(path, truth_src, src)
+        path = pl.rescale_path(path, truth_src, src)
         if is_nvs:
             generated = lambda: pl.generate_views(model, images.to(device), path, geometry=src)  # noqa: E731
     else:
         src = truth_src
         if generate and is_nvs:  # the generative head at the true canonical cameras
-            images = rgb.permute(0, 3, 1, 2).contiguous()
             generated = lambda: pl.generate_views(model, images.to(device), path,  # noqa: E731
-                                               source_cameras=truth_src.cameras, geometry=truth_src)
+                                                  source_cameras=truth_src.cameras, geometry=truth_src)
     k = s["truth"]
     idx = sorted({round(i * (s["frames"] - 1) / max(k - 1, 1)) for i in range(k)})
-    with progress.stage(f"rendering ground truth at {len(idx)} novel cameras"):
-        truth = torch.stack([renderer.render(proc.scene, path_world[j]).rgb for j in idx]).clamp(0, 1)
+    truth = pl.render_truth(sv, idx, progress)
     up = truth_src.canonical_from_world[:3, :3] @ torch.tensor([0.0, 0.0, 1.0])
     target = truth_src.canonical_from_world @ torch.cat([proc.center, torch.ones(1)])
     if geometry == "model":
-        target = target * _scale(truth_src, src)
+        target = target * pl.frame_scale(truth_src, src)
     notes = [f"Geometry: oracle — {why}." if why else f"Geometry: {geometry}."]
     distrust = pl.warn_untrusted(src, "demo") if geometry == "model" else []
     notes[:0] = [f"Untrusted geometry: {w}." for w in distrust]
@@ -183,20 +159,3 @@ def _run(args: argparse.Namespace) -> int:
           + ", ".join(f"{r['teacher_psnr_db_valid']:.1f}" for r in rows) + " dB; self-consistency (bake vs its "
           f"own source views): {result.reprojection_psnr_db_mean:.1f} dB")
     return 0
-
-
-def _scale(truth_src, src) -> float:
-    """Scale of the prediction's frame relative to the true canonical frame (median camera-centre ratio)."""
-    ct, cp = truth_src.cameras.centers[1:].norm(dim=-1), src.cameras.centers[1:].norm(dim=-1)
-    r = cp / ct.clamp_min(1e-9)
-    r = r[torch.isfinite(r) & (r > 0)]
-    return float(r.median()) if r.numel() else 1.0
-
-
-def _rescale_path(path, truth_src, src):
-    """Novel cameras of the true canonical frame moved into the prediction's frame (both: first camera at the
-    origin; only the scale differs)."""
-    from renderers import Camera
-    E = path.cam_from_world.clone()
-    E[:, :, 3] *= _scale(truth_src, src)
-    return Camera(path.K, E, path.width, path.height)
