@@ -153,7 +153,7 @@ def test_a_stale_lock_after_a_crash_is_detected_and_taken_over(tmp_path):
 
 # ------------------------------------------------------------------------------------------ 4: crash leftovers
 def test_temporary_scene_folders_are_never_read_as_scenes(tmp_path, scene):
-    from distill.train import load_scenes
+    from distill.data import load_scenes
 
     import shutil
     shutil.copytree(scene, tmp_path / "scene_0000")
@@ -180,7 +180,7 @@ def test_the_next_run_removes_what_a_killed_run_left(tmp_path, scene, capsys):
     assert not (run / ".checkpoint.pt.u8v9w0").exists() and (run / "checkpoint.pt").exists()
 
 
-@pytest.mark.parametrize("entry", [["distill.cli", "train"], ["distill.train"]])  # the CLI, torchrun's entry
+@pytest.mark.parametrize("entry", [["distill.cli", "train"], ["distill", "train"]])  # the CLI, and torchrun's
 def test_sigterm_unwinds_like_ctrl_c(tmp_path, scene, entry):
     cfg = tmp_path / "c.yaml"
     cfg.write_text(json.dumps({"data": {"path": str(scene), "target_views": 0, "source_views": 2},
@@ -201,7 +201,7 @@ def test_sigterm_unwinds_like_ctrl_c(tmp_path, scene, entry):
 
 # ------------------------------------------------------------------------------------------ 5-7: image files
 def test_16_bit_pngs_are_scaled_not_clipped(tmp_path):
-    from distill.commands.reconstruct import read_frames
+    from distill.pipeline import read_frames
     from distill.data import load_dataset
 
     ramp = np.linspace(0, 65535, 30 * 30).reshape(30, 30).astype(np.uint16)
@@ -218,7 +218,7 @@ def test_16_bit_pngs_are_scaled_not_clipped(tmp_path):
 def test_exif_orientation_is_applied(tmp_path):
     from PIL import ImageOps
 
-    from distill.commands.reconstruct import read_frames
+    from distill.pipeline import read_frames
 
     img = Image.new("RGB", (40, 20), (255, 0, 0))
     img.paste((0, 0, 255), (20, 0, 40, 20))
@@ -241,7 +241,7 @@ def test_preprocessing_memory_is_bounded_and_exact(tmp_path):
     assert torch.equal(preprocess_image(Image.fromarray(big)), torch.tensor(want).permute(2, 0, 1) / 255.0)
     Image.fromarray(big).save(tmp_path / "p.png")
     child = ("import sys, json; from pathlib import Path; import torch; torch.set_num_threads(1)\n"
-             "from model import preprocess_images\nfrom distill.commands.reconstruct import read_frames\n"
+             "from model import preprocess_images\nfrom distill.pipeline import read_frames\n"
              "kb = lambda k: next(int(l.split()[1]) for l in open('/proc/self/status') if l.startswith(k + ':'))\n"
              "open('/proc/self/clear_refs', 'w').write('5'); base = kb('VmRSS')\n"
              "preprocess_images(read_frames(Path(sys.argv[1]), 1)[0])\nprint((kb('VmHWM') - base) / 1024)\n")
@@ -365,7 +365,7 @@ def test_max_scenes_minus_one_is_refused_not_dropping_a_scene(tmp_path, scene):
     import shutil
 
     from distill.errors import DistillError
-    from distill.train import load_scenes
+    from distill.data import load_scenes
 
     for name in ("scene_0000", "scene_0001"):
         shutil.copytree(scene, tmp_path / name)
