@@ -4,7 +4,7 @@
 # (configs/tiny_nvs_cpu_reproj.yaml) on phase 1's ring + varied-rig data.
 #   (phase 1, then)  distill train configs/tiny_nvs_cpu_geometry_nvs.yaml
 out: runs/tiny_nvs_cpu_geometry_nvs
-steps: 1000
+steps: 800
 batch_size: 2
 seed: 13
 checkpoint_every: 100

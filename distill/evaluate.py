@@ -238,7 +238,7 @@ def evaluate(model, data_path, settings: EvalSettings | None = None, device: str
     for si, scene in enumerate(tqdm(scenes, desc="eval", unit="scene", disable=not progress)):
         if scene.images.shape[0] < need:
             continue
-        # each scene's own views, drawn as distill.train.ViewSampler draws them (one scene index, then an order)
+        # each scene's own views, drawn as distill.data.ViewSampler draws them (one scene index, then an order)
         torch.randint(len(scenes), (1,), generator=g)
         views = torch.randperm(scene.images.shape[0], generator=g)[:need].tolist()
         sample = make_sample(scene, views, st.source_views)

@@ -2,7 +2,7 @@
 (accuracy, completeness, Chamfer after a similarity alignment), on every scene of a dataset with cameras.
 
 Conventions (docs in /work/shared/CONVENTIONS.md): cameras are OpenCV `cam_from_world` [R | t] 3x4, depth is z
-along the optical axis, the world is the first camera at VGGT's scale (what `distill.train.make_sample` gives).
+along the optical axis, the world is the first camera at VGGT's scale (what `distill.data.make_sample` gives).
 
 Cameras, following VGGT's release protocol (evaluation/test_co3d.py, re-implemented here):
 - every pair i < j of the N frames gives the relative pose cam_i_from_cam_j = E_i E_j^-1, i.e.
@@ -341,7 +341,7 @@ def evaluate_geometry(model, data_path, settings: GeometrySettings | None = None
     baselines alone) on every scene under `data_path` (distill render-dataset output, or one scene folder),
     against the "identity" and "oracle" baselines; see the module docstring for the metrics. Each scene's
     first `settings.views` views (all when fewer) are taken in the first view's frame at VGGT's scale
-    (`distill.train.make_sample`)."""
+    (`distill.data.make_sample`)."""
     from tqdm import tqdm
 
     from .data.sampling import load_scenes, make_sample
