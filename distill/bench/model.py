@@ -132,6 +132,19 @@ def _reset_peak() -> None:
         pass
 
 
+def memory_base(cuda: bool) -> int:
+    """Start a peak-memory measurement: the bytes in use now (CUDA allocator or resident set), peaks reset."""
+    import torch
+
+    if cuda:
+        torch.cuda.synchronize()
+        base = torch.cuda.memory_allocated()
+        torch.cuda.reset_peak_memory_stats()
+        return base
+    _reset_peak()
+    return _rss()[0]
+
+
 def _build(spec: dict, device):
     """(model, forward(images, queries) -> outputs dict) for our code or the release's."""
     import torch
@@ -185,13 +198,7 @@ def _measure(spec: dict, frames: int) -> dict:
         return out
 
     gc.collect()
-    if cuda:
-        torch.cuda.synchronize()
-        base = torch.cuda.memory_allocated()
-        torch.cuda.reset_peak_memory_stats()
-    else:
-        _reset_peak()
-        base = _rss()[0]
+    base = memory_base(cuda)
     t0 = time.perf_counter()
     out = forward()  # the first forward sets the peak (and warms up kernels)
     first = time.perf_counter() - t0

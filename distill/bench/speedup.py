@@ -114,7 +114,7 @@ def sweep(config: str, layers: list[int], frames: int, size: int, scenes: int, r
     """One row per setting in `layers`: best forward time summed over the scenes, peak memory, mean agreement."""
     import torch
 
-    from .model import _reset_peak, _rss
+    from .model import _rss, memory_base
 
     dev = torch.device(device)
     model = _model(config, dev, weights)
@@ -126,13 +126,7 @@ def sweep(config: str, layers: list[int], frames: int, size: int, scenes: int, r
     for k in layers:
         agg.global_frame_layers = k
         seconds, outs = 0.0, []
-        if dev.type == "cuda":
-            torch.cuda.synchronize()
-            base = torch.cuda.memory_allocated()
-            torch.cuda.reset_peak_memory_stats()
-        else:
-            _reset_peak()
-            base = _rss()[0]
+        base = memory_base(dev.type == "cuda")
         for x in sets:
             best = float("inf")
             for _ in range(max(repeats, 1)):
