@@ -1,4 +1,4 @@
-# Stage 6 of the tiny VGGTNVS, phase 1 of 2: its geometry (issue 13 §3). VGGT's camera and depth losses on
+# Stage 6 of the tiny VGGTNVS (tried, not shipped: see distill/assets/weights/tiny_nvs/README.md), phase 1 of 2: its geometry (issue 13 §3). VGGT's camera and depth losses on
 # the source views only (no generative loss, so each step runs the model as VGGT and the generator keeps its
 # weights), on ring and varied-rig data with 2-8 views per sample; the aggregator trains, so phase 2
 # (tiny_nvs_cpu_geometry_nvs.yaml) re-tunes the generator on the new tokens with the geometry frozen.

@@ -3,6 +3,9 @@
 # depth heads keep phase 1's weights exactly, so the geometry tables of phase 1 hold. Otherwise stage 5's recipe
 # (configs/tiny_nvs_cpu_reproj.yaml) on phase 1's ring + varied-rig data.
 #   (phase 1, then)  distill train configs/tiny_nvs_cpu_geometry_nvs.yaml
+#   and longer:      distill train configs/tiny_nvs_cpu_geometry_nvs.yaml steps=1600 --extend
+# Result (800 + 800 steps): better on the varied held-out split, worse on the ring split than stage 5, so not
+# shipped (tables in distill/assets/weights/tiny_nvs/README.md).
 out: runs/tiny_nvs_cpu_geometry_nvs
 steps: 800
 batch_size: 2
