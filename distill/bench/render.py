@@ -81,7 +81,7 @@ def _time(fn, repeats: int, budget: float = math.inf) -> float:
 
 def _child(cfg: dict) -> None:
     """One policy's rows, as JSON lines on stdout (run in a fresh process by `run`)."""
-    from renderers import GLRenderer, Mesh, MitsubaRenderer, Scene, threads
+    from renderers import Camera, GLRenderer, Mesh, MitsubaRenderer, Scene, threads
 
     import torch  # noqa: F401 - loaded before timing, as in training (its OpenMP pool is what may spin)
 
@@ -103,7 +103,14 @@ def _child(cfg: dict) -> None:
                         material=m.material)]), cams)))
                 if "mitsuba" in cfg["backends"]:
                     mi = MitsubaRenderer(spp=1, integrator="unlit")
-                    rows.append(("mitsuba aov", lambda: mi.render(scene, cams)))
+                    calls = iter(range(1, 1 << 30))
+
+                    def unseen_views(cams=cams):  # MitsubaRenderer keeps each camera's AOVs with its kept scene:
+                        E = cams.cam_from_world.clone()  # move the rig by 1e-6 a call so every view is rendered
+                        E[:, :, 3] += 1e-6 * next(calls)
+                        return Camera(cams.K, E, cams.width, cams.height)
+
+                    rows.append(("mitsuba aov", lambda: mi.render(scene, unseen_views())))
                 for name, fn in rows:
                     t = _time(fn, cfg["repeats"], cfg["budget"])
                     print(json.dumps({"backend": name, "cameras": n, "size": size, "faces": nf, "s": t}), flush=True)
