@@ -446,7 +446,6 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
                 factor = lr_factor(step, cfg.steps, o.warmup_steps, o.min_lr_ratio)
                 for group, base in zip(optimizer.param_groups, scheduler.base_lrs):
                     group["lr"] = base * factor
-                scheduler._last_lr = [g["lr"] for g in optimizer.param_groups]
         elif extend:
             raise DistillError(f"--extend: no checkpoint in {out} to extend; train it first (or drop --extend)")
         elif resume and ddp.rank == 0:
@@ -486,7 +485,7 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
                 loss.backward()
                 grad_norm = torch.nn.utils.clip_grad_norm_(params, o.grad_clip if o.grad_clip > 0 else float("inf"))
                 optimizer.step()
-                lr = scheduler.get_last_lr()[0]
+                lr = optimizer.param_groups[0]["lr"]  # the rate this step used
                 scheduler.step()
                 step += 1
                 names = ["loss", "grad_norm", *metrics]

@@ -156,8 +156,6 @@ def _read_depth(path: Path, size: tuple[int, int], tf: Path, where: str, key: st
         return torch.from_numpy(d.astype(np.float32))
     if scale is None:
         scale = 1.0 if npy else DEPTH_PNG_SCALE
-    if npy and scale == 1.0:
-        return torch.from_numpy(d.astype(np.float32))
     return torch.from_numpy((d.astype(np.float64) * float(scale)).astype(np.float32))
 
 
