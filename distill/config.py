@@ -50,6 +50,9 @@ class ModelConfig:
     # "" trains all (less freeze_aggregator). With no generative loss term an nvs model trains as VGGT alone
     # (no target frames), so a head can be trained without touching the generator.
     train_only: str = ""
+    # the conv patch embedding's position features (model config patch_pos_embed): "" keeps the named config's,
+    # "sincos" adds them (zero-initialised, so an init checkpoint without them computes what it did)
+    patch_pos_embed: str = ""
 
 
 @dataclass
@@ -150,6 +153,9 @@ class TrainConfig:
             problems.append(f"model.warp_cameras={self.model.warp_cameras!r}: use data, predicted or mixed")
         if self.model.warp and self.model.kind != "nvs":
             problems.append("model.warp needs model.kind=nvs")
+        if self.model.patch_pos_embed not in ("", "none", "sincos"):
+            problems.append(f"model.patch_pos_embed={self.model.patch_pos_embed!r}: use sincos, none or \"\" "
+                            "(the named config's)")
         if self.model.condition not in ("rays", "reprojection"):
             problems.append(f"model.condition={self.model.condition!r}: use rays or reprojection")
         if self.model.condition == "reprojection" and self.model.kind != "nvs":

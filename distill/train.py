@@ -52,6 +52,8 @@ def build_model(cfg: TrainConfig) -> nn.Module:
         extra = {"nvs_warp": True} if cfg.model.warp else {}
         if cfg.model.kind == "nvs" and cfg.model.condition != "rays":
             extra["nvs_condition"] = cfg.model.condition
+        if cfg.model.patch_pos_embed:
+            extra["patch_pos_embed"] = cfg.model.patch_pos_embed
         model = cls(cfg.model.config, enable_track=cfg.model.enable_track,
                     gradient_checkpointing=cfg.gradient_checkpointing, **extra)
     except ValueError as exc:

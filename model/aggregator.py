@@ -25,7 +25,7 @@ class Aggregator(nn.Module):
         c = config
         self.patch_size = c.patch_size
         if c.patch_embed == "conv":
-            self.patch_embed = ConvPatchEmbed(c.patch_size, c.embed_dim)
+            self.patch_embed = ConvPatchEmbed(c.patch_size, c.embed_dim, position=c.patch_pos_embed == "sincos")
         else:
             self.patch_embed = DinoBackbone(c.img_size, c.patch_size, c.embed_dim, c.dino_depth, c.dino_num_heads,
                                             c.num_register_tokens, c.mlp_ratio)

@@ -10,7 +10,10 @@ class VGGTConfig:
     """Every architectural choice of `VGGT`; the defaults are the official VGGT-1B release.
 
     `patch_embed` is "dinov2" (a DINOv2 ViT with registers whose width is `embed_dim`) or "conv"
-    (a single strided convolution, no positional embedding: RoPE in the aggregator locates patches).
+    (a single strided convolution). `patch_pos_embed` "sincos" adds where each conv patch lies to its token
+    (layers.PatchPosition: zero-initialised, so a checkpoint without it loads and computes what it did); "none"
+    (the default) leaves position to RoPE, which biases attention but puts no position in the tokens. DINOv2
+    has its own learned positional embedding.
     """
 
     img_size: int = 518
@@ -25,6 +28,7 @@ class VGGTConfig:
     rope_freq: float = 100.0
     init_values: float = 0.01
     patch_embed: str = "dinov2"
+    patch_pos_embed: str = "none"
     dino_depth: int = 24
     dino_num_heads: int = 16
     # camera head
@@ -73,6 +77,11 @@ class VGGTConfig:
         problems = []
         if self.patch_embed not in ("dinov2", "conv"):
             problems.append(f"patch_embed={self.patch_embed!r} (use 'dinov2' or 'conv')")
+        if self.patch_pos_embed not in ("none", "sincos"):
+            problems.append(f"patch_pos_embed={self.patch_pos_embed!r} (use 'none' or 'sincos')")
+        elif self.patch_pos_embed != "none" and self.patch_embed != "conv":
+            problems.append("patch_pos_embed='sincos' needs patch_embed='conv' (DINOv2 has its own positional "
+                            "embedding)")
         if self.embed_dim % self.num_heads or (self.embed_dim // self.num_heads) % 4:
             problems.append(f"embed_dim={self.embed_dim} must split into num_heads={self.num_heads} heads "
                             "whose width is a multiple of 4 (2D RoPE)")

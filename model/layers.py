@@ -1,6 +1,8 @@
 """Transformer building blocks shared by the backbone and the heads: attention, MLP, LayerScale, 2D RoPE."""
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -113,12 +115,54 @@ class Block(nn.Module):
         return x + self.ls2(self.mlp(self.norm2(x)))
 
 
-class ConvPatchEmbed(nn.Module):
-    """Patches as one strided convolution: [N, 3, H, W] -> [N, (H/p)*(W/p), dim]."""
+class PatchPosition(nn.Module):
+    """Where each patch lies, as token features: fixed sine-cosine features of the patch centre's column and row
+    relative to the image centre (in patches, so every image size shares one scale; `bands` wavelengths from
+    `min_wavelength` to `max_wavelength` patches, geometric) through a learned linear map, zero-initialised.
 
-    def __init__(self, patch_size: int, dim: int, in_chans: int = 3) -> None:
+    RoPE only biases which tokens attend to which; it leaves no position in the values, so without this a
+    token that finds its content in another frame cannot carry where it found it (what relative pose needs)."""
+
+    def __init__(self, dim: int, bands: int = 8, min_wavelength: float = 3.0, max_wavelength: float = 96.0) -> None:
+        super().__init__()
+        ratio = (max_wavelength / min_wavelength) ** (1.0 / max(bands - 1, 1))
+        # angular frequencies, radians per patch (a plain list: no buffer to materialise after a meta-device load)
+        self.frequency_list = [2 * math.pi / (min_wavelength * ratio ** k) for k in range(bands)]
+        self.proj = nn.Linear(4 * bands, dim)
+        nn.init.zeros_(self.proj.weight)
+        nn.init.zeros_(self.proj.bias)
+
+    @property
+    def frequencies(self) -> Tensor:
+        return torch.tensor(self.frequency_list, dtype=torch.float32, device=self.proj.weight.device)
+
+    def features(self, rows: int, cols: int) -> Tensor:
+        """[rows * cols, 4 * bands] in row-major patch order (the convolution's flatten order)."""
+        f = self.frequencies
+        y = torch.arange(rows, dtype=f.dtype, device=f.device) - (rows - 1) / 2
+        x = torch.arange(cols, dtype=f.dtype, device=f.device) - (cols - 1) / 2
+        fx, fy = x[:, None] * f, y[:, None] * f  # [cols, bands], [rows, bands]
+        gx = torch.cat((fx.sin(), fx.cos()), -1)[None].expand(rows, cols, -1)
+        gy = torch.cat((fy.sin(), fy.cos()), -1)[:, None].expand(rows, cols, -1)
+        return torch.cat((gx, gy), -1).reshape(rows * cols, -1)
+
+    def forward(self, rows: int, cols: int) -> Tensor:
+        """[rows * cols, dim]"""
+        return self.proj(self.features(rows, cols).to(self.proj.weight.dtype))
+
+
+class ConvPatchEmbed(nn.Module):
+    """Patches as one strided convolution: [N, 3, H, W] -> [N, (H/p)*(W/p), dim], plus `PatchPosition` when
+    `position` is set (config patch_pos_embed="sincos")."""
+
+    def __init__(self, patch_size: int, dim: int, in_chans: int = 3, position: bool = False) -> None:
         super().__init__()
         self.proj = nn.Conv2d(in_chans, dim, kernel_size=patch_size, stride=patch_size)
+        self.position = PatchPosition(dim) if position else None
 
     def forward(self, x: Tensor) -> Tensor:
-        return self.proj(x).flatten(2).transpose(1, 2)
+        y = self.proj(x)
+        tokens = y.flatten(2).transpose(1, 2)
+        if self.position is None:
+            return tokens
+        return tokens + self.position(y.shape[-2], y.shape[-1]).to(tokens.dtype)

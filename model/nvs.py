@@ -220,7 +220,7 @@ class VGGTNVS(VGGT):
         nn.Module's (missing_keys, unexpected_keys): with a VGGT state dict, missing_keys are the `nvs.*` keys,
         which keep their current values. Raises WeightsError naming the first bad key otherwise."""
         expected = self._expected_shapes()
-        state_dict = self._upgrade(state_dict, expected)
+        state_dict = self._upgrade(self._fill_position(state_dict), expected)
         if strict:
             if not any(str(k).startswith(NEW_PREFIX) for k in state_dict):
                 expected = {k: v for k, v in expected.items() if not k.startswith(NEW_PREFIX)}

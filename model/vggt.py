@@ -17,6 +17,9 @@ from .track_head import TrackHead
 from .weights import WeightsError, compare_state_dict, find_weights, new_file_mode, read_state_dict
 
 
+POSITION_PREFIX = "aggregator.patch_embed.position."
+
+
 class VGGT(nn.Module):
     """Visual Geometry Grounded Transformer. `VGGT()` is the official VGGT-1B architecture; its state dict
     has the release's 1797 keys, so the official checkpoint loads with `strict=True`.
@@ -102,9 +105,24 @@ class VGGT(nn.Module):
     def _expected_shapes(self) -> dict[str, torch.Size]:
         return {k: v.shape for k, v in self.state_dict().items()}
 
+    def _fill_position(self, state_dict):
+        """A checkpoint saved without the conv patches' position embedding (config patch_pos_embed) for a model
+        with one: the embedding keeps its zero initialisation, so the model computes what the checkpoint did.
+        Other state dicts pass unchanged."""
+        position = getattr(self.aggregator.patch_embed, "position", None)
+        if position is None or not isinstance(state_dict, dict) or \
+                any(str(k).startswith(POSITION_PREFIX) for k in state_dict):
+            return state_dict
+        own = {POSITION_PREFIX + k: v for k, v in position.state_dict().items()}
+        if any(v.is_meta for v in own.values()):
+            return state_dict
+        return {**state_dict, **own}
+
     def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
         """As nn.Module's; with strict=True a mismatch raises WeightsError naming the first missing,
-        unexpected and mis-shaped keys instead of a RuntimeError listing all of them."""
+        unexpected and mis-shaped keys instead of a RuntimeError listing all of them. A checkpoint without the
+        patch position embedding loads into a model with one (see _fill_position)."""
+        state_dict = self._fill_position(state_dict)
         if strict:
             problem = compare_state_dict(state_dict, self._expected_shapes())
             if problem:

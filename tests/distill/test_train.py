@@ -483,3 +483,16 @@ def test_train_only_a_head_leaves_the_rest_exactly(data, tmp_path):
         bm(_cfg(data, tmp_path / "x", **{**over, "model.train_only": "no_such_head"}))
     with pytest.raises(ConfigError, match="target_views"):
         _cfg(data, tmp_path / "y", **{"data.target_views": 0})
+
+
+def test_patch_position_features_can_be_added_to_an_init_checkpoint(data, tmp_path):
+    from model import VGGT
+    from distill.train import build_model
+    torch.manual_seed(4)
+    VGGT("tiny", enable_track=False).save_pretrained(tmp_path / "vggt")
+    cfg = _cfg(data, tmp_path / "o", **{"model.init": tmp_path / "vggt", "model.patch_pos_embed": "sincos"})
+    model = build_model(cfg)
+    assert model.config.patch_pos_embed == "sincos"
+    assert not model.aggregator.patch_embed.position.proj.weight.any()  # zero: the checkpoint's function
+    with pytest.raises(ConfigError, match="model.patch_pos_embed"):
+        _cfg(data, tmp_path / "o", **{"model.patch_pos_embed": "learned"}).validate()
