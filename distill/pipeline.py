@@ -16,6 +16,8 @@ import torch
 
 from .data.images import read_photo
 from .errors import DistillError
+from .figures import (DEPTH_CMAP, ERROR_CMAP, ERROR_MAX, colorbar_png, depth_range, error_map, psnr_plot_png,
+                      scalar_map)
 from .fsio import atomic_folder, regular_file
 from .metrics import psnr
 
@@ -56,19 +58,6 @@ def to_uint8(img: torch.Tensor) -> np.ndarray:
 def save_png(path: Path, img: torch.Tensor) -> None:
     from PIL import Image
     Image.fromarray(to_uint8(img)).save(path)
-
-
-def colorize(x: torch.Tensor, valid: torch.Tensor | None = None, cmap: str = "turbo", invert: bool = False) -> torch.Tensor:
-    """[H, W] scalar map -> [H, W, 3] colours (2nd..98th percentile of the valid values), black where invalid."""
-    from matplotlib import colormaps
-
-    valid = (x > 0) if valid is None else valid
-    v = x[valid]
-    lo, hi = (float(torch.quantile(v.float(), 0.02)), float(torch.quantile(v.float(), 0.98))) if v.numel() else (0, 1)
-    t = ((x - lo) / max(hi - lo, 1e-12)).clamp(0, 1)
-    t = 1 - t if invert else t
-    rgb = torch.from_numpy(colormaps[cmap](t.numpy())[..., :3]).float()
-    return torch.where(valid[..., None], rgb, torch.zeros(3))
 
 
 def write_gif(path: Path, frames: Sequence[torch.Tensor], fps: float = 10.0) -> None:
@@ -448,6 +437,8 @@ class Result:
                                     # generated_psnr_db_whole_image / _visible / _disoccluded (with a generative
                                     # head; visible: the pixels the teacher covers), teacher_psnr_db_valid,
                                     # teacher_valid_fraction (None: no truth given)
+    novel_consistency_psnr_db_per_view: tuple[float, ...] | None  # per novel view along the path: generated vs
+                                    # the teacher render on its valid pixels (None: no generative head)
     geometry_warnings: tuple[str, ...]  # GeometrySource.trust_warnings the caller passed
     stage_seconds: dict             # seconds per console stage, by its label
     wall_seconds: float             # seconds from the Progress's start to the end of the outputs
@@ -455,7 +446,7 @@ class Result:
 
     def metrics(self) -> dict:
         """metrics.json's content."""
-        optional = ("novel_consistency_psnr_db", "novel_vs_ground_truth")
+        optional = ("novel_consistency_psnr_db", "novel_vs_ground_truth", "novel_consistency_psnr_db_per_view")
         late = ("stage_seconds", "wall_seconds", "context")
         out = {f.name: getattr(self, f.name) for f in fields(self)
                if f.name not in late and not (f.name in optional and getattr(self, f.name) is None)}
@@ -555,6 +546,69 @@ def against_truth(novel: torch.Tensor | None, teacher_path, truth) -> list[dict]
     return rows
 
 
+def strip_indices(n: int, truth_idx: Sequence[int] = (), most: int = 8) -> list[int]:
+    """Novel views for the strip: `most` evenly spaced along the path of n, and every view with truth (so the strip
+    and the truth show the same cameras, by the same index)."""
+    spaced = range(n) if n <= most else (round(i * (n - 1) / (most - 1)) for i in range(most))
+    return sorted(set(spaced) | {int(j) for j in truth_idx})
+
+
+def _held_out_rows(rep, tmp: Path, generated, teacher_path, truth, rows, depth_lo_hi, caption: str) -> None:
+    """Per novel camera with truth: generated | teacher | truth | error heatmap | teacher depth, with colour bars
+    on one fixed scale each (so rows compare). generated None: the teacher's picture is what the error is of."""
+    idx, gt = truth
+    lo, hi = depth_lo_hi
+    views = tmp / "views"
+    shown = "generated" if generated is not None else "teacher"
+    (views / "colorbar_error.png").write_bytes(colorbar_png(
+        0.0, ERROR_MAX, ERROR_CMAP, "|error|, mean of RGB (0–1)", clipped_top=True))
+    rep.heading(f"Held-out cameras: {shown} against truth",
+                f"{caption}. Error: |{shown} − truth| per pixel, the mean over RGB in 0..1 intensity, one scale "
+                f"for all rows (0..{ERROR_MAX}, brighter = worse; above it clipped). Depth: the teacher's (the baked "
+                "mesh rendered at the camera), in scene units on the source views' scale, black where the mesh is "
+                "absent.")
+    for k, j in enumerate(int(x) for x in idx):
+        img = generated[j] if generated is not None else teacher_path.rgb[j]
+        save_png(views / f"truth_{j:03d}.png", gt[k])
+        save_png(views / f"teacher_novel_{j:03d}.png", teacher_path.rgb[j])
+        save_png(views / f"error_{j:03d}.png", scalar_map(error_map(img, gt[k]), 0.0, ERROR_MAX, ERROR_CMAP))
+        save_png(views / f"depth_novel_{j:03d}.png", scalar_map(teacher_path.depth[j], lo, hi, DEPTH_CMAP,
+                                                                teacher_path.hit[j]))
+        r = rows[k]
+        items = []
+        if generated is not None:
+            items.append((f"views/novel_{j:03d}.png",
+                          f"generated, camera {j}: {r['generated_psnr_db_whole_image']:.1f} dB"))
+        items += [(f"views/teacher_novel_{j:03d}.png", f"teacher, camera {j}: {r['teacher_psnr_db_valid']:.1f} dB "
+                   f"on its {100 * r['teacher_valid_fraction']:.0f} % valid px"),
+                  (f"views/truth_{j:03d}.png", f"truth, camera {j}"),
+                  (f"views/error_{j:03d}.png", f"|{shown} − truth|, camera {j}", "views/colorbar_error.png"),
+                  (f"views/depth_novel_{j:03d}.png", f"teacher depth, camera {j}", "views/colorbar_depth.png")]
+        rep.heading(f"camera {j}", level=3)
+        rep.images(items, "strip camera-row")
+
+
+def _psnr_plot(rep, n: int, rows, consistency) -> None:
+    """The per-view PSNR plot: against truth at the cameras that have it (generated, teacher), and the generated
+    views' agreement with the teacher at every camera of the path."""
+    series = []
+    if rows and "generated_psnr_db_whole_image" in rows[0]:
+        series.append(("generated vs truth (whole image)", [r["novel_view"] for r in rows],
+                       [r["generated_psnr_db_whole_image"] for r in rows], "points"))
+    if rows:
+        series.append(("teacher vs truth (teacher's valid px)", [r["novel_view"] for r in rows],
+                       [r["teacher_psnr_db_valid"] for r in rows], "points"))
+    if consistency is not None:
+        series.append(("self-consistency: generated vs teacher (teacher's valid px)", list(range(n)),
+                       list(consistency), "line"))
+    if not series:
+        return
+    rep.heading("PSNR along the camera path", "PSNR (dB) per novel camera, by the index the strip and the rows "
+                "above use; against truth only where truth was rendered; self-consistency is agreement with the "
+                "geometry, not accuracy")
+    rep.plot(psnr_plot_png(n, series), "PSNR per novel camera along the path")
+
+
 def reconstruct(out: Path, src, names: Sequence[str], path, progress: Progress, settings: OutputSettings, *,
                 generated: Callable[[], torch.Tensor] | None, title: str, subtitle: str, view: dict | None = None,
                 truth=None, notes: Sequence[str] = (), warnings: Sequence[str] = (),
@@ -593,16 +647,23 @@ def reconstruct(out: Path, src, names: Sequence[str], path, progress: Progress, 
             label = "generated by the VGGTNVS head"
             consistency = psnr(novel, t_path.rgb, t_path.valid)
         rows = None if truth is None else against_truth(novel if generated is not None else None, t_path, truth)
+        per_view_consistency = None if generated is None else tuple(
+            psnr(novel[i], t_path.rgb[i], t_path.valid[i]) for i in range(len(path)))
         m = baked.mesh
         with progress.stage("report: strips, fly-through GIF and MP4, report.html"):
             for i in range(len(path)):
                 save_png(tmp / "views" / f"novel_{i:03d}.png", novel[i])
-            pick = sorted({round(i * (len(path) - 1) / 7) for i in range(8)}) if len(path) > 8 else list(range(len(path)))
+            truth_idx = [] if truth is None else [int(j) for j in truth[0]]
+            pick = strip_indices(len(path), truth_idx)
             save_png(tmp / "novel_strip.png", torch.cat([novel[i] for i in pick], 1))
             write_gif(tmp / "flythrough.gif", list(novel))
             ex.write_mp4(tmp / "flythrough.mp4", list(novel))
+            d_lo, d_hi = depth_range(src.depth, src.valid)
+            (tmp / "views" / "colorbar_depth.png").write_bytes(colorbar_png(
+                d_lo, d_hi, DEPTH_CMAP, "depth (scene units)"))
             for i in range(S):
-                save_png(tmp / "views" / f"depth_{i:02d}.png", colorize(src.depth[i], src.valid[i], invert=True))
+                save_png(tmp / "views" / f"depth_{i:02d}.png", scalar_map(src.depth[i], d_lo, d_hi, DEPTH_CMAP,
+                                                                          src.valid[i]))
                 save_png(tmp / "views" / f"teacher_{i:02d}.png", t_src.rgb[i])
             rep = Report(title, subtitle)
             for n in notes:
@@ -610,13 +671,18 @@ def reconstruct(out: Path, src, names: Sequence[str], path, progress: Progress, 
             rep.heading("Textured mesh (mesh.glb)", f"{int(m.num_faces)} faces, {int(m.vertices.shape[0])} vertices, "
                         f"{settings.texture}² texture baked from {S} views; {mesh.kind}")
             rep.viewer((tmp / "mesh.glb").read_bytes(), ex.gltf_view(view or {}, up))
-            rep.heading("Novel views", label)
-            rep.images([(f"views/novel_{i:03d}.png", f"novel {i}") for i in pick])
+            rep.heading("Novel views", label + (" (★: a camera with ground truth, shown below)" if truth_idx else ""))
+            rep.images([(f"views/novel_{i:03d}.png", f"camera {i}" + (" ★" if i in truth_idx else "")) for i in pick])
             rep.images([("flythrough.gif", f"fly-through, {len(path)} frames")], "strip wide")
-            rep.heading("Source views", "input · depth (near = red) · teacher render of the baked mesh at the same "
-                        "camera")
+            if truth is not None:
+                _held_out_rows(rep, tmp, novel if generated is not None else None, t_path, truth, rows,
+                               (d_lo, d_hi), truth_caption)
+            _psnr_plot(rep, len(path), rows, per_view_consistency)
+            rep.heading("Source views", "input · depth (near = red, the colour bar's scale) · teacher render of the "
+                        "baked mesh at the same camera")
             rep.images([(f"images/{names[i]}", f"input {names[i]}") for i in range(S)])
-            rep.images([(f"views/depth_{i:02d}.png", f"depth {i}") for i in range(S)])
+            rep.images([(f"views/depth_{i:02d}.png", f"depth {i}") for i in range(S)]
+                       + [("views/colorbar_depth.png", "depth scale (all views)")])
             rep.images([(f"views/teacher_{i:02d}.png", f"teacher {i}") for i in range(S)])
             rep.heading("Metrics")
             rep.table(per_view, "reprojection of the baked mesh into the source views (PSNR on the teacher's valid "
@@ -633,17 +699,11 @@ def reconstruct(out: Path, src, names: Sequence[str], path, progress: Progress, 
                 novel_valid_fraction_mean=float(t_path.valid.float().mean()),
                 novel_views_source="vggtnvs" if generated is not None else "teacher_reprojection",
                 novel_consistency_psnr_db=consistency, novel_vs_ground_truth=None if rows is None else tuple(rows),
+                novel_consistency_psnr_db_per_view=per_view_consistency,
                 geometry_warnings=tuple(warnings), stage_seconds={}, wall_seconds=0.0, context=dict(context or {}))
             own = {k: v for k, v in result.metrics().items() if k not in result.context}
             rep.key_values({k: v for k, v in own.items() if k not in ("stage_seconds", "wall_seconds")
                             and not isinstance(v, (list, tuple, dict))}, "summary")
-            if truth is not None:
-                idx, gt = truth
-                for n, j in enumerate(idx):
-                    save_png(tmp / "views" / f"truth_{j:03d}.png", gt[n])
-                rep.heading("Ground truth at novel cameras", truth_caption)
-                rep.images([(f"views/truth_{j:03d}.png", f"truth, novel {j}") for j in idx])
-                rep.images([(f"views/novel_{j:03d}.png", f"shown, novel {j}") for j in idx])
             for t_rows, caption in tables:
                 rep.table(t_rows, caption)
             for heading, text in texts:
@@ -659,25 +719,39 @@ def _timed(result: Result, progress: Progress) -> Result:
     return replace(result, stage_seconds=dict(progress.times), wall_seconds=round(progress.elapsed, 2))
 
 
-def _finish(tmp: Path, rep, result: Result, progress: Progress) -> None:
-    """The report's headline (the generated views first, the teacher's and self-consistency labelled), the time per
-    stage, the file list; then metrics.json and report.html."""
+def headline(result: Result) -> dict:
+    """The report's headline, label -> shown value: the generated views against truth first (whole image, visible,
+    disoccluded), then the teacher's against truth, then the self-consistency numbers (labelled so: agreement,
+    not accuracy), then what the run was; an untrusted geometry's warning count before everything."""
     rows = result.novel_vs_ground_truth or []
+    generated = result.novel_views_source == "vggtnvs"
+
+    def mean_db(key: str) -> str:
+        return f"{float(np.nanmean([r[key] for r in rows])):.1f} dB"
+
     head = {}
-    if rows and "generated_psnr_db_whole_image" in rows[0]:  # what a user came for: the generated views vs truth
-        for key, label in (("generated_psnr_db_whole_image", "generated vs truth (whole image)"),
-                           ("generated_psnr_db_visible", "generated vs truth (visible)"),
-                           ("generated_psnr_db_disoccluded", "generated vs truth (disoccluded)")):
-            head[label] = f"{float(np.nanmean([r[key] for r in rows])):.1f} dB"
-    summary = {**head, "geometry": result.geometry, "novel views": result.novel_views_source.replace("_", " "),
-               "mesh faces": result.mesh_faces}
-    if rows:
-        v = [r["teacher_psnr_db_valid"] for r in rows]
-        summary["teacher (baked mesh) vs truth at novel views (valid px)"] = f"{float(np.nanmean(v)):.1f} dB"
-    summary["self-consistency: bake vs its own source views"] = f"{result.reprojection_psnr_db_mean:.1f} dB"
     if result.geometry_warnings:
-        summary = {"untrusted geometry": f"{len(result.geometry_warnings)} warning(s), see the notes", **summary}
-    summary["wall time"] = f"{result.wall_seconds:.0f} s"
+        head["untrusted geometry"] = f"{len(result.geometry_warnings)} warning(s), see the notes"
+    if rows and generated:  # what a user came for: the generated views vs truth
+        head["generated vs truth (whole image)"] = mean_db("generated_psnr_db_whole_image")
+        head["generated vs truth (visible)"] = mean_db("generated_psnr_db_visible")
+        head["generated vs truth (disoccluded)"] = mean_db("generated_psnr_db_disoccluded")
+    if rows:
+        head["teacher's (baked mesh) vs truth at novel views (valid px)"] = mean_db("teacher_psnr_db_valid")
+    if result.novel_consistency_psnr_db is not None:
+        head["self-consistency: generated vs teacher (teacher's valid px)"] = \
+            f"{result.novel_consistency_psnr_db:.1f} dB"
+    head["self-consistency: bake vs its own source views"] = f"{result.reprojection_psnr_db_mean:.1f} dB"
+    head.update({"novel views": "generated (VGGTNVS head)" if generated else
+                 "teacher reprojection (no generative head)", "geometry": result.geometry,
+                 "mesh faces": result.mesh_faces, "wall time": f"{result.wall_seconds:.0f} s"})
+    return head
+
+
+def _finish(tmp: Path, rep, result: Result, progress: Progress) -> None:
+    """The report's headline (see headline), the time per stage, the file list; then metrics.json and
+    report.html."""
+    summary = headline(result)
     rep.summary = summary
     rep.table([{"stage": k, "seconds": v} for k, v in progress.times.items()], "time per stage")
     rep.heading("Files")

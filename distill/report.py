@@ -1,4 +1,5 @@
-"""report.html: one self-contained page (images, metric tables, an orbitable 3D view of a GLB) that opens offline.
+"""report.html: one self-contained page (images, metric tables, inlined plots, an orbitable 3D view of a GLB) that
+opens offline and reads at any width (390 px phones to wide screens: images scale, tables scroll in place).
 
 three.js (vendored under distill/assets/three, MIT) is inlined as data: URIs of an import map and the GLB as
 base64, so nothing is fetched over the network or over file:// (Chrome refuses module scripts from file://).
@@ -65,8 +66,8 @@ class Report:
     view: dict = field(default_factory=dict)   # initial 3D camera: eye [3], target [3] (optional), up [3]
     summary: dict = field(default_factory=dict)  # headline numbers, shown under the title
 
-    def heading(self, text: str, note: str = "") -> None:
-        self.parts.append(f"<h2>{esc(text)}</h2>" + (f'<p class="note">{esc(note)}</p>' if note else ""))
+    def heading(self, text: str, note: str = "", level: int = 2) -> None:
+        self.parts.append(f"<h{level}>{esc(text)}</h{level}>" + (f'<p class="note">{esc(note)}</p>' if note else ""))
 
     def paragraph(self, text: str, cls: str = "") -> None:
         self.parts.append(f'<p class="{esc(cls)}">{esc(text)}</p>')
@@ -78,17 +79,27 @@ class Report:
         cols = list(rows[0])
         head = "".join(f"<th>{esc(c)}</th>" for c in cols)
         body = "".join("<tr>" + "".join(f"<td>{esc(fmt(r.get(c, '')))}</td>" for c in cols) + "</tr>" for r in rows)
-        cap = f"<caption>{esc(caption)}</caption>" if caption else ""
-        self.parts.append(f'<table>{cap}<thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>')
+        cap = f'<p class="caption">{esc(caption)}</p>' if caption else ""  # outside: it wraps at the page width
+        self.parts.append(f'{cap}<div class="scroll"><table><thead><tr>{head}</tr></thead><tbody>{body}</tbody>'
+                          '</table></div>')
 
     def key_values(self, items: dict, caption: str = "") -> None:
         self.table([{"quantity": k, "value": v} for k, v in items.items()], caption)
 
-    def images(self, items: Sequence[tuple[str, str]], cls: str = "strip") -> None:
-        """items: (relative path next to report.html, caption)."""
-        figs = "".join(f'<figure><img src="{esc(src)}" alt="{esc(cap)}" loading="eager"><figcaption>{esc(cap)}'
-                       f'</figcaption></figure>' for src, cap in items)
-        self.parts.append(f'<div class="{esc(cls)}">{figs}</div>')
+    def images(self, items: Sequence[tuple], cls: str = "strip") -> None:
+        """items: (relative path next to report.html, caption) or (path, caption, colour-bar path shown under it)."""
+        figs = []
+        for src, cap, *bar in items:
+            under = f'<img class="bar" src="{esc(bar[0])}" alt="colour bar: {esc(cap)}" loading="eager">' if bar else ""
+            figs.append(f'<figure><img src="{esc(src)}" alt="{esc(cap)}" loading="eager">{under}'
+                        f'<figcaption>{esc(cap)}</figcaption></figure>')
+        self.parts.append(f'<div class="{esc(cls)}">{"".join(figs)}</div>')
+
+    def plot(self, png: bytes, alt: str) -> None:
+        """A figure inlined as a data: URI (the page stays one file with the images next to it)."""
+        data = base64.b64encode(png).decode()
+        self.parts.append(f'<figure class="plot"><img src="data:image/png;base64,{data}" alt="{esc(alt)}">'
+                          '</figure>')
 
     def preformatted(self, text: str) -> None:
         self.parts.append(f"<pre>{esc(text)}</pre>")
@@ -132,20 +143,34 @@ _PAGE = """<!doctype html>
 <meta name="viewport" content="width=device-width, initial-scale=1">
 <title>{title}</title>
 <style>
-body {{ font: 14px/1.45 system-ui, sans-serif; margin: 0 auto; max-width: 1100px; padding: 16px 24px; color: #222; }}
+*, *::before, *::after {{ box-sizing: border-box; }}
+body {{ font: 14px/1.45 system-ui, sans-serif; margin: 0 auto; max-width: 1100px; padding: 16px 24px; color: #222;
+       overflow-wrap: anywhere; }}
+@media (max-width: 600px) {{ body {{ padding: 10px; }} }}
 h1 {{ font-size: 22px; margin: 4px 0; }} h2 {{ font-size: 17px; margin: 22px 0 6px; border-bottom: 1px solid #ddd; }}
+h3 {{ font-size: 14px; margin: 12px 0 4px; }}
 .subtitle {{ color: #555; margin: 0 0 8px; }} .note {{ color: #666; margin: 2px 0 8px; }}
 .warn {{ background: #fff4d6; border-left: 4px solid #e0a800; padding: 6px 10px; }}
-.viewer-wrap canvas {{ display: block; width: 720px; height: 440px; background: #30343a; border-radius: 4px; }}
+.viewer-wrap canvas {{ display: block; width: 100%; max-width: 720px; height: auto; background: #30343a;
+                      border-radius: 4px; touch-action: none; }}
 #viewer-status {{ font-size: 12px; color: #555; }} #viewer-status[data-state=error] {{ color: #b00020; }}
 #page-errors:empty {{ display: none; }} #page-errors {{ color: #b00020; white-space: pre-wrap; }}
-.strip {{ display: flex; flex-wrap: wrap; gap: 6px; }} .strip figure {{ margin: 0; }}
-.strip img {{ display: block; height: 140px; image-rendering: pixelated; outline: 1px solid #ccc; }} .wide img {{ max-width: 100%; }}
-figcaption {{ font-size: 11px; color: #555; }} .wide img {{ height: 280px; }}
+.strip {{ display: flex; flex-wrap: wrap; gap: 6px; }} .strip figure {{ margin: 0; max-width: 100%; }}
+.strip img {{ display: block; width: 120px; max-width: 100%; height: auto; image-rendering: pixelated;
+             outline: 1px solid #ccc; }}
+.wide img {{ width: 336px; }}
+.strip img.bar {{ width: 100%; image-rendering: auto; outline: none; margin-top: 2px; }}
+.camera-row {{ margin-bottom: 10px; }} .camera-row figure {{ width: 170px; }} .camera-row img {{ width: 100%; }}
+@media (max-width: 600px) {{ .camera-row figure {{ width: calc(50% - 3px); }} }}
+figcaption {{ font-size: 11px; color: #555; }}
+figure.plot {{ margin: 6px 0; }} figure.plot img {{ display: block; width: 100%; max-width: 800px; height: auto; }}
 .summary {{ display: flex; flex-wrap: wrap; gap: 8px; margin: 8px 0; }}
-.kv {{ border: 1px solid #ddd; border-radius: 4px; padding: 4px 10px; }} .kv span {{ display: block; font-size: 11px; color: #666; }}
-table {{ border-collapse: collapse; margin: 6px 0 12px; }} caption {{ text-align: left; font-weight: 600; }}
-td, th {{ border: 1px solid #ddd; padding: 2px 8px; text-align: left; font-variant-numeric: tabular-nums; }}
+.kv {{ border: 1px solid #ddd; border-radius: 4px; padding: 4px 10px; max-width: 100%; }}
+.kv span {{ display: block; font-size: 11px; color: #666; }}
+.scroll {{ overflow-x: auto; max-width: 100%; }}
+table {{ border-collapse: collapse; margin: 2px 0 12px; }} .caption {{ font-weight: 600; margin: 6px 0 0; }}
+td, th {{ border: 1px solid #ddd; padding: 2px 8px; text-align: left; font-variant-numeric: tabular-nums;
+         overflow-wrap: normal; }}
 th {{ background: #f4f4f4; }} pre {{ background: #f6f6f6; padding: 8px; overflow-x: auto; font-size: 12px; }}
 </style>
 <script>

@@ -151,6 +151,50 @@ def open_in_browser(page: Path, timeout: float = 90.0) -> dict:
             "console": console, "canvas": crop, "dom": dom or "", "stderr": stderr}
 
 
+_LAYOUT_JS = """(() => {
+  const de = document.documentElement, canvas = document.getElementById('viewer');
+  const rows = [...document.querySelectorAll('.camera-row')].map(r =>
+      [...r.children].map(f => { const b = f.getBoundingClientRect(); return [b.left, b.top, b.width]; }));
+  const imgs = [...document.images].map(i => [i.getAttribute('src').slice(0, 40), i.complete, i.naturalWidth]);
+  const c = canvas ? canvas.getBoundingClientRect() : null;
+  return {inner: window.innerWidth, scroll: de.scrollWidth, height: de.scrollHeight,
+          canvas: c ? [c.left, c.width, c.height] : null, rows, imgs};
+})()"""
+
+
+def layouts(page: Path, widths=(1400, 390), timeout: float = 90.0) -> dict:
+    """Load `page` once in headless chromium, then for each viewport width (DevTools device metrics, mobile below
+    600 px): the page's layout (document scroll width, the 3D canvas's box, every image's natural width, the
+    boxes of the per-camera rows' figures) and a full-page PNG screenshot."""
+    import base64
+    import time
+
+    exe = chromium()
+    found = {}
+    with tempfile.TemporaryDirectory(prefix="distill-chromium-") as prof:
+        dt = DevTools(exe, prof, page.resolve().as_uri())
+        try:
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < timeout:
+                state = dt.evaluate("(document.getElementById('viewer-status') || {dataset: {}}).dataset.state")
+                if state in ("ok", "error") and dt.evaluate("[...document.images].every(i => i.complete)"):
+                    break
+                time.sleep(0.25)
+            for w in widths:
+                dt.call("Emulation.setDeviceMetricsOverride", session=True, width=w, height=900,
+                        deviceScaleFactor=1, mobile=w < 600)
+                dt.evaluate("new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)))")
+                time.sleep(0.3)
+                lay = dt.evaluate(_LAYOUT_JS)
+                full = dt.call("Page.getLayoutMetrics", session=True)["cssContentSize"]
+                shot = dt.call("Page.captureScreenshot", session=True, format="png", captureBeyondViewport=True,
+                               clip={"x": 0, "y": 0, "width": w, "height": min(full["height"], 8000), "scale": 1})
+                found[w] = {**lay, "png": base64.b64decode(shot["data"])}
+        finally:
+            dt.close()
+    return found
+
+
 def assert_page_ok(page: Path) -> dict:
     res = open_in_browser(page)
     assert res["state"] == "ok", (res["state"], res["text"], res["errors"], res["console"])
@@ -209,6 +253,73 @@ def test_demo_report_in_headless_chromium(demo):
     out, _ = demo
     res = assert_page_ok(out / "report.html")
     assert int(res["attrs"]["triangles"]) > 100
+
+
+def test_demo_report_headline_and_held_out_rows(demo):
+    """The headline leads with the generated views against truth, labels the teacher's and the self-consistency
+    numbers; each camera with truth has a row generated | teacher | truth | error | depth under the same index
+    the strip uses, the heatmaps with their colour bars; the per-view PSNR plot is inlined."""
+    out, _ = demo
+    m = json.loads((out / "metrics.json").read_text())
+    page = (out / "report.html").read_text()
+    labels = re.findall(r'<div class="kv"><span>([^<]*)</span>', page)
+    numbers = [k for k in labels if k.startswith(("generated", "teacher", "self-consistency"))]
+    if m["novel_views_source"] == "vggtnvs":
+        assert labels[0] == "generated vs truth (whole image)", labels
+        assert numbers[:3] == [k for k in numbers if k.startswith("generated")], labels
+        assert "self-consistency: generated vs teacher (teacher&#x27;s valid px)" in labels
+        assert len(m["novel_consistency_psnr_db_per_view"]) == 8
+    assert any(k.startswith("teacher&#x27;s") for k in numbers), labels
+    assert "self-consistency: bake vs its own source views" in labels
+    truth = [r["novel_view"] for r in m["novel_vs_ground_truth"]]
+    strip = page.split("<h2>Novel views</h2>")[1].split("<h2>")[0]
+    for j in truth:
+        assert f"camera {j} ★" in strip, (j, strip[:500])
+        row = page.split(f"<h3>camera {j}</h3>")[1].split("<h3>")[0].split("<h2>")[0]
+        srcs = re.findall(r'<img src="([^"]+)"', row)
+        want = [f"views/teacher_novel_{j:03d}.png", f"views/truth_{j:03d}.png", f"views/error_{j:03d}.png",
+                f"views/depth_novel_{j:03d}.png"]
+        if m["novel_views_source"] == "vggtnvs":
+            want.insert(0, f"views/novel_{j:03d}.png")
+        assert srcs == want, srcs
+        assert row.count('class="bar" src="views/colorbar_error.png"') == 1
+        assert row.count('class="bar" src="views/colorbar_depth.png"') == 1
+        # the heatmap is |shown - truth| on the colour bar's fixed scale: black where they agree, bright where not
+        from PIL import Image
+        from distill.figures import ERROR_MAX
+        shown = np.asarray(Image.open(out / want[0]), np.float32) / 255
+        gt = np.asarray(Image.open(out / want[-3]), np.float32) / 255
+        err = np.abs(shown - gt).mean(-1)
+        heat = np.asarray(Image.open(out / want[-2]).convert("L"), np.float32)
+        assert np.corrcoef(np.minimum(err, ERROR_MAX).ravel(), heat.ravel())[0, 1] > 0.9
+    assert page.count('<figure class="plot"><img src="data:image/png;base64,') == 1
+
+
+def test_demo_report_fits_narrow_and_wide_screens(demo):
+    """At 390 px nothing scrolls sideways, the 3D canvas fits and every image loads; at 1400 px each held-out
+    camera's row sits on one line; both screenshots show a page (not one colour)."""
+    import io
+
+    from PIL import Image
+
+    out, _ = demo
+    found = layouts(out / "report.html", widths=(1400, 390))
+    for w, lay in found.items():
+        assert lay["inner"] == w, f"the page is wider than the {w} px screen: the viewport grew to {lay['inner']}"
+        bad = [i for i in lay["imgs"] if not (i[1] and i[2] > 0)]
+        assert not bad and len(lay["imgs"]) > 10, bad
+        shot = np.asarray(Image.open(io.BytesIO(lay["png"])).convert("RGB"), np.float32)
+        assert shot.shape[1] == w and shot.shape[0] > 900 and shot.std() > 20, (shot.shape, shot.std())
+        assert lay["rows"], "no per-camera rows"
+    narrow, wide = found[390], found[1400]
+    assert narrow["scroll"] <= narrow["inner"], f"the page scrolls sideways at 390 px: {narrow['scroll']}"
+    left, width, height = narrow["canvas"]
+    assert left >= 0 and left + width <= 390 and width > 300 and height > 150, narrow["canvas"]
+    assert wide["canvas"][1] == 720
+    for row in wide["rows"]:  # side by side: one top, lefts increasing
+        assert len({round(top) for _, top, _ in row}) == 1 and [x for x, _, _ in row] == sorted(
+            x for x, _, _ in row), row
+    assert any(len({round(top) for _, top, _ in row}) > 1 for row in narrow["rows"])  # and they wrap when narrow
 
 
 def test_demo_refuses_existing_output(tmp_path):
