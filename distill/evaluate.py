@@ -24,6 +24,7 @@ Columns, all against the true target image unless said otherwise:
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -209,7 +210,8 @@ def _true_depth_warp(batch: dict) -> Tensor:
 @torch.no_grad()
 def evaluate(model, data_path, settings: EvalSettings | None = None, device: str = "cpu",
              progress: bool = True) -> EvalTable:
-    """Evaluate `model` (a model.nvs.VGGTNVS) on every scene under `data_path` (distill render-dataset output)."""
+    """Evaluate `model` (a model.nvs.VGGTNVS) on every scene under `data_path` (distill render-dataset output).
+    progress: a bar of the scenes on stderr, under it one of the current scene's steps (and notes on stderr)."""
     from tqdm import tqdm
 
     from model import decode_pose
@@ -227,17 +229,26 @@ def evaluate(model, data_path, settings: EvalSettings | None = None, device: str
     if len(short) == len(scenes):
         raise DistillError(f"data: no scene has the {need} views a sample needs (source_views + target_views); "
                            "ask for fewer or render more")
-    if short and progress:
-        print(f"eval: {len(short)} scene(s) with fewer than {need} views left out ({', '.join(short[:3])}...)")
+    if short and progress:  # stderr: stdout stays for the table
+        print(f"eval: {len(short)} scene(s) with fewer than {need} views left out ({', '.join(short[:3])}...)",
+              file=sys.stderr)
     lp = load_lpips(st.lpips_weights)
     g = torch.Generator().manual_seed(st.seed)
     model = model.to(device).eval()
     conditioned = getattr(model.config, "nvs_condition", "rays") == "reprojection"
     sums: dict = {m: {} for m in METHODS}
     table = EvalTable()
-    for si, scene in enumerate(tqdm(scenes, desc="eval", unit="scene", disable=not progress)):
+    usable = [s for s in scenes if s.images.shape[0] >= need]
+    bar = tqdm(total=len(usable), desc="eval", unit="scene", file=sys.stderr, disable=not progress,
+               dynamic_ncols=True)
+    for si, scene in enumerate(scenes):
         if scene.images.shape[0] < need:
             continue
+        # a bar of this scene's steps under the scenes' bar: the forward pass, the warp baseline, each method's
+        # metrics (TSED's SIFT matching is the slow part)
+        steps = tqdm(total=2 + len(METHODS), desc=f"  {scene.name}", unit="step", file=sys.stderr, leave=False,
+                     disable=not progress, dynamic_ncols=True)
+        steps.set_postfix_str("model")
         # each scene's own views, drawn as distill.data.ViewSampler draws them (one scene index, then an order)
         torch.randint(len(scenes), (1,), generator=g)
         views = torch.randperm(scene.images.shape[0], generator=g)[:need].tolist()
@@ -267,6 +278,8 @@ def evaluate(model, data_path, settings: EvalSettings | None = None, device: str
                     source_cameras=known if (conditioned or st.geometry == "oracle") else None, **kwargs)
         if geo is None:
             geo = out
+        steps.update()
+        steps.set_postfix_str("nearest warp")
         T = st.target_views
         gen = out["rgb"][0].float().cpu()                                  # [T + P, 3, H, W]
         methods = [("model", gen)]
@@ -274,6 +287,7 @@ def evaluate(model, data_path, settings: EvalSettings | None = None, device: str
             methods.append(("generator_only", out["rgb_generated"][0].float().cpu()))
         t_rgb, t_valid = rep.rgb[0].float().cpu(), rep.valid[0].cpu()
         warp = _nearest_warp(batch, geo, tK, tE, st.geometry)
+        steps.update()
         gt = batch["target_images"][0].float().cpu()
         objects = object_masks(scene, views[st.source_views:]) if _is_procedural(Path(data_path), scene.name) \
             else None
@@ -282,7 +296,9 @@ def evaluate(model, data_path, settings: EvalSettings | None = None, device: str
         if st.geometry == "oracle" and bool(batch["has_depth"].all()):
             methods.append(("true_depth_warp", _true_depth_warp(batch)))
         vis = t_valid[:T]
+        steps.total = 2 + len(methods)
         for name, imgs in methods:
+            steps.set_postfix_str(f"metrics: {name}")
             r = {"psnr": psnr(imgs[:T], gt), "psnr_visible": psnr(imgs[:T], gt, vis),
                  "psnr_disoccluded": psnr(imgs[:T], gt, ~vis),
                  "psnr_object": psnr(imgs[:T], gt, objects) if objects is not None else float("nan"),
@@ -295,6 +311,10 @@ def evaluate(model, data_path, settings: EvalSettings | None = None, device: str
             for k, v in r.items():
                 if math.isfinite(v):
                     sums[name].setdefault(k, []).append(v)
+            steps.update()
+        steps.close()
+        bar.update()
         table.per_scene.append(scene_row)
+    bar.close()
     table.rows = {m: {k: float(np.mean(v)) for k, v in d.items()} for m, d in sums.items() if d}
     return table

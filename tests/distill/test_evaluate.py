@@ -95,6 +95,30 @@ def test_eval_table_end_to_end(tmp_path, monkeypatch):
     assert "tsed" not in oracle.rows["true_depth_warp"]
 
 
+def test_eval_command_prints_the_table_on_stdout_and_progress_on_stderr(tmp_path, capsys, monkeypatch):
+    """`distill eval`: stdout holds the table alone (for pipes), stderr the bars of the scenes and of each
+    scene's steps, and the note on a scene left out."""
+    from distill.cli import main
+    from distill.lpips import ENV
+
+    monkeypatch.delenv(ENV, raising=False)
+    model = _one_scene_model(tmp_path / "data", seed=5, views=4)
+    model.save_pretrained(tmp_path / "w")
+    small = make_scene(1)
+    cams = small.orbit(3, 56, 56)
+    res = GLRenderer().render(small.scene, cams)
+    write_scene_dataset(tmp_path / "data" / "scene_b", res.rgb, cams, res.depth, res.mask)  # 3 views: too few
+    assert main(["eval", "--weights", str(tmp_path / "w"), "--data", str(tmp_path / "data"), "--source-views", "2",
+                 "--target-views", "2", "--geometry", "oracle"]) == 0
+    cap = capsys.readouterr()
+    lines = [ln for ln in cap.out.splitlines() if ln.strip()]
+    assert lines[0].startswith("| method |") and all(ln.startswith("|") for ln in lines[:-1]), cap.out
+    assert "eval:" not in cap.out and "it/s" not in cap.out and "scene" not in cap.out, cap.out
+    assert "1 scene(s) with fewer than 4 views left out" in cap.err
+    assert "eval: 100%" in cap.err and "1/1" in cap.err, cap.err[-800:]
+    assert "scene_a" in cap.err and "metrics: teacher" in cap.err, cap.err[-800:]
+
+
 def test_eval_table_scores_a_warp_model_before_and_after_its_blend(tmp_path):
     model = _one_scene_model(tmp_path, seed=6, views=5, nvs_warp=True)
     for geometry in ("oracle", "predicted"):
