@@ -10,6 +10,7 @@ Writes checkpoint.pt, metrics.jsonl, config.yaml and model/ (the final weights) 
 from __future__ import annotations
 
 import argparse
+import os
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -33,6 +34,6 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--extend and --overwrite: pick one (extend continues the run, overwrite starts over)")
     record = train(cfg, resume=args.resume, overwrite=args.overwrite, progress=not args.no_progress,
                    extend=args.extend)
-    if record:
+    if record and int(os.environ.get("RANK", "0")) == 0:  # torchrun: one line per run, not one per process
         print(f"train: step {record['step']} loss {record['loss']:.5f}; checkpoint and model in {cfg.out}")
     return 0

@@ -257,6 +257,8 @@ def test_ddp_two_processes_match_one_process(data, tmp_path):
                           "-m", "distill", "train", str(cfg), f"out={tmp_path / 'two'}", "--no-progress"],
                          env=_env(), capture_output=True, text=True, timeout=300)
     assert two.returncode == 0, two.stderr[-3000:]
+    for r in (one, two):  # one final line per run, from rank 0 (torchrun passes each worker's stdout through)
+        assert r.stdout.count("train: step 3 loss") == 1, r.stdout
     a, b = _losses(tmp_path / "one"), _losses(tmp_path / "two")
     assert [s for s, _ in a] == [s for s, _ in b] == [1, 2, 3]
     for (_, x), (_, y) in zip(a, b):
