@@ -681,8 +681,8 @@ def reconstruct(out: Path, src, names: Sequence[str], path, progress: Progress, 
             rep.heading("Source views", "input · depth (near = red, the colour bar's scale) · teacher render of the "
                         "baked mesh at the same camera")
             rep.images([(f"images/{names[i]}", f"input {names[i]}") for i in range(S)])
-            rep.images([(f"views/depth_{i:02d}.png", f"depth {i}") for i in range(S)]
-                       + [("views/colorbar_depth.png", "depth scale (all views)")])
+            rep.images([(f"views/depth_{i:02d}.png", f"depth {i}") for i in range(S)])
+            rep.images([("views/colorbar_depth.png", "depth scale (every depth map in this page)")], "strip bars")
             rep.images([(f"views/teacher_{i:02d}.png", f"teacher {i}") for i in range(S)])
             rep.heading("Metrics")
             rep.table(per_view, "reprojection of the baked mesh into the source views (PSNR on the teacher's valid "

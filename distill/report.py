@@ -159,6 +159,7 @@ h3 {{ font-size: 14px; margin: 12px 0 4px; }}
 .strip img {{ display: block; width: 120px; max-width: 100%; height: auto; image-rendering: pixelated;
              outline: 1px solid #ccc; }}
 .wide img {{ width: 336px; }}
+.bars img {{ width: 240px; image-rendering: auto; outline: none; }}
 .strip img.bar {{ width: 100%; image-rendering: auto; outline: none; margin-top: 2px; }}
 .camera-row {{ margin-bottom: 10px; }} .camera-row figure {{ width: 170px; }} .camera-row img {{ width: 100%; }}
 @media (max-width: 600px) {{ .camera-row figure {{ width: calc(50% - 3px); }} }}

@@ -137,5 +137,8 @@ def _run(args: argparse.Namespace) -> int:
         view={"eye": [0, 0, 0], "up": [0, -1, 0]}, notes=notes, warnings=distrust, tables=tables, context=context)
     print(f"reconstruct: {len(frames)} frame{'s' if len(frames) > 1 else ''} -> {args.out}/report.html "
           f"({progress.elapsed:.1f} s); mesh {result.mesh_faces} faces; self-consistency (bake vs its own source "
-          f"views, not accuracy) {result.reprojection_psnr_db_mean:.1f} dB")
+          f"views, not accuracy) {result.reprojection_psnr_db_mean:.1f} dB"
+          + ("" if result.novel_consistency_psnr_db is None else
+             f"; self-consistency of the generated views (vs the teacher, valid px) "
+             f"{result.novel_consistency_psnr_db:.1f} dB"))
     return 0

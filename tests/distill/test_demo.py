@@ -162,7 +162,7 @@ _LAYOUT_JS = """(() => {
 })()"""
 
 
-def layouts(page: Path, widths=(1400, 390), timeout: float = 90.0) -> dict:
+def layouts(page: Path, widths=(1400, 390), timeout: float = 90.0, max_height: int = 8000) -> dict:
     """Load `page` once in headless chromium, then for each viewport width (DevTools device metrics, mobile below
     600 px): the page's layout (document scroll width, the 3D canvas's box, every image's natural width, the
     boxes of the per-camera rows' figures) and a full-page PNG screenshot."""
@@ -188,7 +188,7 @@ def layouts(page: Path, widths=(1400, 390), timeout: float = 90.0) -> dict:
                 lay = dt.evaluate(_LAYOUT_JS)
                 full = dt.call("Page.getLayoutMetrics", session=True)["cssContentSize"]
                 shot = dt.call("Page.captureScreenshot", session=True, format="png", captureBeyondViewport=True,
-                               clip={"x": 0, "y": 0, "width": w, "height": min(full["height"], 8000), "scale": 1})
+                               clip={"x": 0, "y": 0, "width": w, "height": min(full["height"], max_height), "scale": 1})
                 found[w] = {**lay, "png": base64.b64decode(shot["data"])}
         finally:
             dt.close()
@@ -293,6 +293,14 @@ def test_demo_report_headline_and_held_out_rows(demo):
         heat = np.asarray(Image.open(out / want[-2]).convert("L"), np.float32)
         assert np.corrcoef(np.minimum(err, ERROR_MAX).ravel(), heat.ravel())[0, 1] > 0.9
     assert page.count('<figure class="plot"><img src="data:image/png;base64,') == 1
+
+
+def test_strip_shows_every_camera_with_truth():
+    from distill.pipeline import strip_indices
+    assert strip_indices(8, [0, 7]) == list(range(8))
+    pick = strip_indices(24, [0, 8, 15, 23])  # demo's defaults: the spaced eight miss 8 and 15
+    assert {0, 8, 15, 23} <= set(pick) and len(pick) == 10 and pick == sorted(pick)
+    assert strip_indices(3) == [0, 1, 2]
 
 
 def test_demo_report_fits_narrow_and_wide_screens(demo):
