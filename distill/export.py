@@ -519,37 +519,26 @@ def _one_size(read, path: Path):
     return known
 
 
-GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
-
-
 def write_transforms_json(path, cameras: Camera, names: Sequence[str] | None = None, *, image_dir="images",
                           overwrite: bool = False) -> Path:
-    """nerfstudio transforms.json (camera_model OPENCV, zero distortion, per-frame intrinsics).
+    """nerfstudio transforms.json (distill.data.transforms_json: camera_model OPENCV, zero distortion, per-frame
+    intrinsics, transform_matrix in OpenGL axes, cx, cy = ours + 0.5).
 
     image_dir: the images' folder, relative to the transforms file or absolute; file_path entries are always
     written relative to the transforms file (where nerfstudio and distill.data look them up).
-
-    transform_matrix = world_from_cam @ diag(1, -1, -1, 1) (OpenCV → OpenGL axes); cx, cy = ours + 0.5.
     """
+    from .data.transforms_json import dumps, transforms_document
+
     if not isinstance(cameras, Camera):
         raise ExportError(f"cameras: expected renderers.Camera, got {type(cameras).__name__}")
     names = _names(names, len(cameras))
-    folder = Path(image_dir)
-    if folder.is_absolute():  # nerfstudio resolves file_path against the transforms file's folder
-        folder = Path(os.path.relpath(folder, Path(path).resolve().parent))
-    K = cameras.K.detach().double().cpu().numpy()
-    c2w = cameras.world_from_cam.detach().double().cpu().numpy() @ GL_FROM_CV
-    frames = [{"file_path": (folder / names[i]).as_posix(),
-               "transform_matrix": c2w[i].tolist(), "fl_x": K[i, 0, 0], "fl_y": K[i, 1, 1],
-               "cx": K[i, 0, 2] + 0.5, "cy": K[i, 1, 2] + 0.5} for i in range(len(cameras))]
-    doc = {"camera_model": "OPENCV", "w": cameras.width, "h": cameras.height,
-           "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0, "frames": frames}
-    return atomic_write(path, json.dumps(doc, indent=1).encode(), overwrite=overwrite)
+    doc = transforms_document(cameras, [Path(image_dir) / n for n in names], folder=Path(path).parent)
+    return atomic_write(path, dumps(doc).encode(), overwrite=overwrite)
 
 
 def read_transforms_json(path) -> tuple[Camera, list[str]]:
     """Cameras (OpenCV) and file paths of a transforms.json written by `write_transforms_json` (or nerfstudio), all
-    of one image size (through distill.known_cameras, the one transforms.json camera reader)."""
+    of one image size (distill.data.transforms_json's reader, through distill.known_cameras)."""
     from .known_cameras import _read_transforms
 
     p = Path(path)

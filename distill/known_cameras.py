@@ -1,4 +1,4 @@
-"""Known cameras for the source views: read from a nerfstudio transforms.json (validated as distill.data reads it)
+"""Known cameras for the source views: read from a nerfstudio transforms.json (distill.data.transforms_json)
 or a COLMAP model (text or binary, through pycolmap as distill.export reads it), matched to the input frames by
 file name, and carried through VGGT's preprocessing.
 
@@ -14,12 +14,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
-import numpy as np
 import torch
 
 from .errors import DistillError
-
-_GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 
 
 class CamerasError(DistillError):
@@ -88,36 +85,16 @@ def _read_colmap(d: Path) -> KnownCameras:
 
 
 def _read_transforms(p: Path) -> KnownCameras:
-    """The cameras of a transforms.json, validated as distill.data reads it (read_transforms); the image size
+    """The cameras of a transforms.json (distill.data.transforms_json, as distill.data reads them); the image size
     (w, h) of every frame is needed here, where no image is read."""
-    from .data.dataset import read_transforms
+    from .data.transforms_json import read_transforms
 
-    tf, doc, frames, where = read_transforms(p)
-    Ks, Es, sizes = [], [], []
-    for fr, name in zip(frames, where):
-        get = lambda k, d=None: fr.get(k, doc.get(k, d))  # noqa: E731 - per-frame value overrides the file's
-        if get("w") is None or get("h") is None:
-            raise CamerasError(f"{tf}: {name} has no 'w' and 'h' (the image size in pixels); add them")
-        w, h = float(get("w")), float(get("h"))
-        if get("fl_x") is not None:
-            fx = float(get("fl_x")); fy = float(get("fl_y", fx))
-            cx, cy = float(get("cx", w / 2)), float(get("cy", h / 2))
-        else:  # Blender synthetic
-            fx = fy = 0.5 * w / np.tan(0.5 * float(get("camera_angle_x")))
-            cx, cy = w / 2, h / 2
-        c2w = np.asarray(fr["transform_matrix"], dtype=np.float64)
-        if c2w.shape == (3, 4):
-            c2w = np.concatenate([c2w, [[0, 0, 0, 1]]])
-        err = np.abs(c2w[:3, :3] @ c2w[:3, :3].T - np.eye(3)).max()
-        if err > 1e-3:
-            raise CamerasError(f"{tf}: {name} transform_matrix rotation is not orthonormal (error {err:.2e}); "
-                               "remove scale from the camera matrix")
-        w2c = np.linalg.inv(c2w @ _GL_FROM_CV)
-        Ks.append([[fx, 0.0, cx - 0.5], [0.0, fy, cy - 0.5], [0.0, 0.0, 1.0]])
-        Es.append(w2c[:3])
-        sizes.append((int(h), int(w)))
-    return KnownCameras(torch.tensor(Ks, dtype=torch.float64), torch.tensor(np.stack(Es), dtype=torch.float64),
-                        sizes, [fr["file_path"] for fr in frames], str(tf))
+    try:
+        t = read_transforms(p)
+        K, sizes = t.intrinsics()
+    except DistillError as exc:
+        raise CamerasError(str(exc)) from None
+    return KnownCameras(K, t.cam_from_world, sizes, [fr["file_path"] for fr in t.frames], str(t.path))
 
 
 def read_known_cameras(path) -> KnownCameras:
