@@ -213,7 +213,7 @@ def evaluate(model, data_path, settings: EvalSettings | None = None, device: str
     from tqdm import tqdm
 
     from model import decode_pose
-    from model.nvs import interpolate_cameras
+    from model.cameras import interpolate_cameras
 
     from .teacher import reproject, reproject_outputs
     from .data.sampling import collate, load_scenes, make_sample

@@ -288,20 +288,13 @@ def safe_names(names: Sequence[str]) -> list[str]:
 
 
 def path_through(cameras, steps: int, loop: bool = False):
-    """Novel cameras interpolated through `cameras` (slerp rotations, linear centres and K)."""
+    """Novel cameras through `cameras` (renderers.Camera): model.camera_path (slerp rotations, linear centres and
+    K; one camera: a small sideways sweep around it)."""
     from renderers import Camera
-    from model.nvs import interpolate_cameras
+    from model.cameras import camera_path
 
-    E, K = cameras.cam_from_world.detach().float(), cameras.K.detach().float()
-    if loop and len(cameras) > 2:
-        E, K = torch.cat([E, E[:1]]), torch.cat([K, K[:1]])
-    if E.shape[0] == 1:  # one photo: a small sideways sweep around it
-        from model.nvs import offset_cameras
-        off = torch.linspace(-0.1, 0.1, max(2, steps))[:, None] * torch.tensor([1.0, 0.0, 0.0])
-        return Camera(K.expand(off.shape[0], 3, 3).contiguous(), offset_cameras(E[0], off), cameras.width,
-                      cameras.height)
-    E2, K2 = interpolate_cameras(E, K, max(1, steps))
-    return Camera(K2, E2, cameras.width, cameras.height)
+    E, K = camera_path(cameras.cam_from_world.detach().float(), cameras.K.detach().float(), steps, loop)
+    return Camera(K, E, cameras.width, cameras.height)
 
 
 # ----------------------------------------------------------------------------- predict geometry

@@ -1,4 +1,5 @@
-"""Camera utilities: VGGT's pose encoding <-> (cam_from_world, K), depth -> world points, Plücker rays.
+"""Camera utilities: VGGT's pose encoding <-> (cam_from_world, K), depth -> world points, Plücker rays, and paths of
+novel cameras (through key cameras, orbits, offsets: fly-throughs and target views).
 
 Conventions (OpenCV axes, `cam_from_world`, K in pixels with pixel centres at integer coordinates) are in
 ../shared/CONVENTIONS.md. Quaternions stay inside this module; the public API passes rotation matrices.
@@ -161,3 +162,99 @@ def plucker_rays(K: Tensor, cam_from_world: Tensor, height: int, width: int) -> 
         d = d / d.norm(dim=-1, keepdim=True).clamp_min(_eps(d.dtype) ** 0.5)
         moment = torch.linalg.cross(origin.expand_as(d), d, dim=-1)
         return torch.cat((d, moment), dim=-1).movedim(-1, -3)
+
+
+def interpolate_cameras(cam_from_world: Tensor, K: Tensor, steps: int) -> tuple[Tensor, Tensor]:
+    """A path through N cameras: `steps` cameras per consecutive pair (the pair's first included) and the
+    last camera, centres and K linearly, rotations along the geodesic (slerp).
+
+    cam_from_world: [N, 3, 4]; K: [N, 3, 3] -> ([M, 3, 4], [M, 3, 3]) with M = (N - 1) * steps + 1.
+    Differentiable except where two rotations are opposite (the slerp axis is then undefined).
+    """
+    if cam_from_world.dim() != 3 or cam_from_world.shape[1:] != (3, 4) or K.shape != (cam_from_world.shape[0], 3, 3):
+        raise ValueError(f"cam_from_world [N, 3, 4] and K [N, 3, 3] expected, got {list(cam_from_world.shape)} "
+                         f"and {list(K.shape)}")
+    if steps < 1 or cam_from_world.shape[0] < 1:
+        raise ValueError(f"steps={steps}: need steps >= 1 and at least one camera")
+    R, t = cam_from_world[:, :, :3], cam_from_world[:, :, 3:]
+    centre = -(R.transpose(1, 2) @ t)[..., 0]
+    q = _rotation_to_quat(R)
+    f = torch.arange(steps, dtype=R.dtype, device=R.device) / steps
+    rots, centres, Ks = [], [], []
+    for i in range(cam_from_world.shape[0] - 1):
+        a, b = q[i], q[i + 1]
+        b = torch.where((a * b).sum() < 0, -b, b)
+        angle = torch.acos((a * b).sum().clamp(-1.0, 1.0))
+        sin = torch.sin(angle)
+        if float(sin.detach()) < 1e-6:  # (nearly) the same rotation: normalised lerp
+            qi = a[None] * (1 - f[:, None]) + b[None] * f[:, None]
+        else:
+            qi = (torch.sin((1 - f) * angle)[:, None] * a + torch.sin(f * angle)[:, None] * b) / sin
+        rots.append(_quat_to_rotation(qi))
+        centres.append(centre[i] * (1 - f[:, None]) + centre[i + 1] * f[:, None])
+        Ks.append(K[i] * (1 - f[:, None, None]) + K[i + 1] * f[:, None, None])
+    rots.append(R[-1:])
+    centres.append(centre[-1:])
+    Ks.append(K[-1:])
+    rot, c = torch.cat(rots), torch.cat(centres)
+    return torch.cat((rot, -(rot @ c[..., None])), dim=-1), torch.cat(Ks)
+
+
+def orbit_cameras(cam_from_world: Tensor, center: Tensor, n: int, degrees: float = 360.0,
+                  axis: Tensor | None = None) -> Tensor:
+    """n cameras rotated about `axis` through `center` (e.g. the mean of the predicted points), starting at
+    the given camera (included) and sweeping `degrees`; each keeps its view of the centre.
+
+    cam_from_world: [3, 4]; center: [3]; axis: [3] world direction, default the camera's up (-y) -> [n, 3, 4].
+    Differentiable with respect to cam_from_world and center.
+    """
+    if cam_from_world.shape != (3, 4) or center.shape != (3,) or n < 1:
+        raise ValueError(f"cam_from_world [3, 4], center [3] and n >= 1 expected, got {list(cam_from_world.shape)}, "
+                         f"{list(center.shape)}, n={n}")
+    R, t = cam_from_world[:, :3], cam_from_world[:, 3]
+    k = -R[1] if axis is None else axis.to(R.dtype)
+    k = k / k.norm().clamp_min(1e-12)
+    step = (1.0 if n == 1 else (n if abs(degrees) >= 360 else n - 1))
+    theta = torch.deg2rad(torch.arange(n, dtype=R.dtype, device=R.device) * (degrees / step))
+    skew = torch.zeros(3, 3, dtype=R.dtype, device=R.device)
+    skew[0, 1], skew[0, 2], skew[1, 2] = -k[2], k[1], -k[0]
+    skew = skew - skew.T
+    eye = torch.eye(3, dtype=R.dtype, device=R.device)
+    world_rot = eye + torch.sin(theta)[:, None, None] * skew + (1 - torch.cos(theta))[:, None, None] * (skew @ skew)
+    # X_cam = R (W^T (X - c) + c) + t for the world rotated by W about c
+    rot = R @ world_rot.transpose(1, 2)
+    trans = t + (R @ center) - (rot @ center)
+    return torch.cat((rot, trans[..., None]), dim=-1)
+
+
+def offset_cameras(cam_from_world: Tensor, offsets: Tensor) -> Tensor:
+    """Cameras moved by `offsets` in their own frame (x right, y down, z forward), orientation kept.
+
+    cam_from_world: [3, 4]; offsets: [N, 3] in the world's units -> [N, 3, 4]. Differentiable.
+    """
+    if cam_from_world.shape != (3, 4) or offsets.dim() != 2 or offsets.shape[1] != 3:
+        raise ValueError(f"cam_from_world [3, 4] and offsets [N, 3] expected, got {list(cam_from_world.shape)} "
+                         f"and {list(offsets.shape)}")
+    rot = cam_from_world[:, :3].expand(offsets.shape[0], 3, 3)
+    return torch.cat((rot, (cam_from_world[:, 3] - offsets.to(cam_from_world.dtype))[..., None]), dim=-1)
+
+
+def camera_path(cam_from_world: Tensor, K: Tensor, steps: int, loop: bool = False,
+                sweep: float = 0.1) -> tuple[Tensor, Tensor]:
+    """The fly-through of novel cameras through N key cameras: interpolate_cameras with `steps` per pair;
+    loop: back to the first camera (when N > 2). One key camera: `max(2, steps)` cameras sliding sideways along its
+    own x axis over [-sweep, sweep] (the world's units), orientation and K kept.
+
+    cam_from_world: [N, 3, 4]; K: [N, 3, 3] -> ([M, 3, 4], [M, 3, 3]). Differentiable as interpolate_cameras.
+    """
+    if cam_from_world.dim() != 3 or cam_from_world.shape[1:] != (3, 4) or K.shape != (cam_from_world.shape[0], 3, 3):
+        raise ValueError(f"cam_from_world [N, 3, 4] and K [N, 3, 3] expected, got {list(cam_from_world.shape)} "
+                         f"and {list(K.shape)}")
+    E = cam_from_world
+    if loop and E.shape[0] > 2:
+        E, K = torch.cat([E, E[:1]]), torch.cat([K, K[:1]])
+    if E.shape[0] == 1:
+        off = torch.linspace(-sweep, sweep, max(2, steps), dtype=E.dtype, device=E.device)[:, None] \
+            * torch.tensor([1.0, 0.0, 0.0], dtype=E.dtype, device=E.device)
+        return offset_cameras(E[0], off), K.expand(off.shape[0], 3, 3).contiguous()
+    return interpolate_cameras(E, K, max(1, steps))

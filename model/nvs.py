@@ -1,5 +1,5 @@
 """`VGGTNVS`: VGGT plus a generative head; target cameras enter as Plücker-ray frames of the same transformer.
-Also target-path helpers (interpolation, orbits, offsets) that take cameras as rotation matrices."""
+Paths of target cameras (interpolation, orbits, offsets) are in model.cameras."""
 from __future__ import annotations
 
 import math
@@ -10,7 +10,7 @@ import torch
 from torch import Tensor, nn
 
 from .aggregator import IMAGE_MEAN, IMAGE_STD
-from .cameras import _quat_to_rotation, _rotation_to_quat, decode_pose, plucker_rays
+from .cameras import decode_pose, plucker_rays
 from .config import VGGTConfig
 from .dpt_head import DPTHead
 from .vggt import VGGT
@@ -26,81 +26,6 @@ BLEND_EXTRA = 2  # nvs_condition="reprojection": blend inputs per target pixel (
 # inputs added by nvs_condition="reprojection" to layers an older checkpoint has: zero columns on load
 _PADDED_INPUTS = ("nvs.blend.0.weight", "nvs.blend_generated.weight")
 HEADS = ("camera", "depth", "point", "track", "rgb")  # what `VGGTNVS.forward(heads=...)` can compute
-
-
-def interpolate_cameras(cam_from_world: Tensor, K: Tensor, steps: int) -> tuple[Tensor, Tensor]:
-    """A path through N cameras: `steps` cameras per consecutive pair (the pair's first included) and the
-    last camera, centres and K linearly, rotations along the geodesic (slerp).
-
-    cam_from_world: [N, 3, 4]; K: [N, 3, 3] -> ([M, 3, 4], [M, 3, 3]) with M = (N - 1) * steps + 1.
-    Differentiable except where two rotations are opposite (the slerp axis is then undefined).
-    """
-    if cam_from_world.dim() != 3 or cam_from_world.shape[1:] != (3, 4) or K.shape != (cam_from_world.shape[0], 3, 3):
-        raise ValueError(f"cam_from_world [N, 3, 4] and K [N, 3, 3] expected, got {list(cam_from_world.shape)} "
-                         f"and {list(K.shape)}")
-    if steps < 1 or cam_from_world.shape[0] < 1:
-        raise ValueError(f"steps={steps}: need steps >= 1 and at least one camera")
-    R, t = cam_from_world[:, :, :3], cam_from_world[:, :, 3:]
-    centre = -(R.transpose(1, 2) @ t)[..., 0]
-    q = _rotation_to_quat(R)
-    f = torch.arange(steps, dtype=R.dtype, device=R.device) / steps
-    rots, centres, Ks = [], [], []
-    for i in range(cam_from_world.shape[0] - 1):
-        a, b = q[i], q[i + 1]
-        b = torch.where((a * b).sum() < 0, -b, b)
-        angle = torch.acos((a * b).sum().clamp(-1.0, 1.0))
-        sin = torch.sin(angle)
-        if float(sin.detach()) < 1e-6:  # (nearly) the same rotation: normalised lerp
-            qi = a[None] * (1 - f[:, None]) + b[None] * f[:, None]
-        else:
-            qi = (torch.sin((1 - f) * angle)[:, None] * a + torch.sin(f * angle)[:, None] * b) / sin
-        rots.append(_quat_to_rotation(qi))
-        centres.append(centre[i] * (1 - f[:, None]) + centre[i + 1] * f[:, None])
-        Ks.append(K[i] * (1 - f[:, None, None]) + K[i + 1] * f[:, None, None])
-    rots.append(R[-1:])
-    centres.append(centre[-1:])
-    Ks.append(K[-1:])
-    rot, c = torch.cat(rots), torch.cat(centres)
-    return torch.cat((rot, -(rot @ c[..., None])), dim=-1), torch.cat(Ks)
-
-
-def orbit_cameras(cam_from_world: Tensor, center: Tensor, n: int, degrees: float = 360.0,
-                  axis: Tensor | None = None) -> Tensor:
-    """n cameras rotated about `axis` through `center` (e.g. the mean of the predicted points), starting at
-    the given camera (included) and sweeping `degrees`; each keeps its view of the centre.
-
-    cam_from_world: [3, 4]; center: [3]; axis: [3] world direction, default the camera's up (-y) -> [n, 3, 4].
-    Differentiable with respect to cam_from_world and center.
-    """
-    if cam_from_world.shape != (3, 4) or center.shape != (3,) or n < 1:
-        raise ValueError(f"cam_from_world [3, 4], center [3] and n >= 1 expected, got {list(cam_from_world.shape)}, "
-                         f"{list(center.shape)}, n={n}")
-    R, t = cam_from_world[:, :3], cam_from_world[:, 3]
-    k = -R[1] if axis is None else axis.to(R.dtype)
-    k = k / k.norm().clamp_min(1e-12)
-    step = (1.0 if n == 1 else (n if abs(degrees) >= 360 else n - 1))
-    theta = torch.deg2rad(torch.arange(n, dtype=R.dtype, device=R.device) * (degrees / step))
-    skew = torch.zeros(3, 3, dtype=R.dtype, device=R.device)
-    skew[0, 1], skew[0, 2], skew[1, 2] = -k[2], k[1], -k[0]
-    skew = skew - skew.T
-    eye = torch.eye(3, dtype=R.dtype, device=R.device)
-    world_rot = eye + torch.sin(theta)[:, None, None] * skew + (1 - torch.cos(theta))[:, None, None] * (skew @ skew)
-    # X_cam = R (W^T (X - c) + c) + t for the world rotated by W about c
-    rot = R @ world_rot.transpose(1, 2)
-    trans = t + (R @ center) - (rot @ center)
-    return torch.cat((rot, trans[..., None]), dim=-1)
-
-
-def offset_cameras(cam_from_world: Tensor, offsets: Tensor) -> Tensor:
-    """Cameras moved by `offsets` in their own frame (x right, y down, z forward), orientation kept.
-
-    cam_from_world: [3, 4]; offsets: [N, 3] in the world's units -> [N, 3, 4]. Differentiable.
-    """
-    if cam_from_world.shape != (3, 4) or offsets.dim() != 2 or offsets.shape[1] != 3:
-        raise ValueError(f"cam_from_world [3, 4] and offsets [N, 3] expected, got {list(cam_from_world.shape)} "
-                         f"and {list(offsets.shape)}")
-    rot = cam_from_world[:, :3].expand(offsets.shape[0], 3, 3)
-    return torch.cat((rot, (cam_from_world[:, 3] - offsets.to(cam_from_world.dtype))[..., None]), dim=-1)
 
 
 def target_rays(K: Tensor, cam_from_world: Tensor, height: int, width: int) -> Tensor:

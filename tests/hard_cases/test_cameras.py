@@ -8,7 +8,7 @@ import torch
 from distill.errors import DistillError
 from distill.geometry import GeometryError, GeometrySource, mesh_from_depth
 from model import decode_pose, depth_to_world_points, encode_pose, plucker_rays
-from model.nvs import interpolate_cameras
+from model.cameras import interpolate_cameras
 from renderers import Camera, Material, Mesh, RenderInputError, Scene
 from renderers import primitives as prim
 

@@ -121,15 +121,18 @@ def test_gradcheck_plucker_rays():
           (_K(W=4, H=3).requires_grad_(), _pose(6).requires_grad_()))
 
 
-def test_gradcheck_nvs_camera_paths():
-    """interpolate_cameras (slerp), orbit_cameras, offset_cameras and target_rays."""
+def test_gradcheck_camera_paths():
+    """interpolate_cameras (slerp), orbit_cameras, offset_cameras, camera_path and target_rays."""
     E = torch.stack([_pose(7), _pose(8)]).requires_grad_()
     K = torch.stack([_K(), _K(f=25.0)]).requires_grad_()
-    check("model.nvs.interpolate_cameras", lambda E, K: nvs.interpolate_cameras(E, K, 3), (E, K))
+    check("model.cameras.interpolate_cameras", lambda E, K: mc.interpolate_cameras(E, K, 3), (E, K))
+    check("model.cameras.camera_path", lambda E, K: mc.camera_path(E, K, 2, loop=True), (
+        torch.stack([_pose(7), _pose(8), _pose(13)]).requires_grad_(),
+        torch.stack([_K(), _K(f=25.0), _K(f=30.0)]).requires_grad_()))
     center = torch.tensor([0.1, 0.2, 0.3], dtype=D, requires_grad=True)
-    check("model.nvs.orbit_cameras", lambda E, c: nvs.orbit_cameras(E, c, 3, 90.0), (_pose(9).requires_grad_(),
-                                                                                    center))
-    check("model.nvs.offset_cameras", nvs.offset_cameras,
+    check("model.cameras.orbit_cameras", lambda E, c: mc.orbit_cameras(E, c, 3, 90.0), (_pose(9).requires_grad_(),
+                                                                                        center))
+    check("model.cameras.offset_cameras", mc.offset_cameras,
           (_pose(10).requires_grad_(), _rand(2, 3, seed=11, lo=-0.2, hi=0.2).requires_grad_()))
     check("model.nvs.target_rays", lambda K, E: nvs.target_rays(K, E, 3, 4),
           (_K(W=4, H=3)[None, None].requires_grad_(), _pose(12)[None, None].requires_grad_()))

@@ -8,7 +8,7 @@ import torch
 from distill import losses
 from model import decode_pose, encode_pose, plucker_rays
 from model.dpt_head import _activate
-from model.nvs import interpolate_cameras
+from model.cameras import interpolate_cameras
 from renderers import Camera
 
 from .conftest import assert_finite

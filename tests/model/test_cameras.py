@@ -1,11 +1,13 @@
-"""Pose encoding round trips, unprojection against an analytic plane, Plücker rays."""
+"""Pose encoding round trips, unprojection against an analytic plane, Plücker rays, camera paths (through key
+cameras, orbits, offsets)."""
 import math
 
 import pytest
 import torch
 
 from model import decode_pose, depth_to_world_points, encode_pose, plucker_rays, world_from_cam
-from model.cameras import _quat_to_rotation, _rotation_to_quat
+from model.cameras import (_quat_to_rotation, _rotation_to_quat, camera_path, interpolate_cameras, offset_cameras,
+                           orbit_cameras)
 
 
 def random_rotations(n, generator):
@@ -154,3 +156,78 @@ def test_plucker_rays_stay_in_the_cameras_dtype_under_autocast():
     with torch.autocast("cpu", dtype=torch.bfloat16):
         mixed = plucker_rays(K, E, 28, 28)
     assert mixed.dtype == torch.float32 and torch.equal(mixed, plain)
+
+
+def _rot_z(deg):
+    a = torch.deg2rad(torch.tensor(float(deg)))
+    return torch.tensor([[a.cos(), -a.sin(), 0.0], [a.sin(), a.cos(), 0.0], [0.0, 0.0, 1.0]])
+
+
+def test_interpolate_cameras():
+    R = torch.stack((_rot_z(0), _rot_z(90)))
+    cam = torch.cat((R, torch.tensor([[0.0, 0, 0], [1.0, 2, 3]])[..., None]), dim=-1)
+    K = torch.stack((torch.eye(3) * 10, torch.eye(3) * 20))
+    K[:, 2, 2] = 1
+    path, Ks = interpolate_cameras(cam, K, steps=2)
+    assert path.shape == (3, 3, 4) and Ks.shape == (3, 3, 3)
+    torch.testing.assert_close(path[0], cam[0]), torch.testing.assert_close(path[-1], cam[1])
+    torch.testing.assert_close(path[1, :, :3], _rot_z(45), atol=1e-6, rtol=0)
+    centres = -(path[:, :, :3].transpose(1, 2) @ path[:, :, 3:])[..., 0]
+    torch.testing.assert_close(centres[1], 0.5 * (centres[0] + centres[2]), atol=1e-6, rtol=0)
+    assert Ks[1, 0, 0].item() == pytest.approx(15.0)
+
+
+def test_orbit_and_offset_cameras():
+    cam = torch.cat((torch.eye(3), torch.tensor([0.0, 0.0, 2.0])[:, None]), dim=-1)  # looks at (0, 0, 0) from z=-2
+    center = torch.zeros(3)
+    orbit = orbit_cameras(cam, center, n=4)
+    assert orbit.shape == (4, 3, 4)
+    torch.testing.assert_close(orbit[0], cam)
+    centres = world_from_cam(orbit)[:, :, 3]
+    torch.testing.assert_close(centres.norm(dim=-1), torch.full((4,), 2.0))
+    torch.testing.assert_close(centres[1], torch.tensor([2.0, 0.0, 0.0]), atol=1e-6, rtol=0)  # 90 deg about up
+    torch.testing.assert_close(orbit[:, :, 3], torch.tensor([0.0, 0.0, 2.0]).expand(4, 3), atol=1e-6, rtol=0)
+    for m in orbit:  # still a rotation
+        torch.testing.assert_close(m[:, :3] @ m[:, :3].T, torch.eye(3), atol=1e-6, rtol=0)
+    moved = offset_cameras(cam, torch.tensor([[0.1, 0.0, 0.0]]))
+    torch.testing.assert_close(world_from_cam(moved)[0, :, 3], torch.tensor([0.1, 0.0, -2.0]))
+
+
+def test_camera_path_passes_through_the_key_cameras_with_rotations():
+    """Every `steps`-th camera of the path is a key camera (exactly its pose and K), every camera in between a
+    rotation (orthonormal, det 1) with centre and K between its neighbours'; loop returns to the first camera."""
+    cams = random_cameras(4, seed=3).float()
+    K = torch.eye(3).repeat(4, 1, 1) * torch.tensor([100.0, 120.0, 140.0, 160.0])[:, None, None]
+    K[:, 2, 2], K[:, 0, 2], K[:, 1, 2] = 1.0, 31.5, 23.5
+    steps = 5
+    E, Kp = camera_path(cams, K, steps, loop=True)
+    assert E.shape == (4 * steps + 1, 3, 4) and Kp.shape == (4 * steps + 1, 3, 3)
+    keys = torch.cat([cams, cams[:1]])
+    torch.testing.assert_close(E[::steps], keys, atol=1e-6, rtol=0)
+    torch.testing.assert_close(Kp[::steps], torch.cat([K, K[:1]]), atol=1e-4, rtol=0)
+    R = E[:, :, :3]
+    torch.testing.assert_close(R @ R.transpose(1, 2), torch.eye(3).expand_as(R), atol=1e-5, rtol=0)
+    torch.testing.assert_close(torch.linalg.det(R), torch.ones(len(R)), atol=1e-5, rtol=0)
+    f = Kp[:, 0, 0]
+    for i in range(4):  # focal lengths move monotonically from one key to the next
+        seg = f[i * steps:(i + 1) * steps + 1]
+        d = seg[1:] - seg[:-1]
+        assert (d >= -1e-4).all() or (d <= 1e-4).all()
+    open_path, _ = camera_path(cams, K, steps)  # without loop: ends at the last key camera
+    assert open_path.shape[0] == 3 * steps + 1
+    torch.testing.assert_close(open_path[-1], cams[-1], atol=1e-6, rtol=0)
+
+
+def test_camera_path_of_one_camera_is_a_sideways_sweep():
+    cam = random_cameras(4, seed=4)[3:].float()
+    K = torch.eye(3)[None] * 50
+    K[0, 2, 2] = 1.0
+    E, Kp = camera_path(cam, K, 5)
+    assert E.shape == (5, 3, 4) and torch.equal(Kp, K.expand(5, 3, 3))
+    torch.testing.assert_close(E[:, :, :3], cam[:, :, :3].expand(5, 3, 3))  # orientation kept
+    offsets = world_from_cam(E)[:, :, 3] - world_from_cam(cam)[0, :, 3]
+    along_x = offsets @ cam[0, 0, :3]  # the camera's own x axis, in the world
+    torch.testing.assert_close(along_x, torch.linspace(-0.1, 0.1, 5), atol=1e-6, rtol=0)
+    torch.testing.assert_close(offsets.norm(dim=-1), along_x.abs(), atol=1e-6, rtol=0)
+    with pytest.raises(ValueError, match="cam_from_world"):
+        camera_path(cam[0], K, 5)
