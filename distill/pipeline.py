@@ -404,7 +404,8 @@ class OutputSettings:
     texture: int = 1024             # texture size, texels a side
     seed: int = 0                   # seed of the fusion's and the point export's subsets
     conf_percentile: float = 25.0   # pixels below this percentile of the depth confidence are dropped (0 keeps all)
-    mesh_mode: str = "fused"        # "fused": screened Poisson over all views; "views": per-view grids, decimated
+    mesh_mode: str = "fused"        # "fused": screened Poisson over all views; "tsdf": a volumetric (TSDF) merge of
+                                    # the views' depth grids; "views": per-view grids, decimated
     poisson_depth: int = 8          # octree depth of the screened Poisson fusion
 
     @property
@@ -459,37 +460,54 @@ class Result:
 
 
 @dataclass(frozen=True)
-class _Mesh:
+class BakedMesh:
     baked: object                   # distill.bake result: .mesh, .seen, .atlas_s, .bake_s
-    kind: str
+    kind: str                       # how the mesh was made (Result.mesh_kind)
 
 
-def fuse_and_bake(src, progress: Progress, st: OutputSettings) -> _Mesh:
-    """Mesh from the source's depth (screened Poisson, or per-view grids when asked or when Poisson fails), then an
-    xatlas atlas and a texture baked from the source views."""
+MESH_MODES = {"fused": ("depth fusion (screened Poisson)", "fused (screened Poisson)", "poisson"),
+              "tsdf": ("depth fusion (TSDF)", "fused (TSDF)", "tsdf"),
+              "views": ("per-view depth grids", "per-view depth grids, decimated", None)}
+
+
+def fuse_and_bake(src, progress: Progress | None, st: OutputSettings, *, fallback: bool = True) -> BakedMesh:
+    """The one fuse -> mesh -> atlas -> bake recipe (reconstruct, demo, export, refine): a mesh from the source's
+    depth (st.mesh_mode: screened Poisson or TSDF fusion, or the per-view depth grids; pixels below
+    st.conf_percentile of the confidence left out), cleaned and decimated to st.faces, then an xatlas atlas of the
+    same face budget and an st.texture² texture baked from the source views.
+
+    progress: console stages (None: silent). fallback: when the fusion fails (GeometryError), use the per-view
+    grids and say so in `kind`; False: raise it."""
+    from contextlib import nullcontext
+
     from .bake import AtlasSettings, BakeSettings, bake
     from .geometry import FuseSettings, GeometryError, GridSettings, decimate, fuse_depth, mesh_from_depth
 
+    if st.mesh_mode not in MESH_MODES:
+        raise DistillError(f"mesh_mode: {st.mesh_mode!r}; choose one of {', '.join(MESH_MODES)}")
+    stage = progress.stage if progress is not None else lambda what: nullcontext()
     S = src.depth.shape[0]
     grid = GridSettings(conf_quantile=st.conf_quantile)
-    what = "depth fusion (screened Poisson)" if st.mesh_mode == "fused" else "per-view depth grids"
-    with progress.stage(f"mesh: {what}, cleaning, decimation"):
-        mesh, kind = None, "per-view depth grids, decimated"
-        if st.mesh_mode == "fused":
+    what, kind, method = MESH_MODES[st.mesh_mode]
+    with stage(f"mesh: {what}, cleaning, decimation"):
+        mesh = None
+        if method is not None:
             try:
                 mesh = fuse_depth(src.depth, src.cameras, src.confidence, src.images, grid=grid,
-                                  settings=FuseSettings(poisson_depth=st.poisson_depth, face_budget=st.faces,
-                                                        seed=st.seed))
-                kind = "fused (screened Poisson)"
+                                  settings=FuseSettings(method=method, poisson_depth=st.poisson_depth,
+                                                        face_budget=st.faces, seed=st.seed))
             except GeometryError as exc:
-                kind = f"per-view depth grids (Poisson failed: {str(exc)[:80]})"
+                if not fallback:
+                    raise
+                kind = f"per-view depth grids ({'Poisson' if method == 'poisson' else 'TSDF'} failed: " \
+                       f"{str(exc)[:80]})"
         if mesh is None:
             mesh = decimate(mesh_from_depth(src.depth, src.cameras, src.confidence, src.images, settings=grid),
                             st.faces)
-    with progress.stage(f"texture: xatlas atlas and {st.texture}² bake from {S} views"):
+    with stage(f"texture: xatlas atlas and {st.texture}² bake from {S} views"):
         baked = bake(mesh, src.images, src.cameras, src.confidence, st.texture,
                      BakeSettings(atlas=AtlasSettings(face_budget=st.faces)))
-    return _Mesh(baked, kind)
+    return BakedMesh(baked, kind)
 
 
 def write_exports(tmp: Path, src, names: Sequence[str], mesh, progress: Progress, st: OutputSettings):

@@ -19,6 +19,7 @@ from ..data.dataset import add_allow_outside
 from ..errors import DistillError
 
 FORMATS = ("glb", "obj", "ply", "colmap", "transforms")
+MESH_MODES = {"poisson": "fused", "tsdf": "tsdf", "views": "views"}  # --mesh -> distill.pipeline's mesh_mode
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -64,9 +65,9 @@ def _run(args: argparse.Namespace) -> int:
         raise DistillError(f"--faces: {args.faces} is too few; pass at least 100")
     from .. import export as ex
     from ..fsio import clean_leftovers, report_leftovers
-    from ..bake import AtlasSettings, BakeSettings, bake
     from ..data import load_dataset
-    from ..geometry import FuseSettings, GeometrySource, decimate, fuse_depth, mesh_from_depth
+    from ..geometry import GeometrySource
+    from ..pipeline import OutputSettings, fuse_and_bake
 
     ds = load_dataset(args.dataset, max_frames=args.max_frames, allow_outside=args.allow_outside)
     if ds.depths is None:
@@ -85,14 +86,10 @@ def _run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     written = []
     if "glb" in fmts or "obj" in fmts:
-        if args.mesh in ("poisson", "tsdf"):
-            mesh = fuse_depth(src.depth, src.cameras, src.confidence, src.images,
-                              settings=FuseSettings(method=args.mesh, poisson_depth=args.poisson_depth,
-                                                    face_budget=args.faces, seed=args.seed))
-        else:
-            mesh = decimate(mesh_from_depth(src.depth, src.cameras, src.confidence, src.images), args.faces)
-        res = bake(mesh, src.images, src.cameras, src.confidence, args.texture,
-                   BakeSettings(atlas=AtlasSettings(face_budget=args.faces)))
+        # the lowest 10 % of each view's confidence left out of the depth grids, as export always did
+        st = OutputSettings(faces=args.faces, texture=args.texture, seed=args.seed, poisson_depth=args.poisson_depth,
+                            mesh_mode=MESH_MODES[args.mesh], conf_percentile=10.0)
+        res = fuse_and_bake(src, None, st, fallback=False).baked
         print(f"export: mesh {res.mesh.vertices.shape[0]} vertices, {res.mesh.num_faces} faces; "
               f"atlas {res.atlas_s:.1f} s, bake {res.bake_s:.1f} s")
         if "glb" in fmts:

@@ -45,19 +45,19 @@ def _run(args: argparse.Namespace) -> int:
     existing = [p for p in outs if p.exists()]
     if existing and not args.overwrite:
         raise FileExistsError(f"{existing[0]}: exists; pass --overwrite to replace it")
-    from ..bake import AtlasSettings, BakeSettings, bake, refine_texture
+    from ..bake import refine_texture
     from ..data import load_dataset
     from ..export import write_glb
-    from ..geometry import FuseSettings, GeometrySource, fuse_depth
+    from ..geometry import GeometrySource
+    from ..pipeline import OutputSettings, fuse_and_bake
 
     ds = load_dataset(args.dataset, max_frames=args.max_frames, allow_outside=args.allow_outside)
     if ds.depths is None:
         raise DistillError(f"{args.dataset}: the dataset has no depth maps; render it with `distill render-dataset`")
     src = GeometrySource.oracle(ds.images, ds.cameras, ds.depths, ds.masks, normalize=False)
-    mesh = fuse_depth(src.depth, src.cameras, src.confidence, src.images,
-                      settings=FuseSettings(face_budget=args.faces, seed=args.seed))
-    baked = bake(mesh, src.images, src.cameras, src.confidence, args.texture,
-                 BakeSettings(atlas=AtlasSettings(face_budget=args.faces)))
+    # screened Poisson of octree depth 8; the lowest 10 % of each view's confidence left out, as refine always did
+    st = OutputSettings(faces=args.faces, texture=args.texture, seed=args.seed, conf_percentile=10.0)
+    baked = fuse_and_bake(src, None, st, fallback=False).baked
     print(f"refine: baked {baked.mesh.num_faces} faces, texture {args.texture}²; optimising {args.steps} steps")
     res = refine_texture(baked.mesh, src.images, src.cameras, None, steps=args.steps, lr=args.lr, spp=args.spp,
                          seed=args.seed)
