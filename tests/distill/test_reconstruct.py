@@ -203,3 +203,27 @@ def test_mp4_video_through_ffmpeg(tmp_path):
     levels = [int(np.asarray(im).mean()) for im in ims]
     assert len(ims) == 4 and ims[0].size == (48, 32)
     assert levels == sorted(levels) and levels[-1] - levels[0] > 100
+
+
+def test_fuse_and_bake_falls_back_only_when_asked(capsys):
+    """The one fuse -> bake recipe on depth too sparse for Poisson (an 8 x 8 patch: 64 points): reconstruct's
+    fallback to the per-view grids, named in `kind`; export and refine (fallback=False) keep the error; no
+    console lines without a Progress."""
+    from distill.geometry import GeometryError, GeometrySource
+    from distill.pipeline import OutputSettings, fuse_and_bake
+    from renderers import Camera
+
+    cam = Camera.look_at((0.0, 0.0, 3.0), (0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0), fov_x_deg=40, width=24, height=24)
+    depth = torch.zeros(1, 24, 24)
+    depth[0, 8:16, 8:16] = 3.0
+    images = torch.rand(1, 24, 24, 3, generator=torch.Generator().manual_seed(0))
+    src = GeometrySource.oracle(images, cam, depth, depth > 0, normalize=False)
+    st = OutputSettings(faces=200, texture=32, conf_percentile=0.0)
+    out = fuse_and_bake(src, None, st)
+    assert out.kind.startswith("per-view depth grids (Poisson failed: depth: only 64 oriented points")
+    assert out.baked.mesh.num_faces == 2 * 7 * 7 and out.baked.mesh.texture.shape == (32, 32, 3)
+    assert capsys.readouterr().out == ""
+    with pytest.raises(GeometryError, match="only 64 oriented points"):
+        fuse_and_bake(src, None, st, fallback=False)
+    with pytest.raises(ValueError, match="mesh_mode: 'marching'"):
+        fuse_and_bake(src, None, OutputSettings(mesh_mode="marching"))
