@@ -18,6 +18,8 @@ anywhere (no two viewing directions closer than 10 degrees), a horizontal fov in
 40 65 degrees), a distance of 0.85-1.4 x the distance orbit frames the objects from at that fov
 (raised where the objects would leave the image), and a look-at point within 0.3 x the scene radius
 of the objects' centre; cameras stay upright (z up) and the views are written in random order.
+--azimuth-span DEG keeps a scene's azimuths in one arc of DEG degrees (a random start per scene): narrower
+baselines whose views overlap more (a curriculum for pose).
 --min-views N draws each scene's number of views uniformly in [N, --views] (default: always --views).
 --sizes HxW ... gives each scene one of these image sizes (seeded); training batches scenes of one size.
 The rig and its parameters are recorded in transforms.json ("vggt_distill" -> "rig").
@@ -53,6 +55,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="--rig varied: elevation range in degrees (default 5 60)")
     p.add_argument("--fov", type=float, nargs=2, default=None, metavar=("MIN", "MAX"),
                    help="--rig varied: horizontal field of view range in degrees (default 40 65)")
+    p.add_argument("--azimuth-span", type=float, default=None, metavar="DEG",
+                   help="--rig varied: the azimuths of a scene's cameras lie in one arc of DEG degrees at a random "
+                        "start (default 360: anywhere); e.g. 90 for narrow baselines")
     p.add_argument("--renderer", choices=("plan", "mitsuba", "gl"), default="plan",
                    help="plan: the effect planner picks backend, integrator, max_depth and spp per scene (default)")
     p.add_argument("--effects", choices=("auto", "full"), default="auto",
@@ -77,8 +82,13 @@ def run(args: argparse.Namespace) -> int:
     min_views = args.views if args.min_views is None else args.min_views
     if not 1 <= min_views <= args.views:
         raise DistillError(f"--min-views: {min_views} is not in [1, --views = {args.views}]; pass 1 to --views")
-    if args.rig != "varied" and (args.elevation is not None or args.fov is not None):
-        raise DistillError("--elevation and --fov apply to --rig varied; add --rig varied or drop them")
+    if args.rig != "varied" and (args.elevation is not None or args.fov is not None or
+                                 args.azimuth_span is not None):
+        raise DistillError("--elevation, --fov and --azimuth-span apply to --rig varied; add --rig varied or drop "
+                           "them")
+    span = 360.0 if args.azimuth_span is None else float(args.azimuth_span)
+    if not 0 < span <= 360:
+        raise DistillError(f"--azimuth-span: {span} is not in (0, 360] degrees; e.g. 90")
     elevation = tuple(args.elevation) if args.elevation is not None else (5.0, 60.0)
     fov = tuple(args.fov) if args.fov is not None else (40.0, 65.0)
     if not -90 < elevation[0] <= elevation[1] < 90:
@@ -141,10 +151,11 @@ def _render(args, sizes, min_views, elevation, fov, fixed, user_mesh) -> int:
         elif args.rig == "forward":
             cams, rig = proc.forward_facing(n, W, H), {"name": "forward", "fov_x_deg": 55.0}
         else:
-            cams = proc.varied(n, W, H, g, elevation_deg=elevation, fov_x_deg=fov)
+            cams = proc.varied(n, W, H, g, elevation_deg=elevation, fov_x_deg=fov, azimuth_span_deg=span)
             rig = {"name": "varied", "elevation_deg": list(elevation), "fov_x_deg": list(fov),
                    "distance_factor": [0.85, 1.4], "look_at_jitter": 0.3, "min_separation_deg": 10.0,
-                   "margin": 0.02, "seed": seed + RIG_SEED_OFFSET}
+                   "margin": 0.02, "seed": seed + RIG_SEED_OFFSET,
+                   **({} if span == 360 else {"azimuth_span_deg": span})}
         rig.update(views=n, min_views=min_views, max_views=args.views, size=[H, W])
         if fixed is None:
             p = plan(proc.scene, cams[0], noise_target=args.noise_target, effects=args.effects, seed=seed)

@@ -43,12 +43,13 @@ class ProceduralScene:
     def varied(self, n: int, width: int = 128, height: int = 128, generator: torch.Generator | None = None, *,
                elevation_deg: tuple[float, float] = (5.0, 60.0), fov_x_deg: tuple[float, float] = (40.0, 65.0),
                distance_factor: tuple[float, float] = (0.85, 1.4), jitter: float = 0.3,
-               min_separation_deg: float = 10.0, margin: float = 0.02) -> Camera:
+               min_separation_deg: float = 10.0, margin: float = 0.02, azimuth_span_deg: float = 360.0) -> Camera:
         """A random object-centric rig that teaches pose: `n` upright (z-up) cameras in random order.
 
         Per camera, from `generator` (default `rig_generator(self.seed)`): elevation uniform in `elevation_deg`
         and azimuth uniform in [0, 360) (rejection-sampled so no two viewing directions from the centre are
-        closer than `min_separation_deg`), horizontal fov uniform in `fov_x_deg` (K per camera, square pixels),
+        closer than `min_separation_deg`; with `azimuth_span_deg` < 360, uniform in [a0, a0 + span) for one
+        a0 per rig drawn first: narrower baselines, views that overlap more), horizontal fov uniform in `fov_x_deg` (K per camera, square pixels),
         a look-at point uniform in a ball of `jitter` x radius around `center`, and a distance from `center`
         uniform in `distance_factor` x `framing_distance(fov)`, raised at the near end where needed so every
         object vertex stays inside the image by `margin` x its size (the near end of 0.85 is below what
@@ -63,6 +64,8 @@ class ProceduralScene:
             if not lim[0] < lo <= hi < lim[1]:
                 raise DistillError(f"{name}: ({lo}, {hi}) is not a range MIN <= MAX inside the open interval "
                                    f"{lim}; pass e.g. {name}={eg}")
+        if not 0 < azimuth_span_deg <= 360:
+            raise DistillError(f"azimuth_span_deg: {azimuth_span_deg} is outside (0, 360]; pass e.g. 90")
         if not 0 <= jitter < 1:
             raise DistillError(f"jitter: {jitter} is outside [0, 1); pass a fraction of the scene radius such as 0.3")
         g = rig_generator(self.seed) if generator is None else generator
@@ -70,8 +73,10 @@ class ProceduralScene:
         el_lo, el_hi = math.radians(elevation_deg[0]), math.radians(elevation_deg[1])
         max_cos = math.cos(math.radians(min_separation_deg))
         dirs: list[torch.Tensor] = []
+        span = math.radians(azimuth_span_deg)
+        a0 = float(torch.rand((), generator=g)) * 2 * math.pi if azimuth_span_deg < 360 else 0.0  # 360: no draw
         for _ in range(n):
-            az = torch.rand(64, generator=g) * (2 * math.pi)
+            az = a0 + torch.rand(64, generator=g) * span
             el = el_lo + (el_hi - el_lo) * torch.rand(64, generator=g)
             cand = torch.stack([el.cos() * az.cos(), el.cos() * az.sin(), el.sin()], dim=-1)
             if dirs:

@@ -155,3 +155,19 @@ def test_render_dataset_sizes_and_training_on_mixed_sizes(tmp_path):
                              "data.source_views=2", "data.target_views=1", "threads=1", "loss.ssim_window=5"])
     assert math.isfinite(train(cfg, progress=False)["loss"])
     assert main(["render-dataset", "--sizes", "28by28", "--out", str(tmp_path / "bad")]) == 2
+
+
+def test_varied_azimuth_span_keeps_the_views_in_one_arc(scenes):
+    for p in scenes:
+        full = p.varied(8, 48, 48)
+        assert torch.equal(full.cam_from_world, p.varied(8, 48, 48, azimuth_span_deg=360.0).cam_from_world)
+        cams = p.varied(8, 48, 48, azimuth_span_deg=60.0)
+        az = _azimuths(p, cams)
+        # the arc they span, measured around the circle from their circular mean
+        mean = torch.atan2(torch.deg2rad(az).sin().mean(), torch.deg2rad(az).cos().mean())
+        off = torch.rad2deg(torch.remainder(torch.deg2rad(az) - mean + math.pi, 2 * math.pi) - math.pi)
+        assert float(off.max() - off.min()) <= 60.0 + 1e-3
+        spread = _azimuths(p, full)
+        assert float(spread.max() - spread.min()) > 60.0  # the default is not one arc
+    with pytest.raises(DistillError, match="azimuth_span_deg"):
+        scenes[0].varied(4, 32, 32, azimuth_span_deg=0.0)
