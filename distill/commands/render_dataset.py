@@ -122,10 +122,10 @@ def run(args: argparse.Namespace) -> int:
         args.out.mkdir(parents=True, exist_ok=True)
         names = [f"scene_{args.seed + i:04d}" for i in range(args.scenes)]
         report_leftovers(clean_leftovers(args.out, names), "render-dataset")
-        return _render(args, sizes, min_views, elevation, fov, fixed, user_mesh)
+        return _render(args, sizes, min_views, elevation, fov, span, fixed, user_mesh)
 
 
-def _render(args, sizes, min_views, elevation, fov, fixed, user_mesh) -> int:
+def _render(args, sizes, min_views, elevation, fov, span, fixed, user_mesh) -> int:
     from renderers import plan
 
     from ..data import make_scene, mesh_scene, write_scene_dataset

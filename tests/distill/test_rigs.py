@@ -171,3 +171,12 @@ def test_varied_azimuth_span_keeps_the_views_in_one_arc(scenes):
         assert float(spread.max() - spread.min()) > 60.0  # the default is not one arc
     with pytest.raises(DistillError, match="azimuth_span_deg"):
         scenes[0].varied(4, 32, 32, azimuth_span_deg=0.0)
+
+
+def test_render_dataset_azimuth_span_is_recorded(tmp_path):
+    out = tmp_path / "arc"
+    assert main(["render-dataset", "--rig", "varied", "--azimuth-span", "45", "--scenes", "1", "--views", "3",
+                 "--size", "28", "28", "--renderer", "gl", "--out", str(out), "--seed", "7"]) == 0
+    rig = json.loads((out / "scene_0007" / "transforms.json").read_text())["vggt_distill"]["rig"]
+    assert rig["azimuth_span_deg"] == 45.0
+    assert main(["render-dataset", "--azimuth-span", "45", "--scenes", "1", "--out", str(tmp_path / "x")]) == 2
