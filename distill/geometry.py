@@ -357,6 +357,14 @@ def mesh_from_depth(depth, cameras: Camera, confidence=None, images=None, *, set
     images: [S, H, W, 3] sRGB in [0, 1] or None (vertex colours). Returns a Mesh with unlit material, faces
     facing their camera, and vertex_colors when images are given. Raises GeometryError when nothing survives.
     """
+    return mesh_from_depth_with_pixels(depth, cameras, confidence, images, settings=settings, name=name)[0]
+
+
+def mesh_from_depth_with_pixels(depth, cameras: Camera, confidence=None, images=None, *,
+                                settings: GridSettings | None = None,
+                                name: str = "depth_mesh") -> tuple[Mesh, torch.Tensor]:
+    """mesh_from_depth, and each vertex's pixel: pixels [V] int64 indices into the flattened [S, H, W] maps
+    (so any per-pixel map m gives per-vertex values m.reshape(-1)[pixels], as the vertex colours are taken)."""
     st = settings or GridSettings()
     d = _tensor(depth, "depth")
     if d.dim() == 2:
@@ -389,7 +397,7 @@ def mesh_from_depth(depth, cameras: Camera, confidence=None, images=None, *, set
     P = unproject(d, cameras)
     centers = cameras.centers.detach().float()
     f = ((cameras.K[:, 0, 0] + cameras.K[:, 1, 1]) / 2).detach().float()
-    verts, faces, cols = [], [], []
+    verts, faces, cols, pixels = [], [], [], []
     base = 0
     for s in range(S):
         tri = _view_triangles(P[s], d[s], keep[s], centers[s], float(f[s]), st)
@@ -398,14 +406,16 @@ def mesh_from_depth(depth, cameras: Camera, confidence=None, images=None, *, set
         used, inv = torch.unique(tri.reshape(-1), return_inverse=True)
         verts.append(P[s].reshape(-1, 3)[used])
         faces.append(inv.reshape(-1, 3) + base)
+        pixels.append(used + s * H * W)
         if imgs is not None:
             cols.append(imgs[s].reshape(-1, 3)[used].clamp(0, 1))
         base += used.numel()
     if not faces:
         raise GeometryError(f"depth: {int(keep.sum())} pixels pass the filters but no triangle passes the "
                             f"discontinuity tests ({st}); the depth is too noisy or sparse — raise max_depth_ratio")
-    return Mesh(torch.cat(verts), torch.cat(faces), vertex_colors=torch.cat(cols) if cols else None,
+    mesh = Mesh(torch.cat(verts), torch.cat(faces), vertex_colors=torch.cat(cols) if cols else None,
                 material=Material.unlit(), name=name)
+    return mesh, torch.cat(pixels)
 
 
 # ----------------------------------------------------------------------------- fusion

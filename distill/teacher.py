@@ -8,7 +8,7 @@ from typing import Sequence
 import torch
 import torch.nn.functional as F
 
-from renderers import Camera, Material, Mesh, Scene
+from renderers import Camera, Mesh, Scene
 
 from .bake import BakeResult
 from .errors import DistillError
@@ -62,14 +62,28 @@ def depth_edges(depth: torch.Tensor, ratio: float) -> torch.Tensor:
     return edge & hit
 
 
+def _render(meshes: list[Mesh], cameras: Camera, st: TeacherSettings, confidence: torch.Tensor | None = None):
+    """One GLRenderer pass (no normals) of `meshes` at N cameras: rgb [N, H, W, 3], depth, hit, valid (hit away
+    from silhouettes and depth edges) [N, H, W], and `confidence` (the first mesh's: [V] per vertex or an [h, w]
+    texture) rendered in the same pass as an extra channel, [N, H, W], or None."""
+    from renderers import GLRenderer
+
+    channel = None if confidence is None else [confidence] + [None] * (len(meshes) - 1)
+    res = GLRenderer().render(Scene(meshes=meshes), cameras, normals=False, channel=channel)
+    N, H, W = len(cameras), cameras.height, cameras.width
+    rgb, depth, hit = res.rgb.reshape(N, H, W, 3), res.depth.reshape(N, H, W), res.mask.reshape(N, H, W)
+    r = st.erode_px
+    valid = hit & ~_dilate(~hit, r) & ~_dilate(depth_edges(depth, st.depth_edge_ratio), r)
+    return rgb, depth, hit, valid, None if confidence is None else res.channel.reshape(N, H, W)
+
+
 def teacher_render(meshes: Mesh | BakeResult | Sequence[Mesh], cameras: Camera,
                    settings: TeacherSettings | None = None) -> TeacherRender:
     """Render textured meshes (a BakeResult carries its confidence texture) at target cameras with GLRenderer.
 
     meshes: a Mesh, a list of Meshes (e.g. per-view meshes) or a BakeResult; cameras: N target cameras.
+    One pass: the confidence comes out of the same render as an extra channel (blended as the texture is).
     """
-    from renderers import GLRenderer
-
     st = settings or TeacherSettings()
     conf_tex = None
     if isinstance(meshes, BakeResult):
@@ -81,19 +95,12 @@ def teacher_render(meshes: Mesh | BakeResult | Sequence[Mesh], cameras: Camera,
         raise TeacherError("meshes: expected a Mesh, a BakeResult or a non-empty list of Meshes")
     if not isinstance(cameras, Camera):
         raise TeacherError(f"cameras: expected renderers.Camera, got {type(cameras).__name__}")
-    gl = GLRenderer()
-    res = gl.render(Scene(meshes=meshes), cameras)
-    N, H, W = len(cameras), cameras.height, cameras.width
-    rgb, depth, hit = res.rgb.reshape(N, H, W, 3), res.depth.reshape(N, H, W), res.mask.reshape(N, H, W)
-    conf = torch.ones(N, H, W)
-    if conf_tex is not None:
-        m = meshes[0]
-        cm = Mesh(m.vertices, m.faces, uv=m.uv, texture=conf_tex[..., None].expand(-1, -1, 3).contiguous(),
-                  material=Material.unlit(), name=f"{m.name}.confidence")
-        conf = gl.render(Scene(meshes=[cm]), cameras).rgb.reshape(N, H, W, 3)[..., 0]
-    r = st.erode_px
-    valid = hit & ~_dilate(~hit, r) & ~_dilate(depth_edges(depth, st.depth_edge_ratio), r)
-    if conf_tex is not None:
+    if conf_tex is not None and meshes[0].uv is None:
+        raise TeacherError(f"meshes: the BakeResult's mesh {meshes[0].name} has no uv for its confidence texture")
+    rgb, depth, hit, valid, conf = _render(meshes, cameras, st, conf_tex)
+    if conf is None:
+        conf = torch.ones(hit.shape)
+    else:
         valid &= conf >= st.min_confidence
     conf = torch.where(hit, conf, torch.zeros(()))
     out = TeacherRender(rgb, depth, hit, valid, conf)
@@ -146,7 +153,7 @@ def reproject(images: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, cam_fr
     replaces sample b's depth meshes where given. size: the target images' (H, W) (default the sources').
     A sample whose depth yields no mesh renders as nothing (valid False), so a training step never stops on it.
     """
-    from .geometry import GeometryError, mesh_from_depth
+    from .geometry import GeometryError, mesh_from_depth_with_pixels
 
     if images.dim() != 5 or images.shape[2] != 3:
         raise TeacherError(f"images: expected [B, S, 3, H, W], got {list(images.shape)}")
@@ -182,16 +189,14 @@ def reproject(images: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, cam_fr
             cams = Camera(K[b], E[b], W, H)
             cb = None if conf is None else conf[b]
             try:
-                mesh = mesh_from_depth(depth[b], cams, cb, imgs_all[b], settings=grid)
+                mesh, pixels = mesh_from_depth_with_pixels(depth[b], cams, cb, imgs_all[b], settings=grid)
             except GeometryError:
                 continue
-            r = teacher_render(mesh, target, settings)
-            c = r.hit.float()
-            if cb is not None:  # the confidence as vertex colours of the same mesh, rendered the same way
-                level = (1.0 - 1.0 / cb.clamp_min(1.0))[..., None].expand(-1, -1, -1, 3).contiguous()
-                cm = mesh_from_depth(depth[b], cams, cb, level, settings=grid)
-                c = teacher_render(cm, target, TeacherSettings(erode_px=0)).rgb[..., 0]
-                c = torch.where(r.hit, c, torch.zeros(()))
+            # the confidence as a per-vertex channel of the same mesh, blended as its colours, in the same pass
+            level = None if cb is None else (1.0 - 1.0 / cb.clamp_min(1.0)).reshape(-1)[pixels]
+            out_rgb, out_d, out_hit, out_valid, c = _render([mesh], target, settings or TeacherSettings(), level)
+            c = out_hit.float() if c is None else torch.where(out_hit, c, torch.zeros(()))
+            r = TeacherRender(out_rgb, out_d, out_hit, out_valid, c)
         rgb[b], d_out[b], hit[b], valid[b], conf_out[b] = r.rgb, r.depth, r.hit, r.valid, c
     return Reprojection(rgb.permute(0, 1, 4, 2, 3).contiguous(), d_out, hit, valid, conf_out)
 

@@ -10,9 +10,13 @@ Conventions (../shared/CONVENTIONS.md), as implemented here:
   needs no flip; this mirrors the window, so `front_face` is 'cw' to keep gl_FrontFacing = "seen from outside".
 - near / far: by default per camera from the scene's vertices in camera space: far = 1.01 * max z,
   near = max(0.99 * min z, 1e-4 * far) (geometry closer than that is clipped). Pass `near` / `far` to fix them.
-  The 24-bit depth buffer only resolves visibility; `depth` is the fragment's camera-space z in an R32F target.
+  The 24-bit depth buffer only resolves visibility; `depth` is the fragment's camera-space z.
+- Targets (float32, read back as they are): (rgb, z) RGBA always; (normal, channel) RGBA when normals are asked
+  for, else (channel) R32F when a channel is; nothing else. Every target written costs llvmpipe per fragment:
+  measured on 8 x 256² views of 50k small faces, a pass without the normal target costs about a fifth less.
 - Textures: rows uploaded in image order, so texture row 0 is v = 0 (v down, glTF); bilinear, no mipmaps,
-  wrap = clamp to edge. Textures, vertex colours and Material.color are decoded sRGB -> linear before filtering
+  wrap = clamp to edge; RGBA32F (alpha 1), which llvmpipe samples faster than RGB32F, to the same
+  values. Textures, vertex colours and Material.color are decoded sRGB -> linear before filtering
   and interpolation and the result encoded back to sRGB (as Mitsuba, glTF and GL's sRGB textures do), so at texel
   centres and for constant colours "unlit" shows the stored values; between them the blend is in linear light.
 - Resident meshes: a mesh's vertex buffer, index buffer and linear-light float texture stay uploaded across calls
@@ -37,6 +41,7 @@ import torch
 from . import _clip
 from ._gl_shaders import MAX_LIGHTS, UV_FS, UV_VS, camera_program
 from .camera import Camera
+from ._checks import as_tensor, check_finite, check_shape
 from .color import linear_to_srgb, srgb_to_linear
 from .errors import RenderInputError
 from .result import RenderResult
@@ -58,7 +63,7 @@ class _GL:
         self.pid = os.getpid()
         self.ctx = moderngl.create_context(standalone=True, backend="egl", libgl="libGL.so.1",
                                            libegl="libEGL.so.1")
-        self._camera_progs: dict[tuple[int, int], moderngl.Program] = {}
+        self._camera_progs: dict[tuple, moderngl.Program] = {}
         self.uv_prog = self.ctx.program(vertex_shader=UV_VS, fragment_shader=UV_FS)
         self.max_size = int(self.ctx.info["GL_MAX_TEXTURE_SIZE"])
         self._fbos: OrderedDict[tuple, list] = OrderedDict()
@@ -70,15 +75,16 @@ class _GL:
         """Clear colour attachment `index` of the bound framebuffer to `value` (4 ctypes floats)."""
         self._gl.glClearBufferfv(0x1800, index, value)  # GL_COLOR
 
-    def camera_program(self, mesh: Mesh) -> moderngl.Program:
-        """The camera pass's program for `mesh`'s shading and albedo source (compiled on first use)."""
-        key = (_SHADING[mesh.material.kind], _ALBEDO[mesh.albedo_source()])
+    def camera_program(self, mesh: Mesh, normals: bool = True, channel: int = 0) -> moderngl.Program:
+        """The camera pass's program for `mesh`'s shading and albedo source, whether the pass writes normals, and
+        its extra channel (0 none, 1 per vertex, 2 a texture, 3 none for this mesh; compiled on first use)."""
+        key = (_SHADING[mesh.material.kind], _ALBEDO[mesh.albedo_source()], bool(normals), channel)
         if key not in self._camera_progs:
             vs, fs = camera_program(*key)
             self._camera_progs[key] = self.ctx.program(vertex_shader=vs, fragment_shader=fs)
         return self._camera_progs[key]
 
-    def framebuffers(self, kind: str, width: int, height: int, count: int = 1) -> list[moderngl.Framebuffer]:
+    def framebuffers(self, kind, width: int, height: int, count: int = 1) -> list[moderngl.Framebuffer]:
         """`count` framebuffers of one kind and size (a ring: the first `count` of those cached for the size)."""
         key = (kind, width, height)
         ring = self._fbos.pop(key, [])
@@ -92,10 +98,11 @@ class _GL:
                     o.release()
         return [objs[0] for objs in ring[:count]]
 
-    def _framebuffer(self, kind: str, size: tuple[int, int]) -> tuple:
-        if kind == "camera":  # rgb (alpha unused), z-depth (> 0 where hit: the mask), normal; 24-bit depth test
-            colors = [self.ctx.texture(size, 4, dtype="f4"), self.ctx.texture(size, 1, dtype="f4"),
-                      self.ctx.texture(size, 4, dtype="f4")]
+    def _framebuffer(self, kind, size: tuple[int, int]) -> tuple:
+        if kind != "uv":  # ("camera", components of the second target or 0): (rgb, z > 0 where hit); 24-bit depth test
+            colors = [self.ctx.texture(size, 4, dtype="f4")]
+            if kind[1]:
+                colors.append(self.ctx.texture(size, kind[1], dtype="f4"))
             depth = self.ctx.depth_renderbuffer(size)
         else:  # uv: position+mask, normal
             colors = [self.ctx.texture(size, 4, dtype="f4"), self.ctx.texture(size, 4, dtype="f4")]
@@ -103,7 +110,8 @@ class _GL:
         fbo = self.ctx.framebuffer(color_attachments=colors, depth_attachment=depth)
         return (fbo, *colors, *([depth] if depth is not None else []))
 
-    def resident(self, mesh: Mesh, prog: moderngl.Program, with_texture: bool = True) -> "_Resident":
+    def resident(self, mesh: Mesh, prog: moderngl.Program, with_texture: bool = True,
+                 channel: torch.Tensor | None = None) -> "_Resident":
         """`mesh`'s GL resources, uploaded now unless they are already and its tensors still hold the values
         uploaded (compared in full, so any changed vertex, index, uv, colour or texel uploads again)."""
         key = id(mesh)
@@ -113,7 +121,7 @@ class _GL:
             entry = None
         entry = entry or _Resident(mesh)
         self._meshes[key] = entry
-        entry.update(self, mesh, prog, with_texture)
+        entry.update(self, mesh, prog, with_texture, channel)
         return entry
 
     def trim(self, keep: int) -> None:
@@ -215,43 +223,69 @@ class _Resident:
     def __init__(self, mesh: Mesh):
         self.mesh = weakref.ref(mesh)
         self.vbo = self.ibo = self.texture = None
-        self.vaos: dict[int, moderngl.VertexArray] = {}
+        self.channel_vbo = self.channel_texture = None
+        self.vaos: dict[tuple[int, int], moderngl.VertexArray] = {}  # (program, channel buffer or 0) -> VAO
         self.geometry: tuple | None = None  # vertices, faces, uv, vertex colours as uploaded
         self.texels: tuple | None = None
+        self.channel: tuple | None = None   # the per-vertex channel as uploaded
+        self.channel_texels: tuple | None = None
         self.vertices = np.zeros((0, 3))  # float64, for near / far
 
     @property
     def nbytes(self) -> int:
-        kept = [a for a in (*(self.geometry or ()), *(self.texels or ())) if a is not None]
-        gl = sum(o.size for o in (self.vbo, self.ibo) if o is not None)
-        return gl + sum(a.nbytes for a in kept) + (self.texture.width * self.texture.height * 12 if self.texture else 0)
+        kept = [a for a in (*(self.geometry or ()), *(self.texels or ()), *(self.channel or ()),
+                            *(self.channel_texels or ())) if a is not None]
+        gl = sum(o.size for o in (self.vbo, self.ibo, self.channel_vbo) if o is not None)
+        gl += sum(t.width * t.height * t.components * 4 for t in (self.texture, self.channel_texture) if t)
+        return gl + sum(a.nbytes for a in kept)
 
-    def update(self, st: _GL, mesh: Mesh, prog: moderngl.Program, with_texture: bool) -> None:
+    def update(self, st: _GL, mesh: Mesh, prog: moderngl.Program, with_texture: bool,
+               channel: torch.Tensor | None = None) -> None:
+        """Upload what changed; `channel` [V] (a vertex attribute) or [h, w] (a texture), sRGB-encoded."""
         geometry = tuple(_host(t) for t in (mesh.vertices, mesh.faces, mesh.uv, mesh.vertex_colors))
         if not _same(geometry, self.geometry):
             self._release_geometry()
             self._upload_geometry(st, mesh)
             self.geometry = tuple(None if a is None else a.copy() for a in geometry)
             self.vertices = self.geometry[0].astype(np.float64)
-        if prog.glo not in self.vaos:
+        if channel is not None and channel.dim() == 1 and not _same((_host(channel),), self.channel):
+            data = srgb_to_linear(channel.detach().cpu().float()).numpy()
+            if self.channel_vbo is None or self.channel_vbo.size != data.nbytes:
+                self._release_channel_vbo()
+                self.channel_vbo = st.ctx.buffer(data.tobytes())
+            else:
+                self.channel_vbo.write(data.tobytes())
+            self.channel = (_host(channel).copy(),)
+        uses_channel = "in_channel" in prog
+        key = (prog.glo, self.channel_vbo.glo if uses_channel else 0)
+        if key not in self.vaos:
             # attributes a program lacks (the UV pass has no colour) become padding
             layout = (("in_pos", 3), ("in_normal", 3), ("in_uv", 2), ("in_color", 3))
             fmt = " ".join(f"{n}f" if name in prog else f"{4 * n}x" for name, n in layout)
             names = [name for name, _ in layout if name in prog]
-            self.vaos[prog.glo] = st.ctx.vertex_array(prog, [(self.vbo, fmt, *names)], index_buffer=self.ibo,
-                                                      index_element_size=4)
+            content = [(self.vbo, fmt, *names)] + ([(self.channel_vbo, "1f", "in_channel")] if uses_channel else [])
+            self.vaos[key] = st.ctx.vertex_array(prog, content, index_buffer=self.ibo, index_element_size=4)
         texels = (_host(mesh.texture),)
         if with_texture and texels[0] is not None and not _same(texels, self.texels):
-            tex = srgb_to_linear(mesh.texture.detach().cpu().float()).contiguous()  # [h, w, 3] linear, row 0 = v 0
-            h, w = tex.shape[:2]
-            if self.texture is None or self.texture.size != (w, h):
-                if self.texture is not None:
-                    self.texture.release()
-                self.texture = st.ctx.texture((w, h), 3, dtype="f4", alignment=1)
-                self.texture.filter = (moderngl.LINEAR, moderngl.LINEAR)
-                self.texture.repeat_x = self.texture.repeat_y = False  # clamp to edge, as the Mitsuba backend
-            self.texture.write(tex.numpy().tobytes(), alignment=1)
+            tex = srgb_to_linear(mesh.texture.detach().cpu().float())   # [h, w, 3] linear, row 0 = v 0
+            tex = torch.cat([tex, torch.ones_like(tex[..., :1])], dim=-1).contiguous()
+            self.texture = _write_texture(st, self.texture, tex)
             self.texels = (texels[0].copy(),)
+        if channel is not None and channel.dim() == 2 and not _same((_host(channel),), self.channel_texels):
+            tex = srgb_to_linear(channel.detach().cpu().float())[..., None].contiguous()  # [h, w, 1]
+            self.channel_texture = _write_texture(st, self.channel_texture, tex)
+            self.channel_texels = (_host(channel).copy(),)
+
+    def vao(self, prog: moderngl.Program) -> moderngl.VertexArray:
+        """The vertex array of `prog` (with the channel buffer uploaded last, for a program that reads one)."""
+        return self.vaos[(prog.glo, self.channel_vbo.glo if "in_channel" in prog else 0)]
+
+    def _release_channel_vbo(self) -> None:
+        if self.channel_vbo is not None:
+            for key in [k for k in self.vaos if k[1] == self.channel_vbo.glo]:
+                self.vaos.pop(key).release()
+            self.channel_vbo.release()
+        self.channel_vbo, self.channel = None, None
 
     def _upload_geometry(self, st: _GL, mesh: Mesh) -> None:
         V = mesh.vertices.shape[0]
@@ -265,6 +299,7 @@ class _Resident:
         self.ibo = st.ctx.buffer(mesh.faces.detach().cpu().numpy().astype(np.int32).tobytes())
 
     def _release_geometry(self) -> None:
+        self._release_channel_vbo()  # a channel follows the vertices it was given for
         for o in (*self.vaos.values(), self.vbo, self.ibo):
             if o is not None:
                 o.release()
@@ -272,9 +307,50 @@ class _Resident:
 
     def release(self) -> None:
         self._release_geometry()
-        if self.texture is not None:
-            self.texture.release()
-        self.texture, self.geometry, self.texels = None, None, None
+        for t in (self.texture, self.channel_texture):
+            if t is not None:
+                t.release()
+        self.texture, self.channel_texture, self.geometry, self.texels, self.channel_texels = (None,) * 5
+
+
+def _write_texture(st: _GL, texture, data: torch.Tensor):
+    """`data` [h, w, c] float32 into `texture` (a new one when there is none of that size and depth): bilinear,
+    clamped to the edge, as the Mitsuba backend."""
+    h, w, c = data.shape
+    if texture is None or texture.size != (w, h) or texture.components != c:
+        if texture is not None:
+            texture.release()
+        texture = st.ctx.texture((w, h), c, dtype="f4", alignment=1)
+        texture.filter = (moderngl.LINEAR, moderngl.LINEAR)
+        texture.repeat_x = texture.repeat_y = False
+    texture.write(data.numpy().tobytes(), alignment=1)
+    return texture
+
+
+def _check_channel(scene: Scene, channel) -> list:
+    """`channel` as one float32 tensor or None per scene mesh, checked: [V] for a mesh of V vertices, or an
+    [h, w] texture for a mesh with uv."""
+    if not isinstance(channel, (list, tuple)) or len(channel) != len(scene.meshes):
+        raise RenderInputError(f"channel: expected a list with one entry (None, [V] or [h, w]) per scene mesh, "
+                               f"{len(scene.meshes)}, got {type(channel).__name__}"
+                               + (f" of {len(channel)}" if isinstance(channel, (list, tuple)) else ""))
+    out = []
+    for m, c in zip(scene.meshes, channel):
+        if c is not None:
+            name = f"channel[{m.name}]"
+            c = as_tensor(c, name)
+            if c.dim() == 1:
+                check_shape(c, name, (m.vertices.shape[0],), "one value per vertex, or an [h, w] texture")
+            elif c.dim() == 2:
+                if m.uv is None:
+                    raise RenderInputError(f"{name}: a channel texture needs the mesh's uv; pass uv=[V, 2] or "
+                                           f"one value per vertex")
+            else:
+                raise RenderInputError(f"{name}: expected [V] values per vertex or an [h, w] texture, got "
+                                       f"{list(c.shape)}")
+            check_finite(c, name)
+        out.append(c)
+    return out
 
 
 def _check_texture(st: _GL, mesh: Mesh) -> None:
@@ -318,10 +394,16 @@ class GLRenderer:
         self.near, self.far, self.supersample = near, far, supersample
 
     # ------------------------------------------------------------------ camera pass
-    def render(self, scene: Scene, camera: Camera) -> RenderResult:
+    def render(self, scene: Scene, camera: Camera, *, normals: bool = True, channel=None) -> RenderResult:
         """rgb [N, H, W, 3], depth [N, H, W], mask [N, H, W], normal [N, H, W, 3]; no leading N for one camera.
 
         Tensors are on the camera's device, float32 (mask bool), detached: nothing here is differentiable.
+        normals: False leaves the normal out (RenderResult.normal is None): one target less to write, a cheaper pass.
+        channel: an extra value to render in the same pass, one entry per scene mesh: None, [V] values per vertex,
+        or an [h, w] texture read at the mesh's uv, in [0, 1] (clamped). It is blended as the mesh's colours are
+        (sRGB-decoded, interpolated or filtered in linear light, encoded back: at a vertex or texel centre the
+        value given, and exactly what rendering it as an unlit mesh's colour gives), and comes back as
+        RenderResult.channel [N, H, W], 0 where no mesh with a channel was hit; None without `channel`.
         """
         if not isinstance(scene, Scene):
             raise RenderInputError(f"scene: expected renderers.Scene, got {type(scene).__name__}")
@@ -344,28 +426,40 @@ class GLRenderer:
             camera_hi = Camera(K, camera.cam_from_world.detach().cpu(), W, H)
         else:
             camera_hi = camera
-        meshes = [m for m in scene.meshes if m.num_faces > 0]
-        for m in meshes:
+        chans = [None] * len(scene.meshes) if channel is None else _check_channel(scene, channel)
+        meshes = [(m, c) for m, c in zip(scene.meshes, chans) if m.num_faces > 0]
+        for m, _ in meshes:
             _check_texture(st, m)
         with torch.no_grad(), st.ctx:  # make our context current, whatever else the process has made current
-            progs = [st.camera_program(m) for m in meshes]
+            kinds = [0 if channel is None else 3 if c is None else 1 if c.dim() == 1 else 2 for _, c in meshes]
+            progs = [st.camera_program(m, normals, k) for (m, _), k in zip(meshes, kinds)]
             for prog in {p.glo: p for p in progs if "n_lights" in p}.values():
                 self._set_lights(prog, scene)
-            resident = [st.resident(m, prog) for m, prog in zip(meshes, progs)]
+            resident = [st.resident(m, prog, channel=c) for (m, c), prog in zip(meshes, progs)]
             st.trim(keep=len(resident))
-            rgb, depth, normal = self._draw(st, meshes, progs, resident, camera_hi, _background(scene))
-        rgb, depth, normal = (torch.from_numpy(a) for a in (rgb, depth, normal))
+            second = 4 if normals else 1 if channel is not None else 0
+            rgbz, more = self._draw(st, [m for m, _ in meshes], progs, resident, camera_hi, _background(scene),
+                                    second)
+        rgbz = torch.from_numpy(rgbz)
+        rgb, depth = rgbz[..., :3], rgbz[..., 3]
+        more = None if more is None else torch.from_numpy(more)
+        normal = more[..., :3] if normals else None
+        chan = None if channel is None else more[..., 3] if normals else more[..., 0]
         mask = depth > 0  # every fragment lies beyond the near plane (> 0); misses keep the cleared 0
         if ss > 1:
             n, c = len(camera), ss // 2
-            lin = srgb_to_linear(rgb).reshape(n, camera.height, ss, camera.width, ss, 3).mean((2, 4))
-            rgb = linear_to_srgb(lin)
-            depth, mask, normal = depth[:, c::ss, c::ss], mask[:, c::ss, c::ss], normal[:, c::ss, c::ss]
-        res = RenderResult(rgb.contiguous(), depth.contiguous(), mask.contiguous(), normal.contiguous())
-        if not camera.batched:
-            res = res[0]
+
+            def box(x: torch.Tensor) -> torch.Tensor:  # sRGB [n, H ss, W ss, k] -> the mean in linear light
+                lin = srgb_to_linear(x).reshape(n, camera.height, ss, camera.width, ss, -1).mean((2, 4))
+                return linear_to_srgb(lin)
+
+            rgb = box(rgb)
+            chan = None if chan is None else box(chan[..., None])[..., 0]
+            depth, mask = depth[:, c::ss, c::ss], mask[:, c::ss, c::ss]
+            normal = None if normal is None else normal[:, c::ss, c::ss]
         dev = camera.K.device
-        return RenderResult(*(t.to(dev) for t in (res.rgb, res.depth, res.mask, res.normal)))
+        res = RenderResult(*(None if t is None else t.contiguous().to(dev) for t in (rgb, depth, mask, normal, chan)))
+        return res if camera.batched else res[0]
 
     def _near_far(self, resident: list, cam_from_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """near, far [N] for cam_from_world [N, 3, 4] (float64) by the rule both backends share (renderers._clip);
@@ -374,10 +468,11 @@ class GLRenderer:
         return _clip.near_far_many(v, cam_from_world, self.near, self.far)
 
     def _draw(self, st: _GL, meshes: list[Mesh], progs: list, resident: list, camera: Camera,
-              background: torch.Tensor):
+              background: torch.Tensor, second: int):
         """Every camera into a ring of framebuffers (draws queue up, a framebuffer is read back only when it comes
-        round again); returns rgb [N, H, W, 3] (`background` where nothing was hit), depth [N, H, W] (0 there) and
-        normal [N, H, W, 3] (0 there) float32 numpy arrays, as the framebuffers hold them."""
+        round again); returns (rgb, z) [N, H, W, 4] (`background` and 0 where nothing was hit) and the second
+        target [N, H, W, second] ((normal, channel) or (channel), 0 there; None when second is 0), float32 numpy
+        arrays as the framebuffers hold them."""
         N, W, H = len(camera), camera.width, camera.height
         ctx = st.ctx
         E = camera.cam_from_world.detach().cpu().double().numpy()             # [N, 3, 4]
@@ -385,14 +480,13 @@ class GLRenderer:
         drawn = far > 0
         E4 = np.concatenate([E, np.broadcast_to([[[0.0, 0.0, 0.0, 1.0]]], (N, 1, 4))], axis=1)
         P = _projections(camera.K.detach().cpu().double().numpy(), W, H, near, np.where(drawn, far, near + 1.0))
-        out = (np.empty((N, H, W, 3), np.float32), np.empty((N, H, W), np.float32),
-               np.empty((N, H, W, 3), np.float32))
+        out = [np.empty((N, H, W, 4), np.float32)] + ([np.empty((N, H, W, second), np.float32)] if second else [])
         bg = (ctypes.c_float * 4)(*background.tolist(), 0.0)
-        ring = st.framebuffers("camera", W, H, min(N, _RING))
+        ring = st.framebuffers(("camera", second), W, H, min(N, _RING))
         distinct = list({p.glo: p for p in progs}.values())
         materials = [[(name, value) for name, value in (  # per mesh: what its program variant reads
             ("base_color", tuple(srgb_to_linear(torch.tensor(m.material.color)).tolist())),
-            ("emit_intensity", float(m.material.intensity)), ("tex", 0)) if name in prog]
+            ("emit_intensity", float(m.material.intensity)), ("tex", 0), ("channel_tex", 1)) if name in prog]
             for m, prog in zip(meshes, progs)]
         ctx.enable_only(moderngl.DEPTH_TEST)
         ctx.depth_func = "<"
@@ -401,13 +495,14 @@ class GLRenderer:
         for i in range(N + len(ring)):
             fbo = ring[i % len(ring)]
             if i >= len(ring):  # this framebuffer's previous camera
-                for k, (arr, comps) in enumerate(zip(out, (3, 1, 3))):
-                    fbo.read_into(arr[i - len(ring)], components=comps, attachment=k, dtype="f4", alignment=1)
+                for k, arr in enumerate(out):
+                    fbo.read_into(arr[i - len(ring)], components=arr.shape[-1], attachment=k, dtype="f4",
+                                  alignment=1)
             if i >= N:
                 continue
             fbo.use()
             fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
-            st.clear_color_attachment(0, bg)  # rgb starts as the background, depth and normal as 0
+            st.clear_color_attachment(0, bg)  # rgb starts as the background, z and the second target as 0
             if not drawn[i]:
                 continue
             for prog in distinct:
@@ -418,12 +513,14 @@ class GLRenderer:
                     prog[name].value = value
                 if "tex" in prog:
                     r.texture.use(0)
+                if "channel_tex" in prog:
+                    r.channel_texture.use(1)
                 if mesh.closed:
                     ctx.enable(moderngl.CULL_FACE)
                 else:
                     ctx.disable(moderngl.CULL_FACE)
-                r.vaos[prog.glo].render(moderngl.TRIANGLES)
-        return out
+                r.vao(prog).render(moderngl.TRIANGLES)
+        return out[0], (out[1] if second else None)
 
     @staticmethod
     def _set_lights(prog, scene: Scene):
@@ -474,7 +571,7 @@ class GLRenderer:
                 r = st.resident(mesh, st.uv_prog, with_texture=False)
                 st.trim(keep=1)
                 st.ctx.enable_only(moderngl.NOTHING)
-                r.vaos[st.uv_prog.glo].render(moderngl.TRIANGLES)
+                r.vao(st.uv_prog).render(moderngl.TRIANGLES)
             pos = _read(fbo, 0, 4, h, w)                                        # [h, w, 4]
             normal = _read(fbo, 1, 4, h, w)[..., :3]                            # [h, w, 3]
         mask = pos[..., 3] > 0.5

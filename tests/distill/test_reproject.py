@@ -65,6 +65,31 @@ def test_confidence_is_rendered_and_a_sample_without_depth_shows_nothing(scene):
     assert torch.allclose(c, torch.full_like(c, 0.75), atol=2e-3)     # 1 - 1 / conf
 
 
+def test_confidence_in_the_same_pass_equals_a_second_render(scene):
+    """reproject renders the confidence as a per-vertex channel of the depth mesh, in the same pass: what the
+    former second render gave (a second depth mesh coloured by the confidence, unlit) to within an ulp, and
+    the rest bit for bit as the render of the mesh alone."""
+    from distill.geometry import mesh_from_depth
+    from distill.teacher import teacher_render
+
+    images, depth, K, E, tK, tE = _inputs(scene)
+    conf = 1.0 + 5.0 * torch.rand(depth.shape, generator=torch.Generator().manual_seed(4))
+    r = reproject(images, depth, K, E, tK, tE, conf)
+    src, tgt = Camera(K[0], E[0], SIZE, SIZE), Camera(tK[0], tE[0], SIZE, SIZE)
+    mesh = mesh_from_depth(depth[0], src, conf[0], images[0].permute(0, 2, 3, 1))
+    level = (1.0 - 1.0 / conf[0])[..., None].expand(-1, -1, -1, 3).contiguous()
+    cm = mesh_from_depth(depth[0], src, conf[0], level)
+    alone = teacher_render(mesh, tgt)
+    c = torch.where(alone.hit, teacher_render(cm, tgt).rgb[..., 0], torch.zeros(()))
+    # a float attribute and one channel of a vec3 one are interpolated by llvmpipe's generated code alike but for
+    # rare roundings: measured, 1 pixel of 8192 differed, by one ulp (6e-8); every other pixel bit for bit
+    diff = (r.confidence[0] - c).abs()
+    assert float(diff.max()) <= 2.4e-7 and int((diff > 0).sum()) <= 0.005 * diff.numel()
+    assert float(c[alone.hit].std()) > 0.05
+    assert torch.equal(r.rgb[0], alone.rgb.permute(0, 3, 1, 2)) and torch.equal(r.depth[0], alone.depth)
+    assert torch.equal(r.hit[0], alone.hit) and torch.equal(r.valid[0], alone.valid)
+
+
 def test_a_given_mesh_replaces_the_depth_meshes(scene):
     proc, _, tgt, _, _ = scene
     obj = proc.scene.meshes[0]

@@ -2,7 +2,7 @@
 import pytest
 import torch
 
-from renderers import GLRenderer, Mesh
+from renderers import GLRenderer, Material, Mesh, Scene
 
 from distill._synthetic import box_over_ground, orbit_cameras
 from distill.bake import bake
@@ -57,6 +57,31 @@ def test_unseen_surfaces_are_invalid(baked):
     assert t.confidence[t.hit].min() < 1e-3
     assert t.valid.float().sum() < 0.9 * t.hit.float().sum()
     assert front.valid.float().sum() > 0.7 * front.hit.float().sum()
+
+
+def test_confidence_in_the_same_pass_equals_a_second_render(baked):
+    """The confidence comes out of the render of the mesh as an extra channel; it is, bit for bit, what the
+    former second render gave (the confidence texture on a copy of the mesh, unlit), and so are rgb, depth,
+    hit and valid."""
+    from distill.teacher import _dilate
+
+    _, out = baked
+    target = orbit_cameras(5, size=96, start_deg=100.0)  # partly where no source looked: confidence 0 to 1
+    st = TeacherSettings()
+    t = teacher_render(out, target, st)
+    gl, m = GLRenderer(), out.mesh
+    first = gl.render(Scene([m]), target)
+    cm = Mesh(m.vertices, m.faces, uv=m.uv, texture=out.confidence[..., None].expand(-1, -1, 3).contiguous(),
+              material=Material.unlit())
+    conf = gl.render(Scene([cm]), target).rgb[..., 0]
+    valid = first.mask & ~_dilate(~first.mask, st.erode_px) & ~_dilate(depth_edges(first.depth, st.depth_edge_ratio),
+                                                                         st.erode_px)
+    valid &= conf >= st.min_confidence
+    assert torch.equal(t.rgb, first.rgb) and torch.equal(t.depth, first.depth) and torch.equal(t.hit, first.mask)
+    assert torch.equal(t.confidence, torch.where(first.mask, conf, torch.zeros(())))
+    assert torch.equal(t.valid, valid)
+    c = t.confidence[t.hit]
+    assert c.min() < 1e-3 and c.max() > 0.9  # the fixture spans the range
 
 
 def test_per_view_meshes_and_errors():

@@ -423,3 +423,54 @@ def test_closed_mesh_culls_back_faces_to_the_same_image():
     inside = Camera.look_at((0.0, 0.0, 0.5), (1.0, 0.3, 0.2), width=16, height=12)
     assert GLRenderer().render(Scene([Mesh(bv, bf)]), inside).mask.all()
     assert not GLRenderer().render(Scene([Mesh(bv, bf, closed=True)]), inside).mask.any()
+
+
+def test_normals_off_and_an_extra_channel_leave_the_rest_as_it_was(box_and_sphere_scene):
+    """normals=False and a channel (per vertex on one mesh, a texture on another, none on a third) change nothing
+    of rgb / depth / mask, bit for bit, over more cameras than the framebuffer ring and with supersampling; the
+    channel is exactly what rendering it as an unlit mesh's colour gives, and 0 where no mesh with one is hit."""
+    g = torch.Generator().manual_seed(3)
+    sphere, box = box_and_sphere_scene.meshes
+    sv, sf, suv = P.uv_sphere(radius=0.5, rings=10, segments=20, center=(-0.9, -0.7, 0.2))
+    tex = torch.rand(8, 16, 3, generator=g)
+    textured = Mesh(sv, sf, uv=suv, texture=tex, material=Material.unlit(), name="textured")
+    scene = Scene([sphere, box, textured], [Light.point((2.0, 1.0, 3.0))], background=(0.2, 0.1, 0.3))
+    per_vertex = torch.rand(sphere.vertices.shape[0], generator=g)
+    texels = torch.rand(5, 7, generator=g)
+    cams = Camera.orbit(10, 3.2, elevation_deg=25.0, width=40, height=28)
+    for ss in (1, 3):
+        gl = GLRenderer(supersample=ss)
+        full = gl.render(scene, cams)
+        lean = gl.render(scene, cams, normals=False, channel=[per_vertex, None, texels])
+        assert lean.normal is None and full.channel is None and lean.channel.shape == (10, 28, 40)
+        for name in ("rgb", "depth", "mask"):
+            assert torch.equal(getattr(lean, name), getattr(full, name)), (ss, name)
+        both = gl.render(scene, cams, channel=[per_vertex, None, texels])      # the channel beside the normal
+        assert torch.equal(both.normal, full.normal) and torch.equal(both.channel, lean.channel)
+        # the channel as colours: the sphere's values as vertex colours, the texels as a texture, the box black
+        as_colour = Scene([Mesh(sphere.vertices, sphere.faces, vertex_colors=per_vertex[:, None].expand(-1, 3),
+                                material=Material.unlit()),
+                           Mesh(box.vertices, box.faces, material=Material.unlit((0.0, 0.0, 0.0))),
+                           Mesh(sv, sf, uv=suv, texture=texels[..., None].expand(-1, -1, 3),
+                                material=Material.unlit())])
+        want = gl.render(as_colour, cams).rgb[..., 0]
+        assert torch.equal(lean.channel, want), ss
+        if ss == 1:  # (supersampled, the channel is a box filter's mean, like rgb, and mask the centre's)
+            assert (lean.channel[~lean.mask] == 0).all() and lean.channel[lean.mask].max() > 0.5
+            first = lean
+    one = GLRenderer().render(scene, cams[4], normals=False, channel=[per_vertex, None, texels])  # one camera
+    assert one.normal is None and torch.equal(one.channel, first.channel[4])
+    per_vertex[:] = 1.0 - per_vertex                                             # resident: a changed value shows
+    again = GLRenderer().render(scene, cams[4], normals=False, channel=[per_vertex, None, texels])
+    assert not torch.equal(again.channel, one.channel) and torch.equal(again.rgb, one.rgb)
+
+
+def test_bad_channel_raises(odd_camera, textured_sphere):
+    scene = Scene([Mesh(textured_sphere.vertices, textured_sphere.faces, name="plain")])
+    gl = GLRenderer()
+    for channel, words in ((torch.rand(5), "one entry"), ([torch.rand(3)], "expected shape"),
+                           ([torch.rand(4, 4)], "needs the mesh's uv"),
+                           ([torch.rand(2, 2, 2)], r"expected \[V\] values"),
+                           ([torch.full((textured_sphere.vertices.shape[0],), float("nan"))], "non-finite")):
+        with pytest.raises(RenderInputError, match=words):
+            gl.render(scene, odd_camera, channel=channel)
