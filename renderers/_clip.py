@@ -18,13 +18,15 @@ def near_far_many(vertices: np.ndarray, cam_from_world: np.ndarray, near: float 
         return np.full(N, float(near)), np.full(N, float(far))
     if not len(vertices):
         return np.zeros(N), np.zeros(N)
-    v = vertices
+    x, y, zw = np.ascontiguousarray(np.asarray(vertices, np.float64).T)  # [V] each: rows that stay in cache
     zmin, zmax = np.empty(N), np.empty(N)
-    step = max(1, (1 << 22) // len(v))  # cameras at a time: at most 4M depths in memory
-    for s in range(0, N, step):
-        E = cam_from_world[s:s + step, 2]                                      # [n, 4]: z = row 2 . (x, 1)
-        z = v[:, :1] * E[:, 0] + v[:, 1:2] * E[:, 1] + v[:, 2:3] * E[:, 2] + E[:, 3]  # [V, n]
-        zmin[s:s + step], zmax[s:s + step] = z.min(0), z.max(0)
+    z, t = np.empty(len(x)), np.empty(len(x))
+    for i, (e0, e1, e2, e3) in enumerate(np.asarray(cam_from_world, np.float64)[:, 2]):  # z = row 2 . (x, 1)
+        np.multiply(x, e0, out=z)  # ((x e0 + y e1) + z e2) + e3, one rounding per operation
+        z += np.multiply(y, e1, out=t)
+        z += np.multiply(zw, e2, out=t)
+        z += e3
+        zmin[i], zmax[i] = z.min(), z.max()
     f = np.full(N, float(far)) if far is not None else 1.01 * zmax
     behind = f <= 0
     n = np.full(N, float(near)) if near is not None else np.maximum(0.99 * zmin, 1e-4 * f)

@@ -70,10 +70,24 @@ class _GL:
         self._meshes: OrderedDict[int, _Resident] = OrderedDict()
         self._gl = ctypes.CDLL("libGL.so.1")  # calls moderngl does not wrap, on the current context
         self._gl.glClearBufferfv.argtypes = [ctypes.c_uint, ctypes.c_int, ctypes.POINTER(ctypes.c_float)]
+        self._gl.glReadPixels.argtypes = [ctypes.c_int] * 4 + [ctypes.c_uint, ctypes.c_uint, ctypes.c_void_p]
+        self._gl.glReadBuffer.argtypes = [ctypes.c_uint]
+        self._gl.glPixelStorei.argtypes = [ctypes.c_uint, ctypes.c_int]
 
     def clear_color_attachment(self, index: int, value) -> None:
         """Clear colour attachment `index` of the bound framebuffer to `value` (4 ctypes floats)."""
         self._gl.glClearBufferfv(0x1800, index, value)  # GL_COLOR
+
+    def read(self, fbo: moderngl.Framebuffer, attachment: int, out: np.ndarray, alpha: bool = False) -> None:
+        """Colour attachment `attachment` of `fbo` into the float32 array `out` [H, W, c]: its first c channels,
+        or (alpha) its alpha channel alone into out [H, W]; the driver picks the channels as it copies."""
+        if not alpha:
+            fbo.read_into(out, components=out.shape[-1], attachment=attachment, dtype="f4", alignment=1)
+            return
+        fbo.use()
+        self._gl.glReadBuffer(0x8CE0 + attachment)   # GL_COLOR_ATTACHMENT0 + k
+        self._gl.glPixelStorei(0x0D05, 1)            # GL_PACK_ALIGNMENT
+        self._gl.glReadPixels(0, 0, out.shape[1], out.shape[0], 0x1906, 0x1406, out.ctypes.data)  # ALPHA, FLOAT
 
     def camera_program(self, mesh: Mesh, normals: bool = True, channel: int = 0) -> moderngl.Program:
         """The camera pass's program for `mesh`'s shading and albedo source, whether the pass writes normals, and
@@ -437,14 +451,9 @@ class GLRenderer:
                 self._set_lights(prog, scene)
             resident = [st.resident(m, prog, channel=c) for (m, c), prog in zip(meshes, progs)]
             st.trim(keep=len(resident))
-            second = 4 if normals else 1 if channel is not None else 0
-            rgbz, more = self._draw(st, [m for m, _ in meshes], progs, resident, camera_hi, _background(scene),
-                                    second)
-        rgbz = torch.from_numpy(rgbz)
-        rgb, depth = rgbz[..., :3], rgbz[..., 3]
-        more = None if more is None else torch.from_numpy(more)
-        normal = more[..., :3] if normals else None
-        chan = None if channel is None else more[..., 3] if normals else more[..., 0]
+            out = self._draw(st, [m for m, _ in meshes], progs, resident, camera_hi, _background(scene), normals,
+                             channel is not None)
+        rgb, depth, normal, chan = (None if a is None else torch.from_numpy(a) for a in out)
         mask = depth > 0  # every fragment lies beyond the near plane (> 0); misses keep the cleared 0
         if ss > 1:
             n, c = len(camera), ss // 2
@@ -468,11 +477,11 @@ class GLRenderer:
         return _clip.near_far_many(v, cam_from_world, self.near, self.far)
 
     def _draw(self, st: _GL, meshes: list[Mesh], progs: list, resident: list, camera: Camera,
-              background: torch.Tensor, second: int):
+              background: torch.Tensor, normals: bool, channel: bool):
         """Every camera into a ring of framebuffers (draws queue up, a framebuffer is read back only when it comes
-        round again); returns (rgb, z) [N, H, W, 4] (`background` and 0 where nothing was hit) and the second
-        target [N, H, W, second] ((normal, channel) or (channel), 0 there; None when second is 0), float32 numpy
-        arrays as the framebuffers hold them."""
+        round again); returns rgb [N, H, W, 3] (`background` where nothing was hit), depth [N, H, W] (0 there),
+        normal [N, H, W, 3] and channel [N, H, W] (0 there; None when not asked for), float32 numpy arrays as
+        the framebuffers hold them."""
         N, W, H = len(camera), camera.width, camera.height
         ctx = st.ctx
         E = camera.cam_from_world.detach().cpu().double().numpy()             # [N, 3, 4]
@@ -480,7 +489,13 @@ class GLRenderer:
         drawn = far > 0
         E4 = np.concatenate([E, np.broadcast_to([[[0.0, 0.0, 0.0, 1.0]]], (N, 1, 4))], axis=1)
         P = _projections(camera.K.detach().cpu().double().numpy(), W, H, near, np.where(drawn, far, near + 1.0))
-        out = [np.empty((N, H, W, 4), np.float32)] + ([np.empty((N, H, W, second), np.float32)] if second else [])
+        rgb, depth = np.empty((N, H, W, 3), np.float32), np.empty((N, H, W), np.float32)
+        normal = np.empty((N, H, W, 3), np.float32) if normals else None
+        chan = np.empty((N, H, W), np.float32) if channel else None
+        reads = [(0, rgb, False), (0, depth, True)]  # (attachment, array, alpha alone)
+        reads += [(1, normal, False)] if normals else []
+        reads += [(1, chan, normals)] if channel else []  # the normal target's alpha, or an R32F target of its own
+        second = 4 if normals else 1 if channel else 0
         bg = (ctypes.c_float * 4)(*background.tolist(), 0.0)
         ring = st.framebuffers(("camera", second), W, H, min(N, _RING))
         distinct = list({p.glo: p for p in progs}.values())
@@ -495,9 +510,9 @@ class GLRenderer:
         for i in range(N + len(ring)):
             fbo = ring[i % len(ring)]
             if i >= len(ring):  # this framebuffer's previous camera
-                for k, arr in enumerate(out):
-                    fbo.read_into(arr[i - len(ring)], components=arr.shape[-1], attachment=k, dtype="f4",
-                                  alignment=1)
+                for k, arr, alpha in reads:
+                    st.read(fbo, k, arr[i - len(ring)] if arr.ndim == 4 or alpha else arr[i - len(ring), ..., None],
+                            alpha)
             if i >= N:
                 continue
             fbo.use()
@@ -520,7 +535,7 @@ class GLRenderer:
                 else:
                     ctx.disable(moderngl.CULL_FACE)
                 r.vao(prog).render(moderngl.TRIANGLES)
-        return out[0], (out[1] if second else None)
+        return rgb, depth, normal, chan
 
     @staticmethod
     def _set_lights(prog, scene: Scene):
