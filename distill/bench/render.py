@@ -6,7 +6,9 @@ Each policy runs in its own process, since the libraries read their thread setti
 'on' is the policy (OMP_WAIT_POLICY=PASSIVE, thread counts per backend), 'off' the libraries' defaults (none of
 its variables set). Each process prints the settings it ran with. GL rows: 'resident' renders the same scene
 every call (its GPU resources are kept), 'closed' the same with the mesh declared closed (back faces culled, as
-pyrender does by default), 'new mesh' a fresh copy of the mesh each call (as the per-step reprojection does).
+pyrender does by default), 'new mesh' a fresh copy of the mesh each call (as the per-step reprojection does);
+'teacher' and 'teacher closed' render what distill.teacher reads (rgb, depth, mask; no normal: one target less).
+Mitsuba's row is the same AOV-only work for every GL row (rgb, depth, mask and normal of the same views).
 Median of --repeats calls after one warm-up (fewer once the timed calls took --budget seconds).
 
 Example:
@@ -101,6 +103,8 @@ def _child(cfg: dict) -> None:
                     rows.append(("gl new mesh", lambda: gl.render(Scene([Mesh(
                         m.vertices.clone(), m.faces.clone(), uv=m.uv.clone(), texture=m.texture.clone(),
                         material=m.material)]), cams)))
+                    rows.append(("gl teacher", lambda: gl.render(scene, cams, normals=False)))
+                    rows.append(("gl teacher closed", lambda: gl.render(closed, cams, normals=False)))
                 if "mitsuba" in cfg["backends"]:
                     mi = MitsubaRenderer(spp=1, integrator="unlit")
                     calls = iter(range(1, 1 << 30))
@@ -170,7 +174,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = {k: getattr(args, k) for k in ("cameras", "faces", "sizes", "texture", "repeats", "budget", "backends")}
     print(f"render bench: unlit textured sphere (texture {args.texture}²), rgb + depth + mask + normal; median of "
           f"{args.repeats} after one warm-up; {os.cpu_count()} CPUs, affinity {len(os.sched_getaffinity(0))}")
-    head = f"{'policy':<7} {'backend':<12} {'cams':>5} {'size':>5} {'faces':>7} {'ms/call':>9} {'frames/s':>9}"
+    head = f"{'policy':<7} {'backend':<17} {'cams':>5} {'size':>5} {'faces':>7} {'ms/call':>9} {'frames/s':>9}"
     results = []
     for policy in args.policy:
         proc = subprocess.Popen([sys.executable, "-c", "import json, sys; from distill.bench.render import _child; "
@@ -205,7 +209,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _print_row(row: dict) -> None:
     s = row["s"]
-    print(f"{row['policy']:<7} {row['backend']:<12} {row['cameras']:>5} {row['size']:>5} {row['faces']:>7} "
+    print(f"{row['policy']:<7} {row['backend']:<17} {row['cameras']:>5} {row['size']:>5} {row['faces']:>7} "
           f"{1000 * s:>9.1f} {row['cameras'] / s:>9.1f}", flush=True)
 
 
@@ -217,13 +221,15 @@ def _summary(results: list[dict]) -> None:
     for n, size, nf in keys:
         for gl_row, others in (("gl resident", (("Mitsuba aov", "on", "mitsuba aov"),
                                                  ("GL without policy", "off", "gl resident"))),
-                               ("gl closed", (("Mitsuba aov", "on", "mitsuba aov"), ("pyrender", "-", "pyrender")))):
+                               ("gl closed", (("Mitsuba aov", "on", "mitsuba aov"), ("pyrender", "-", "pyrender"))),
+                               ("gl teacher closed", (("Mitsuba aov", "on", "mitsuba aov"),
+                                                      ("GL without policy", "off", "gl teacher closed")))):
             gl = find.get(("on", gl_row, n, size, nf))
             if gl is None:
                 continue
             parts = [f"{other / gl:.1f}x {label}" for label, *key in others
                      if (other := find.get((*key, n, size, nf))) is not None]
-            lines.append(f"{n:>3} cams {size}² {nf:>6} faces, {gl_row:<11} {n / gl:>6.0f} frames/s: " + ", ".join(parts))
+            lines.append(f"{n:>3} cams {size}² {nf:>6} faces, {gl_row:<17} {n / gl:>6.0f} frames/s: " + ", ".join(parts))
     if lines:
         print("GL (policy on) against the others, as the ratio of frames/s:")
         print("\n".join("  " + ln for ln in lines))

@@ -12,8 +12,9 @@ def test_bench_render_prints_both_policies_and_their_rows(capsys):
     assert "OMP_WAIT_POLICY=PASSIVE" in settings["[on]"] and "LP_NUM_THREADS=" in settings["[on]"]
     assert "OMP_WAIT_POLICY=unset" in settings["[off]"] and "policy=off" in settings["[off]"]
     rows = [ln for ln in out.splitlines() if ln.startswith(("on ", "off "))]
-    assert sorted((ln[:7].strip(), ln[8:20].strip()) for ln in rows) == sorted(
-        (p, b) for p in ("on", "off") for b in ("gl resident", "gl closed", "gl new mesh"))
+    assert sorted((ln[:7].strip(), ln[8:25].strip()) for ln in rows) == sorted(
+        (p, b) for p in ("on", "off")
+        for b in ("gl resident", "gl closed", "gl new mesh", "gl teacher", "gl teacher closed"))
     assert all(float(ln.split()[-1]) > 0 for ln in rows)
     assert "GL (policy on) against the others" in out
 
