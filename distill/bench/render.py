@@ -9,7 +9,9 @@ every call (its GPU resources are kept), 'closed' the same with the mesh declare
 pyrender does by default), 'new mesh' a fresh copy of the mesh each call (as the per-step reprojection does);
 'teacher' and 'teacher closed' render what distill.teacher reads (rgb, depth, mask; no normal: one target less).
 Mitsuba's row is the same AOV-only work for every GL row (rgb, depth, mask and normal of the same views).
-Median of --repeats calls after one warm-up (fewer once the timed calls took --budget seconds).
+Median of --repeats calls after one warm-up (fewer once the timed calls took --budget seconds); 'cpu ms' is the
+median processor time of a call over all the process's threads (GL's and Dr.Jit's included): the work done,
+which a shared machine's load changes far less than it changes the wall time.
 
 Example:
   distill bench render                                   # 8 and 64 cameras, 10k and 50k faces, 126² and 256²
@@ -22,6 +24,7 @@ import argparse
 import json
 import math
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -69,16 +72,28 @@ def bench_cameras(n: int, size: int):
     return Camera(torch.cat([a.K, b.K])[:n], torch.cat([a.cam_from_world, b.cam_from_world])[:n], size, size)
 
 
+def _cpu_seconds() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)  # every thread of this process
+    return r.ru_utime + r.ru_stime
+
+
 def _time(fn, repeats: int, budget: float = math.inf) -> float:
-    """Median seconds of `repeats` calls of fn after one warm-up (context creation, kernel compilation); stops
-    early once the timed calls took `budget` seconds (at least one is timed)."""
+    """Median wall seconds of `repeats` calls of fn after one warm-up (see _timings)."""
+    return _timings(fn, repeats, budget)[0]
+
+
+def _timings(fn, repeats: int, budget: float = math.inf) -> tuple[float, float]:
+    """Median wall and processor seconds of `repeats` calls of fn after one warm-up (context creation, kernel
+    compilation); stops early once the timed calls took `budget` seconds (at least one is timed)."""
     fn()
     ts: list[float] = []
+    cs: list[float] = []
     while len(ts) < repeats and sum(ts) < budget:
-        t0 = time.perf_counter()
+        c0, t0 = _cpu_seconds(), time.perf_counter()
         fn()
         ts.append(time.perf_counter() - t0)
-    return statistics.median(ts)
+        cs.append(_cpu_seconds() - c0)
+    return statistics.median(ts), statistics.median(cs)
 
 
 def _child(cfg: dict) -> None:
@@ -116,8 +131,9 @@ def _child(cfg: dict) -> None:
 
                     rows.append(("mitsuba aov", lambda: mi.render(scene, unseen_views())))
                 for name, fn in rows:
-                    t = _time(fn, cfg["repeats"], cfg["budget"])
-                    print(json.dumps({"backend": name, "cameras": n, "size": size, "faces": nf, "s": t}), flush=True)
+                    t, cpu = _timings(fn, cfg["repeats"], cfg["budget"])
+                    print(json.dumps({"backend": name, "cameras": n, "size": size, "faces": nf, "s": t, "cpu": cpu}),
+                          flush=True)
     if "mitsuba" in cfg["backends"]:
         print(json.dumps({"settings": threads.describe()}), flush=True)  # now with Dr.Jit's thread count
 
@@ -174,7 +190,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = {k: getattr(args, k) for k in ("cameras", "faces", "sizes", "texture", "repeats", "budget", "backends")}
     print(f"render bench: unlit textured sphere (texture {args.texture}²), rgb + depth + mask + normal; median of "
           f"{args.repeats} after one warm-up; {os.cpu_count()} CPUs, affinity {len(os.sched_getaffinity(0))}")
-    head = f"{'policy':<7} {'backend':<17} {'cams':>5} {'size':>5} {'faces':>7} {'ms/call':>9} {'frames/s':>9}"
+    head = f"{'policy':<7} {'backend':<17} {'cams':>5} {'size':>5} {'faces':>7} {'ms/call':>9} {'frames/s':>9} {'cpu ms':>8}"
     results = []
     for policy in args.policy:
         proc = subprocess.Popen([sys.executable, "-c", "import json, sys; from distill.bench.render import _child; "
@@ -209,8 +225,9 @@ def run(args: argparse.Namespace) -> int:
 
 def _print_row(row: dict) -> None:
     s = row["s"]
+    cpu = f"{1000 * row['cpu']:.1f}" if "cpu" in row else "-"
     print(f"{row['policy']:<7} {row['backend']:<17} {row['cameras']:>5} {row['size']:>5} {row['faces']:>7} "
-          f"{1000 * s:>9.1f} {row['cameras'] / s:>9.1f}", flush=True)
+          f"{1000 * s:>9.1f} {row['cameras'] / s:>9.1f} {cpu:>8}", flush=True)
 
 
 def _summary(results: list[dict]) -> None:

@@ -15,7 +15,7 @@ def test_bench_render_prints_both_policies_and_their_rows(capsys):
     assert sorted((ln[:7].strip(), ln[8:25].strip()) for ln in rows) == sorted(
         (p, b) for p in ("on", "off")
         for b in ("gl resident", "gl closed", "gl new mesh", "gl teacher", "gl teacher closed"))
-    assert all(float(ln.split()[-1]) > 0 for ln in rows)
+    assert all(float(ln.split()[-2]) > 0 and float(ln.split()[-1]) > 0 for ln in rows)  # frames/s, cpu ms
     assert "GL (policy on) against the others" in out
 
 
