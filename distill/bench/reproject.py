@@ -2,7 +2,7 @@
 
 Per image size: S source views of a procedural scene (GLRenderer depth and colour) reprojected into T target
 cameras (B = 1), with data geometry (confidence None) and with a confidence map (the model's-own-geometry
-path, which renders a second time); beside it one training step (forward with the reprojection, backward of
+path; the confidence is an extra channel of the same render); beside it one training step (forward with the reprojection, backward of
 rgb.mean()) of the tiny VGGTNVS at the same size, and the ratio. Median of --repeats after one warm-up.
 On a few CPU cores try OMP_WAIT_POLICY=PASSIVE (or OMP_NUM_THREADS=1): torch's OpenMP threads spin-wait
 between ops, taking the cores from llvmpipe's rasteriser threads and from other processes; with them spinning,
