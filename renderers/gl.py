@@ -20,6 +20,7 @@ Conventions (../shared/CONVENTIONS.md), as implemented here:
   and interpolation and the result encoded back to sRGB (as Mitsuba, glTF and GL's sRGB textures do), so at texel
   centres and for constant colours "unlit" shows the stored values; between them the blend is in linear light.
 - Resident meshes: a mesh's vertex buffer, index buffer and linear-light float texture stay uploaded across calls
+  (vertex normals are computed and uploaded only once a pass reads them: unlit without `normal` does not)
   while the Mesh object exists, and its tensors are compared in full with what was uploaded on every call (a
   changed vertex, index, uv, colour or texel uploads again; a copy of the uploaded values is kept for this).
   The least recently used are released beyond 32 meshes or 512 MiB; those of a Mesh that is gone, on the next call.
@@ -240,6 +241,7 @@ class _Resident:
         self.channel_vbo = self.channel_texture = None
         self.vaos: dict[tuple[int, int], moderngl.VertexArray] = {}  # (program, channel buffer or 0) -> VAO
         self.geometry: tuple | None = None  # vertices, faces, uv, vertex colours as uploaded
+        self.normals = False                # whether the vertex buffer holds normals (zeros until a program reads them)
         self.texels: tuple | None = None
         self.channel: tuple | None = None   # the per-vertex channel as uploaded
         self.channel_texels: tuple | None = None
@@ -257,9 +259,11 @@ class _Resident:
                channel: torch.Tensor | None = None) -> None:
         """Upload what changed; `channel` [V] (a vertex attribute) or [h, w] (a texture), sRGB-encoded."""
         geometry = tuple(_host(t) for t in (mesh.vertices, mesh.faces, mesh.uv, mesh.vertex_colors))
-        if not _same(geometry, self.geometry):
+        normals = "in_normal" in prog
+        if not _same(geometry, self.geometry) or normals and not self.normals:
             self._release_geometry()
-            self._upload_geometry(st, mesh)
+            self._upload_geometry(st, mesh, normals)
+            self.normals = normals
             self.geometry = tuple(None if a is None else a.copy() for a in geometry)
             self.vertices = self.geometry[0].astype(np.float64)
         if channel is not None and channel.dim() == 1 and not _same((_host(channel),), self.channel):
@@ -301,10 +305,10 @@ class _Resident:
             self.channel_vbo.release()
         self.channel_vbo, self.channel = None, None
 
-    def _upload_geometry(self, st: _GL, mesh: Mesh) -> None:
+    def _upload_geometry(self, st: _GL, mesh: Mesh, with_normals: bool) -> None:
         V = mesh.vertices.shape[0]
         verts = mesh.vertices.detach().cpu().float()                          # [V, 3]
-        normals = mesh.vertex_normals().detach().cpu().float()                 # [V, 3]
+        normals = mesh.vertex_normals().detach().cpu().float() if with_normals else torch.zeros(V, 3)  # [V, 3]
         uv = mesh.uv.detach().cpu().float() if mesh.uv is not None else torch.zeros(V, 2)
         colors = (srgb_to_linear(mesh.vertex_colors.detach().cpu().float()) if mesh.vertex_colors is not None
                   else torch.zeros(V, 3))                                       # [V, 3] linear

@@ -474,3 +474,22 @@ def test_bad_channel_raises(odd_camera, textured_sphere):
                            ([torch.full((textured_sphere.vertices.shape[0],), float("nan"))], "non-finite")):
         with pytest.raises(RenderInputError, match=words):
             gl.render(scene, odd_camera, channel=channel)
+
+
+def test_normals_are_uploaded_when_a_pass_first_reads_them(textured_sphere):
+    """A mesh first drawn by a pass that reads no normal (unlit, normals=False: none are computed) and then by
+    one that does (the normal output, then Lambert shading) renders exactly as a mesh new to both."""
+    cams = Camera.orbit(3, 3.0, width=32, height=24)
+    m = textured_sphere
+    unlit = Mesh(m.vertices, m.faces, uv=m.uv, texture=m.texture, material=Material.unlit())
+    gl = GLRenderer()
+    lean = gl.render(Scene([unlit]), cams, normals=False)
+    full = gl.render(Scene([unlit]), cams)
+    fresh = GLRenderer().render(Scene([_fresh(unlit)]), cams)
+    assert torch.equal(full.normal, fresh.normal) and torch.equal(lean.rgb, fresh.rgb)
+    assert full.normal[full.mask].norm(dim=-1).sub(1).abs().max() < 1e-4
+    lit = Mesh(m.vertices, m.faces, uv=m.uv, texture=m.texture)
+    light = [Light.point((2.0, -2.0, 2.0))]
+    gl.render(Scene([lit], light), cams, normals=False)                       # Lambert reads them anyway
+    assert torch.equal(gl.render(Scene([lit], light), cams).rgb,
+                       GLRenderer().render(Scene([_fresh(lit)], light), cams).rgb)
