@@ -27,6 +27,11 @@ class DataConfig:
     max_scenes: int = 0  # 0 = every scene found
     min_source_views: int = 0  # > 0: each step draws S uniformly in [min_source_views, source_views] (seeded)
     allow_outside: bool = False  # read files a transforms.json names outside its scene folder
+    # memory: every scene read at start, views drawn with replacement (distill.data.sampling.ViewSampler);
+    # stream: scenes read when drawn, each once per epoch in a seeded order split over processes and
+    # DataLoader workers, from shard folders / shard lists (distill.data.stream; README, "The 1B recipe")
+    loader: str = "memory"
+    workers: int = 0  # loader=stream: DataLoader worker processes per training process (0 = read in the loop)
 
 
 @dataclass
@@ -112,6 +117,17 @@ class OptimConfig:
 
 
 @dataclass
+class DistributedConfig:
+    """How processes under torchrun share the model. ddp: a full copy per process, gradients all-reduced
+    (the head-only recipe). fsdp: FSDP2 (`fully_shard`), every transformer block then the root sharded over the
+    processes (weights, gradients and AdamW state split N ways: training the whole 1B model); parameters are
+    gathered in bf16 when amp runs (CUDA), fp32 otherwise. Checkpoints hold full state dicts either way, so a
+    run may resume under the other strategy or another process count (distill.parallel)."""
+
+    strategy: str = "ddp"  # ddp | fsdp
+
+
+@dataclass
 class TrainConfig:
     """One training run. batch_size is the global batch: samples per step over all processes (it must divide
     by the number of processes). amp: bf16 autocast on CUDA; on the CPU everything runs in fp32."""
@@ -131,6 +147,7 @@ class TrainConfig:
     loss: LossConfig = field(default_factory=LossConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
     reprojection: ReprojectionConfig = field(default_factory=ReprojectionConfig)
+    distributed: DistributedConfig = field(default_factory=DistributedConfig)
 
     def validate(self) -> "TrainConfig":
         problems = []
@@ -144,6 +161,12 @@ class TrainConfig:
             problems.append(f"loss.ssim_window={self.loss.ssim_window}: use an odd window of at least 3, e.g. 7")
         if self.device not in ("auto", "cpu", "cuda"):
             problems.append(f"device={self.device!r}: use auto, cpu or cuda")
+        if self.data.loader not in ("memory", "stream"):
+            problems.append(f"data.loader={self.data.loader!r}: use memory or stream")
+        if self.data.workers < 0 or (self.data.workers and self.data.loader != "stream"):
+            problems.append(f"data.workers={self.data.workers}: use 0, or a positive count with data.loader=stream")
+        if self.distributed.strategy not in ("ddp", "fsdp"):
+            problems.append(f"distributed.strategy={self.distributed.strategy!r}: use ddp or fsdp")
         if self.model.kind not in ("nvs", "vggt"):
             problems.append(f"model.kind={self.model.kind!r}: use nvs or vggt")
         if self.model.warp_cameras not in ("data", "predicted", "mixed"):

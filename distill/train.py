@@ -7,6 +7,8 @@ states, the view sampler's generator and position, and the config; metrics.jsonl
 resume, so on the CPU (same thread count) the resumed loss sequence equals an uninterrupted run's bit for bit.
 DDP: every process draws the same global batch from the same sampler and keeps its slice, and losses are
 per-sample means, so N processes at global batch B follow one process at batch B (up to float rounding).
+FSDP (distributed.strategy=fsdp, distill.parallel): the same batches, the model sharded instead of copied;
+checkpoints are gathered into the unsharded layout, so they load under either strategy and into one process.
 """
 from __future__ import annotations
 
@@ -25,7 +27,7 @@ import torch
 import torch.distributed as dist
 from torch import Tensor, nn
 
-from . import losses
+from . import losses, parallel
 from .config import ConfigError, LossConfig, TrainConfig, to_dict
 from .data.sampling import ViewSampler, collate, load_scenes, make_sample
 from .errors import DistillError
@@ -306,6 +308,21 @@ def _rewrite_metrics(path: Path, last_step: int) -> None:
     atomic_text(path, "".join(k + "\n" for k in kept))
 
 
+def _with_defaults(saved: dict, defaults: dict) -> dict:
+    """A checkpoint's config with the settings added since it was written at their defaults."""
+    out = dict(saved)
+    for k, v in defaults.items():
+        if k not in out:
+            out[k] = v
+        elif isinstance(v, dict) and isinstance(out[k], dict):
+            out[k] = _with_defaults(out[k], v)
+    return out
+
+
+# how the work is laid out over processes, not what is computed: a resume may change them
+LAYOUT_SETTINGS = ("distributed.strategy ", "data.workers ")
+
+
 def _config_diff(a: dict, b: dict, prefix: str = "") -> list[str]:
     out = []
     for k in sorted(set(a) | set(b)):
@@ -402,6 +419,10 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
         random.seed(cfg.seed)
         model = model if model is not None else build_model(cfg)
         model.to(device).train()
+        use_amp = cfg.amp and device.type == "cuda"
+        sharded = ddp.active and cfg.distributed.strategy == "fsdp"  # one process: the model as it is
+        if sharded:
+            parallel.shard(model, device, bf16=use_amp)
         if teacher is None and (cfg.loss.consistency or cfg.loss.teacher_depth):
             from .teacher import ReprojectionTeacher
             if cfg.loss.teacher_geometry not in ("predicted", "oracle"):
@@ -426,7 +447,8 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
         step = 0
         if resume and ckpt_path.exists():
             state = load_checkpoint(ckpt_path)
-            diff = _config_diff(to_dict(cfg), state["config"])
+            diff = _config_diff(to_dict(cfg), _with_defaults(state["config"], to_dict(TrainConfig())))
+            diff = [d for d in diff if not d.startswith(LAYOUT_SETTINGS)]
             if extend:
                 diff = [d for d in diff if not d.startswith("steps ")]
                 if cfg.steps <= int(state["step"]):
@@ -436,8 +458,11 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
                 raise ConfigError(f"--resume: the config differs from the checkpoint's in {'; '.join(diff[:3])}; "
                                   "resume with the same config (only steps=N may grow, with --extend) or train "
                                   "into another out=FOLDER")
-            model.load_state_dict(state["model"])
-            optimizer.load_state_dict(state["optimizer"])
+            if sharded:
+                parallel.load_full_state(model, optimizer, state["model"], state["optimizer"])
+            else:
+                model.load_state_dict(state["model"])
+                optimizer.load_state_dict(state["optimizer"])
             scheduler.load_state_dict(state["scheduler"])
             sampler.load_state_dict(state["sampler"])
             _set_rng_state(state["rng"])
@@ -455,10 +480,9 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
             atomic_text(out / "config.yaml", _yaml(to_dict(cfg)))
 
         net = model
-        if ddp.active:
+        if ddp.active and not sharded:
             net = nn.parallel.DistributedDataParallel(
                 model, device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=True)
-        use_amp = cfg.amp and device.type == "cuda"
 
         def amp():
             return torch.autocast("cuda", dtype=torch.bfloat16) if use_amp else contextlib.nullcontext()
@@ -483,7 +507,8 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
                 loss, metrics = objective(net, batch, amp)
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
-                grad_norm = torch.nn.utils.clip_grad_norm_(params, o.grad_clip if o.grad_clip > 0 else float("inf"))
+                grad_norm = parallel.full_norm(torch.nn.utils.clip_grad_norm_(
+                    params, o.grad_clip if o.grad_clip > 0 else float("inf")))
                 optimizer.step()
                 lr = optimizer.param_groups[0]["lr"]  # the rate this step used
                 scheduler.step()
@@ -508,17 +533,21 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
                     bar.set_postfix(loss=f"{float(values[0]):.4f}")
                     bar.update(1)
                 if step % cfg.checkpoint_every == 0 or step == cfg.steps:
+                    model_sd, optim_sd = parallel.full_state(model, optimizer) if sharded else \
+                        (model.state_dict(), optimizer.state_dict())
                     if ddp.rank == 0:
                         save_checkpoint(ckpt_path, {
-                            "step": step, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+                            "step": step, "model": model_sd, "optimizer": optim_sd,
                             "scheduler": scheduler.state_dict(), "sampler": sampler.state_dict(),
                             "rng": _rng_state(), "config": to_dict(cfg)})
         if bar is not None:
             bar.close()
         if writer is not None:
             writer.close()
-        if ddp.rank == 0 and hasattr(model, "save_pretrained"):
-            model.save_pretrained(out / "model")
+        if hasattr(model, "save_pretrained"):
+            final = parallel.full_state(model)[0] if sharded else None
+            if ddp.rank == 0:
+                model.save_pretrained(out / "model", *([final] if sharded else []))
         if ddp.active:
             dist.barrier()
         return record

@@ -78,13 +78,15 @@ class VGGT(nn.Module):
         model.load_state_dict(state_dict, strict=True, assign=True)
         return model.to(device).eval()
 
-    def save_pretrained(self, folder: str | os.PathLike) -> Path:
+    def save_pretrained(self, folder: str | os.PathLike, state_dict: dict | None = None) -> Path:
         """Write config.json and model.safetensors into `folder` (each to a temporary name given the umask's mode,
-        then renamed)."""
+        then renamed). `state_dict`: the weights to write instead of this module's own (e.g. the full state of a
+        sharded copy)."""
         from safetensors.torch import save_file
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
-        tensors = {k: v.detach().contiguous().cpu() for k, v in self.state_dict().items()}
+        sd = self.state_dict() if state_dict is None else state_dict
+        tensors = {k: v.detach().contiguous().cpu() for k, v in sd.items()}
         for name, write in (("model.safetensors", lambda f: save_file(tensors, f)),
                             ("config.json", lambda f: Path(f).write_text(json.dumps(self.config.to_dict(),
                                                                                      indent=2)))):
