@@ -30,6 +30,7 @@ from torch import Tensor, nn
 from . import losses, parallel
 from .config import ConfigError, LossConfig, TrainConfig, to_dict
 from .data.sampling import ViewSampler, collate, load_scenes, make_sample
+from .data.stream import SceneStream, list_scenes
 from .errors import DistillError
 from .fsio import atomic_text, atomic_write, check_output, clean_leftovers, output_lock, report_leftovers
 
@@ -431,12 +432,17 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
             teacher = ReprojectionTeacher(cfg.loss.teacher_geometry)
         objective = objective or make_objective(cfg, teacher)
         patch = getattr(getattr(model, "config", None), "patch_size", 14)
-        scenes = load_scenes(cfg.data.path, patch, cfg.data.max_scenes, cfg.data.allow_outside)
         views = cfg.data.source_views + cfg.data.target_views
         fewest = cfg.data.min_source_views or cfg.data.source_views
-        sampler = ViewSampler([len(s.images) for s in scenes], views, cfg.seed,
-                              [tuple(s.images.shape[2:]) for s in scenes])
-        if sampler.left_out and ddp.rank == 0:
+        stream = cfg.data.loader == "stream"
+        if stream:  # scenes read when drawn (distill.data.stream)
+            sampler = SceneStream(list_scenes(cfg.data.path, cfg.data.max_scenes), views, cfg.seed, patch,
+                                  cfg.data.allow_outside, ddp.rank, ddp.world)
+        else:
+            scenes = load_scenes(cfg.data.path, patch, cfg.data.max_scenes, cfg.data.allow_outside)
+            sampler = ViewSampler([len(s.images) for s in scenes], views, cfg.seed,
+                                  [tuple(s.images.shape[2:]) for s in scenes])
+        if not stream and sampler.left_out and ddp.rank == 0:
             print(f"train: {len(sampler.left_out)} of {len(scenes)} scenes have fewer than {views} views "
                   "(source_views + target_views) and are left out", file=sys.stderr)
         optimizer = make_optimizer(model, cfg)
@@ -494,16 +500,25 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
             from tqdm import tqdm
             bar = tqdm(total=cfg.steps, initial=step, desc="train", unit="step", dynamic_ncols=True)
         per_rank = cfg.batch_size // ddp.world
+        reader = sampler.reader(cfg.data.workers) if stream and step < cfg.steps else None
         record: dict = {}
         with open(metrics_path, "a") if ddp.rank == 0 else contextlib.nullcontext() as log:
             while step < cfg.steps:
                 t0 = time.perf_counter()
-                picks = sampler.draw(cfg.batch_size)[ddp.rank * per_rank:(ddp.rank + 1) * per_rank]
+                if stream:  # this process's share of the global batch, its views already drawn, in draw order
+                    picks = [(next(reader)[1], list(range(views))) for _ in range(per_rank)]
+                    sampler.position += cfg.batch_size
+                else:
+                    picks = [(scenes[i], v) for i, v in
+                             sampler.draw(cfg.batch_size)[ddp.rank * per_rank:(ddp.rank + 1) * per_rank]]
                 S = cfg.data.source_views
                 if fewest < S:  # the same draw on every process (same seed): one S per global batch
                     S = int(torch.randint(fewest, S + 1, (1,)))
-                batch = collate([make_sample(scenes[i], v[:S] + v[cfg.data.source_views:], S) for i, v in picks],
-                                device)
+                if len({sc.images.shape[2:] for sc, _ in picks}) > 1:  # the memory sampler never mixes sizes
+                    sizes = ", ".join(f"{sc.name} {sc.images.shape[3]}x{sc.images.shape[2]}" for sc, _ in picks)
+                    raise DistillError(f"data.loader=stream: one batch holds scenes of different image sizes "
+                                       f"({sizes}); bring the set to one size or use data.loader=memory")
+                batch = collate([make_sample(sc, v[:S] + v[cfg.data.source_views:], S) for sc, v in picks], device)
                 loss, metrics = objective(net, batch, amp)
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()

@@ -40,28 +40,33 @@ def _scene_dirs(path: Path, max_scenes: int) -> list[Path]:
 def load_scenes(path: str | Path, patch_size: int, max_scenes: int = 0, allow_outside: bool = False) -> list[Scene]:
     """Read every scene under `path`, centre-cropped to multiples of `patch_size` (K's principal point moves
     with the crop, so the cameras stay exact). allow_outside: see distill.data.load_dataset."""
-    from .dataset import load_dataset
-
     if max_scenes < 0:
         raise DistillError(f"max_scenes={max_scenes}: use 0 (every scene) or a positive count")
-    scenes = []
-    for d in _scene_dirs(Path(path), max_scenes):
-        ds = load_dataset(d, allow_outside=allow_outside)
-        n, h, w, _ = ds.images.shape
-        hc, wc = h // patch_size * patch_size, w // patch_size * patch_size
-        if hc == 0 or wc == 0:
-            raise DistillError(f"{d}: images of {h}x{w} px are smaller than the patch size {patch_size}; render "
-                               f"them at least {patch_size}x{patch_size} (distill render-dataset --size)")
-        top, left = (h - hc) // 2, (w - wc) // 2
-        K = ds.cameras.K.clone().double()
-        K[:, 0, 2] -= left
-        K[:, 1, 2] -= top
-        c2w = torch.eye(4, dtype=torch.float64).repeat(n, 1, 1)
-        c2w[:, :3] = ds.cameras.cam_from_world.double()
-        images = ds.images[:, top:top + hc, left:left + wc].permute(0, 3, 1, 2).contiguous()
-        depth = None if ds.depths is None else ds.depths[:, top:top + hc, left:left + wc].contiguous()
-        scenes.append(Scene(d.name, images, K, c2w, depth))
-    return scenes  # sizes may differ between scenes: ViewSampler batches scenes of one size
+    # sizes may differ between scenes: ViewSampler batches scenes of one size
+    return [load_scene(d, patch_size, allow_outside) for d in _scene_dirs(Path(path), max_scenes)]
+
+
+def load_scene(folder: str | Path, patch_size: int, allow_outside: bool = False) -> Scene:
+    """One scene folder (transforms.json and its files), centre-cropped to multiples of `patch_size` as
+    load_scenes does."""
+    from .dataset import load_dataset
+
+    d = Path(folder)
+    ds = load_dataset(d, allow_outside=allow_outside)
+    n, h, w, _ = ds.images.shape
+    hc, wc = h // patch_size * patch_size, w // patch_size * patch_size
+    if hc == 0 or wc == 0:
+        raise DistillError(f"{d}: images of {h}x{w} px are smaller than the patch size {patch_size}; render "
+                           f"them at least {patch_size}x{patch_size} (distill render-dataset --size)")
+    top, left = (h - hc) // 2, (w - wc) // 2
+    K = ds.cameras.K.clone().double()
+    K[:, 0, 2] -= left
+    K[:, 1, 2] -= top
+    c2w = torch.eye(4, dtype=torch.float64).repeat(n, 1, 1)
+    c2w[:, :3] = ds.cameras.cam_from_world.double()
+    images = ds.images[:, top:top + hc, left:left + wc].permute(0, 3, 1, 2).contiguous()
+    depth = None if ds.depths is None else ds.depths[:, top:top + hc, left:left + wc].contiguous()
+    return Scene(d.name, images, K, c2w, depth)
 
 
 class ViewSampler:
@@ -143,4 +148,4 @@ def collate(samples: list[dict], device: torch.device) -> dict:
     return {k: torch.stack([s[k] for s in samples]).to(device) for k in samples[0]}
 
 
-__all__ = ["Scene", "load_scenes", "ViewSampler", "make_sample", "collate"]
+__all__ = ["Scene", "load_scenes", "load_scene", "ViewSampler", "make_sample", "collate"]

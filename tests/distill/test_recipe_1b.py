@@ -51,9 +51,11 @@ import pytest  # noqa: E402
 
 from distill.train import load_checkpoint, make_optimizer  # noqa: E402
 
-# the unfrozen recipe at the `tiny` size, 3 steps at a constant rate after warmup (so --extend is a plain resume)
+# the unfrozen recipe at the `tiny` size on a streamed set, 3 steps at a constant rate after warmup (so --extend is
+# a plain resume)
 FSDP_OVERRIDES = [o for o in recipe.OVERRIDES if not o.startswith(("steps=", "checkpoint_every="))] + [
-    "model.config=tiny", "model.freeze_aggregator=false", "checkpoint_every=2", "optim.min_lr_ratio=1"]
+    "model.config=tiny", "model.freeze_aggregator=false", "checkpoint_every=2", "optim.min_lr_ratio=1",
+    "data.loader=stream"]
 FSDP_TOLERANCE = 1e-5  # relative, losses of 2 sharded processes at batch 1 each against 1 process at batch 2
 
 
@@ -73,12 +75,12 @@ def _train(data, out, steps, nproc=1, *extra):
 
 @pytest.fixture(scope="module")
 def fsdp_runs(tmp_path_factory):
-    """One process unsharded, and 2 processes under torchrun (gloo) with the model sharded by FSDP2, 3 steps each
-    on the same global batches."""
+    """One process unsharded reading the set itself, and 2 processes under torchrun (gloo) with the model sharded
+    by FSDP2, each reading its share of every global batch with 2 DataLoader workers: 3 steps each."""
     root = tmp_path_factory.mktemp("fsdp")
     data = recipe.write_data(root / "data")
     one = _train(data, root / "one", 3)
-    two = _train(data, root / "two", 3, 2, "distributed.strategy=fsdp")
+    two = _train(data, root / "two", 3, 2, "distributed.strategy=fsdp", "data.workers=2")
     return data, root, one, two
 
 
@@ -110,3 +112,63 @@ def test_fsdp_resume_is_exact(fsdp_runs, tmp_path):
     from safetensors.torch import load_file
     wa, wb = load_file(root / "two" / "model" / "model.safetensors"), load_file(out / "model" / "model.safetensors")
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
+def _objective_under_cpu_autocast(data, rank=None):
+    """The unfrozen tiny recipe's loss and gradient norm under CPU bf16 autocast: both scenes' samples in one batch,
+    or (under torchrun) scene `rank`'s alone with the model sharded, its parameters gathered in bf16."""
+    import torch.distributed as dist
+
+    from distill import parallel
+
+    cfg = load_config(recipe.CONFIG, recipe.OVERRIDES + [f"data.path={data}", "out=/tmp/unused", "model.config=tiny",
+                                                          "model.freeze_aggregator=false"])
+    torch.manual_seed(0)
+    model = build_model(cfg).train()
+    gathered = {}  # the dtypes parameters have while their module runs
+    if rank is not None:
+        parallel.shard(model, torch.device("cpu"), bf16=True)
+        for name, module in (("aggregator", model.aggregator.frame_blocks[0].mlp), ("depth_head", model.depth_head)):
+            module.register_forward_pre_hook(  # `and None`: a pre-hook returning a value replaces the input
+                lambda m, _, name=name: gathered.setdefault(name, str(next(m.parameters()).dtype)) and None)
+    scenes = load_scenes(data, 14)
+    batch = collate([make_sample(scenes[i], [0, 1, 2], 2) for i in ([rank] if rank is not None else [0, 1])],
+                    torch.device("cpu"))
+    torch.manual_seed(1)
+    loss, _ = make_objective(cfg)(model, batch, lambda: torch.autocast("cpu", dtype=torch.bfloat16))
+    loss.backward()
+    norm = parallel.full_norm(torch.nn.utils.clip_grad_norm_([p for p in model.parameters() if p.requires_grad],
+                                                              float("inf")))
+    if rank is not None:
+        loss = loss.detach().clone()
+        dist.all_reduce(loss)
+        loss /= dist.get_world_size()
+    return float(loss), float(norm), gathered
+
+
+def test_fsdp_bf16_gathers_give_the_unsharded_autocast_loss(tmp_path):
+    """distill.parallel.shard(bf16=True), the policy amp selects on CUDA, run on the CPU under bf16 autocast with
+    2 processes (this file as the worker): against the unsharded model under the same autocast."""
+    data = recipe.write_data(tmp_path / "data")
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))
+    env.pop("WORLD_SIZE", None)
+    proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
+                           __file__, str(data)], env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    sharded = json.loads(proc.stdout.strip().splitlines()[-1])
+    loss, norm, _ = _objective_under_cpu_autocast(data)
+    assert sharded["gathered"] == {"aggregator": "torch.bfloat16", "depth_head": "torch.float32"}
+    assert abs(sharded["loss"] - loss) <= 1e-3 * loss  # bf16 products (LayerScale) where autocast keeps fp32
+    assert abs(sharded["grad_norm"] - norm) <= recipe.BF16_TOLERANCE * norm
+    print(f"bf16-gathered FSDP against unsharded, both under CPU bf16 autocast: loss {sharded['loss']:.6f} / "
+          f"{loss:.6f}, grad norm {sharded['grad_norm']:.5f} / {norm:.5f}")
+
+
+if __name__ == "__main__":  # the worker of the test above, under torchrun
+    import torch.distributed as dist
+
+    dist.init_process_group("gloo")
+    loss, norm, gathered = _objective_under_cpu_autocast(Path(sys.argv[1]), dist.get_rank())
+    if dist.get_rank() == 0:
+        print(json.dumps({"loss": loss, "grad_norm": norm, "gathered": gathered}))
+    dist.destroy_process_group()

@@ -16,6 +16,7 @@ from distill.config import ConfigError, TrainConfig, apply_override, load_config
 from distill.data import load_dataset, write_scene_dataset
 from distill.errors import DistillError
 from distill.data import ViewSampler, load_scenes, make_sample
+from distill.data.stream import SceneStream, epoch_order, list_scenes
 from distill.train import lr_factor, train
 from renderers import Camera
 
@@ -23,8 +24,8 @@ ROOT = Path(__file__).resolve().parents[2]
 SIZE = 30  # cropped to 28 = 2 patches of 14
 
 
-def _write_scenes(root: Path, n_scenes=2, n_views=4, depth=True) -> Path:
-    for s in range(n_scenes):
+def _write_scenes(root: Path, n_scenes=2, n_views=4, depth=True, first=0) -> Path:
+    for s in range(first, first + n_scenes):
         g = torch.Generator().manual_seed(s)
         cams = Camera.orbit(n_views, 3.0 + s, elevation_deg=20, start_deg=10 * s, fov_x_deg=60,
                             width=SIZE, height=SIZE)
@@ -483,3 +484,61 @@ def test_train_only_a_head_leaves_the_rest_exactly(data, tmp_path):
         bm(_cfg(data, tmp_path / "x", **{**over, "model.train_only": "no_such_head"}))
     with pytest.raises(ConfigError, match="target_views"):
         _cfg(data, tmp_path / "y", **{"data.target_views": 0})
+
+
+# ------------------------------------------------------------------------------------------ streamed, sharded sets
+
+
+def test_stream_reads_each_scene_once_per_epoch_over_ranks_and_workers(tmp_path):
+    root = tmp_path / "set"
+    _write_scenes(root / "shard_0000", n_scenes=3)  # a shard folder of scene folders
+    _write_scenes(tmp_path / "pool", n_scenes=4, first=3)  # and a shard list naming scenes elsewhere
+    (root / "shard_0001.txt").write_text("# the rest\n\n" + "".join(f"../pool/scene_{i:04d}\n" for i in range(3, 7)))
+    scenes = list_scenes(root)
+    every = [f"scene_{i:04d}" for i in range(7)]
+    assert [p.name for p in scenes] == every
+
+    def one_epoch(seed, workers):
+        """Per rank of 2, (global position, scene) in the order its reader yields them over the first epoch."""
+        seen = []
+        for rank in range(2):
+            reader = SceneStream(scenes, 3, seed, 14, rank=rank, world=2).reader(workers)
+            seen.append([(p, sc.name, sc.images.shape[0]) for p, sc in (next(reader) for _ in range(4 - rank))])
+            del reader
+        return seen
+
+    a = one_epoch(0, 2)
+    assert [p for p, _, _ in a[0]] == [0, 2, 4, 6] and [p for p, _, _ in a[1]] == [1, 3, 5]
+    assert sorted(n for r in a for _, n, _ in r) == every  # the whole set, no scene twice
+    assert all(v == 3 for r in a for _, _, v in r)  # source + target views per sample
+    assert one_epoch(0, 2) == a == one_epoch(0, 0)  # the seed fixes the order; workers do not change it
+    assert one_epoch(1, 2) != a
+    later = [epoch_order(7, 0, e) for e in (1, 2)]
+    assert all(sorted(o) == list(range(7)) for o in later) and later[0] != later[1]
+    (root / "shard_0002.txt").write_text("shard_0000/scene_0001\n")
+    with pytest.raises(DistillError, match="already listed"):
+        list_scenes(root)
+
+
+def test_stream_training_is_the_same_with_workers_and_resumes_exactly(data, tmp_path):
+    over = {"data.loader": "stream", "optim.min_lr_ratio": 1}  # constant rate after warmup: --extend is a resume
+    train(_cfg(data, tmp_path / "a", steps=3, **over, **{"data.workers": 2}), progress=False)
+    b = tmp_path / "b"
+    train(_cfg(data, b, steps=2, **over), progress=False)
+    train(_cfg(data, b, steps=3, **over, **{"data.workers": 2}), extend=True, progress=False)
+    assert _records(tmp_path / "a") == _records(b)
+    assert torch.load(b / "checkpoint.pt", weights_only=True)["sampler"] == {"position": 6}
+
+
+def test_a_checkpoint_from_before_the_new_settings_resumes(data, tmp_path):
+    """Settings added later (distributed.*, data.loader, data.workers) take their defaults in an older
+    checkpoint's config; layout settings (strategy, workers) may change on resume, the loader may not."""
+    out = tmp_path / "o"
+    train(_cfg(data, out, steps=1), progress=False)
+    state = torch.load(out / "checkpoint.pt", weights_only=True)
+    del state["config"]["distributed"], state["config"]["data"]["loader"], state["config"]["data"]["workers"]
+    torch.save(state, out / "checkpoint.pt")
+    train(_cfg(data, out, steps=2, **{"distributed.strategy": "fsdp"}), extend=True, progress=False)
+    assert [s for s, _ in _losses(out)] == [1, 2]
+    with pytest.raises(ConfigError, match="data.loader"):
+        train(_cfg(data, out, steps=3, **{"data.loader": "stream"}), extend=True, progress=False)
