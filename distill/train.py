@@ -3,7 +3,7 @@ come from distill.data.sampling. Run it as `distill train CONFIG [key=value ...]
 `python -m torch.distributed.run ... -m distill train CONFIG ...`.
 
 Exact resume: a checkpoint after step k holds the model, optimiser, scheduler, the torch / numpy / python RNG
-states, the view sampler's generator and position, and the config; metrics.jsonl is cut back to step k on
+states, the view sampler's generator and position (data.loader=stream: the stream position), and the config; metrics.jsonl is cut back to step k on
 resume, so on the CPU (same thread count) the resumed loss sequence equals an uninterrupted run's bit for bit.
 DDP: every process draws the same global batch from the same sampler and keeps its slice, and losses are
 per-sample means, so N processes at global batch B follow one process at batch B (up to float rounding).

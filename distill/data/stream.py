@@ -125,20 +125,31 @@ class SceneStream(IterableDataset):
         depth = None if scene.depth is None else scene.depth[idx]
         return position, Scene(scene.name, scene.images[idx], scene.K[idx], scene.cam_from_world[idx], depth)
 
-    def __iter__(self) -> Iterator[tuple[int, Scene]]:
+    def _item_or_error(self, position: int) -> tuple[int, Scene | DistillError]:
+        try:
+            return self.item(position)
+        except DistillError as exc:  # handed back as a value: DataLoader would wrap it in a worker traceback
+            return position, exc
+
+    def __iter__(self) -> Iterator[tuple[int, Scene | DistillError]]:
         info = get_worker_info()
         worker, workers = (info.id, info.num_workers) if info is not None else (0, 1)
-        return map(self.item, self.positions(worker, workers))
+        return map(self._item_or_error, self.positions(worker, workers))
 
     def reader(self, workers: int = 0) -> Iterator[tuple[int, Scene]]:
         """This process's items from `position` on, read in the calling process (workers=0) or by `workers`
-        DataLoader processes (same items, same order). Its own generator: the global torch RNG is not drawn."""
-        if workers == 0:
-            return iter(self)
-        loader = DataLoader(self, batch_size=None, num_workers=workers,
-                            worker_init_fn=functools.partial(_seed_worker, self.seed, self.rank),
-                            generator=torch.Generator().manual_seed(_mix(self.seed, self.rank, self.position)))
-        return iter(loader)
+        DataLoader processes (same items, same order; a bad scene raises its DistillError here). Its own
+        generator: the global torch RNG is not drawn."""
+        items = iter(self) if workers == 0 else iter(DataLoader(
+            self, batch_size=None, num_workers=workers,
+            worker_init_fn=functools.partial(_seed_worker, self.seed, self.rank),
+            generator=torch.Generator().manual_seed(_mix(self.seed, self.rank, self.position))))
+        for position, scene in items:
+            if isinstance(scene, DistillError):
+                break
+            yield position, scene
+        del items  # the workers stop now, not when the error's traceback is let go
+        raise scene
 
     def state_dict(self) -> dict:
         return {"position": self.position}

@@ -143,7 +143,7 @@ def _objective_under_cpu_autocast(data, rank=None):
         loss = loss.detach().clone()
         dist.all_reduce(loss)
         loss /= dist.get_world_size()
-    return float(loss), float(norm), gathered
+    return float(loss.detach()), float(norm), gathered
 
 
 def test_fsdp_bf16_gathers_give_the_unsharded_autocast_loss(tmp_path):

@@ -515,6 +515,8 @@ def test_stream_reads_each_scene_once_per_epoch_over_ranks_and_workers(tmp_path)
     assert one_epoch(1, 2) != a
     later = [epoch_order(7, 0, e) for e in (1, 2)]
     assert all(sorted(o) == list(range(7)) for o in later) and later[0] != later[1]
+    with pytest.raises(DistillError, match=r"^\S*scene_\d{4}: 4 views but each sample needs 5 \(source_views"):
+        next(SceneStream(scenes, 5, 0, 14).reader(2))  # a worker's error, one line, as the loop's would be
     (root / "shard_0002.txt").write_text("shard_0000/scene_0001\n")
     with pytest.raises(DistillError, match="already listed"):
         list_scenes(root)
