@@ -463,29 +463,6 @@ def test_source_views_per_step_are_drawn_in_range(data, tmp_path):
     assert {s for _, s in seen} == {1, 2} and all(n == s + 1 for n, s in seen)
 
 
-def test_train_only_a_head_leaves_the_rest_exactly(data, tmp_path):
-    """model.train_only=camera_head with no generative loss: the nvs model trains as VGGT alone (no targets)
-    and every parameter outside the camera head keeps its value bit for bit."""
-    from distill.train import build_model
-
-    over = {"model.train_only": "camera_head", "loss.photometric": 0.0, "loss.target_depth": 0.0,
-            "loss.camera": 1.0, "data.target_views": 0, "steps": 3}
-    cfg = _cfg(data, tmp_path / "c", **over)
-    torch.manual_seed(cfg.seed)
-    start = {k: v.detach().clone() for k, v in build_model(cfg).state_dict().items()}
-    record = train(cfg, progress=False)
-    assert math.isfinite(record["loss_camera"])
-    from model.nvs import VGGTNVS
-    end = VGGTNVS.from_pretrained(tmp_path / "c" / "model").state_dict()
-    changed = {k for k in start if not torch.equal(start[k], end[k])}
-    assert changed and all(k.startswith("camera_head.") for k in changed)
-    with pytest.raises(ConfigError, match="train_only"):
-        from distill.train import build_model as bm
-        bm(_cfg(data, tmp_path / "x", **{**over, "model.train_only": "no_such_head"}))
-    with pytest.raises(ConfigError, match="target_views"):
-        _cfg(data, tmp_path / "y", **{"data.target_views": 0})
-
-
 # ------------------------------------------------------------------------------------------ streamed, sharded sets
 
 
@@ -544,3 +521,26 @@ def test_a_checkpoint_from_before_the_new_settings_resumes(data, tmp_path):
     assert [s for s, _ in _losses(out)] == [1, 2]
     with pytest.raises(ConfigError, match="data.loader"):
         train(_cfg(data, out, steps=3, **{"data.loader": "stream"}), extend=True, progress=False)
+
+
+def test_train_only_a_head_leaves_the_rest_exactly(data, tmp_path):
+    """model.train_only=camera_head with no generative loss: the nvs model trains as VGGT alone (no targets)
+    and every parameter outside the camera head keeps its value bit for bit."""
+    from distill.train import build_model
+
+    over = {"model.train_only": "camera_head", "loss.photometric": 0.0, "loss.target_depth": 0.0,
+            "loss.camera": 1.0, "data.target_views": 0, "steps": 3}
+    cfg = _cfg(data, tmp_path / "c", **over)
+    torch.manual_seed(cfg.seed)
+    start = {k: v.detach().clone() for k, v in build_model(cfg).state_dict().items()}
+    record = train(cfg, progress=False)
+    assert math.isfinite(record["loss_camera"])
+    from model.nvs import VGGTNVS
+    end = VGGTNVS.from_pretrained(tmp_path / "c" / "model").state_dict()
+    changed = {k for k in start if not torch.equal(start[k], end[k])}
+    assert changed and all(k.startswith("camera_head.") for k in changed)
+    with pytest.raises(ConfigError, match="train_only"):
+        from distill.train import build_model as bm
+        bm(_cfg(data, tmp_path / "x", **{**over, "model.train_only": "no_such_head"}))
+    with pytest.raises(ConfigError, match="target_views"):
+        _cfg(data, tmp_path / "y", **{"data.target_views": 0})
