@@ -3,8 +3,9 @@ come from distill.data.sampling. Run it as `distill train CONFIG [key=value ...]
 `python -m torch.distributed.run ... -m distill train CONFIG ...`.
 
 Exact resume: a checkpoint after step k holds the model, optimiser, scheduler, the torch / numpy / python RNG
-states, the view sampler's generator and position (data.loader=stream: the stream position), and the config; metrics.jsonl is cut back to step k on
-resume, so on the CPU (same thread count) the resumed loss sequence equals an uninterrupted run's bit for bit.
+states, the view sampler's generator and position (data.loader=stream: the stream position), and the config;
+metrics.jsonl is cut back to step k on resume, so on the CPU (same thread count) the resumed loss sequence equals
+an uninterrupted run's bit for bit.
 DDP: every process draws the same global batch from the same sampler and keeps its slice, and losses are
 per-sample means, so N processes at global batch B follow one process at batch B (up to float rounding).
 FSDP (distributed.strategy=fsdp, distill.parallel): the same batches, the model sharded instead of copied;
@@ -548,8 +549,10 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
                     bar.set_postfix(loss=f"{float(values[0]):.4f}")
                     bar.update(1)
                 if step % cfg.checkpoint_every == 0 or step == cfg.steps:
-                    model_sd, optim_sd = parallel.full_state(model, optimizer) if sharded else \
-                        (model.state_dict(), optimizer.state_dict())
+                    if sharded:  # a collective: every rank gathers, rank 0 keeps the result
+                        model_sd, optim_sd = parallel.full_state(model, optimizer)
+                    elif ddp.rank == 0:
+                        model_sd, optim_sd = model.state_dict(), optimizer.state_dict()
                     if ddp.rank == 0:
                         save_checkpoint(ckpt_path, {
                             "step": step, "model": model_sd, "optimizer": optim_sd,
