@@ -3,10 +3,13 @@ come from distill.data.sampling. Run it as `distill train CONFIG [key=value ...]
 `python -m torch.distributed.run ... -m distill train CONFIG ...`.
 
 Exact resume: a checkpoint after step k holds the model, optimiser, scheduler, the torch / numpy / python RNG
-states, the view sampler's generator and position, and the config; metrics.jsonl is cut back to step k on
-resume, so on the CPU (same thread count) the resumed loss sequence equals an uninterrupted run's bit for bit.
+states, the view sampler's generator and position (data.loader=stream: the stream position), and the config;
+metrics.jsonl is cut back to step k on resume, so on the CPU (same thread count) the resumed loss sequence equals
+an uninterrupted run's bit for bit.
 DDP: every process draws the same global batch from the same sampler and keeps its slice, and losses are
 per-sample means, so N processes at global batch B follow one process at batch B (up to float rounding).
+FSDP (distributed.strategy=fsdp, distill.parallel): the same batches, the model sharded instead of copied;
+checkpoints are gathered into the unsharded layout, so they load under either strategy and into one process.
 """
 from __future__ import annotations
 
@@ -25,9 +28,10 @@ import torch
 import torch.distributed as dist
 from torch import Tensor, nn
 
-from . import losses
+from . import losses, parallel
 from .config import ConfigError, LossConfig, TrainConfig, to_dict
 from .data.sampling import ViewSampler, collate, load_scenes, make_sample
+from .data.stream import SceneStream, list_scenes
 from .errors import DistillError
 from .fsio import atomic_text, atomic_write, check_output, clean_leftovers, output_lock, report_leftovers
 
@@ -308,6 +312,21 @@ def _rewrite_metrics(path: Path, last_step: int) -> None:
     atomic_text(path, "".join(k + "\n" for k in kept))
 
 
+def _with_defaults(saved: dict, defaults: dict) -> dict:
+    """A checkpoint's config with the settings added since it was written at their defaults."""
+    out = dict(saved)
+    for k, v in defaults.items():
+        if k not in out:
+            out[k] = v
+        elif isinstance(v, dict) and isinstance(out[k], dict):
+            out[k] = _with_defaults(out[k], v)
+    return out
+
+
+# how the work is laid out over processes, not what is computed: a resume may change them
+LAYOUT_SETTINGS = ("distributed.strategy ", "data.workers ")
+
+
 def _config_diff(a: dict, b: dict, prefix: str = "") -> list[str]:
     out = []
     for k in sorted(set(a) | set(b)):
@@ -404,6 +423,10 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
         random.seed(cfg.seed)
         model = model if model is not None else build_model(cfg)
         model.to(device).train()
+        use_amp = cfg.amp and device.type == "cuda"
+        sharded = ddp.active and cfg.distributed.strategy == "fsdp"  # one process: the model as it is
+        if sharded:
+            parallel.shard(model, device, bf16=use_amp)
         if teacher is None and (cfg.loss.consistency or cfg.loss.teacher_depth):
             from .teacher import ReprojectionTeacher
             if cfg.loss.teacher_geometry not in ("predicted", "oracle"):
@@ -412,12 +435,17 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
             teacher = ReprojectionTeacher(cfg.loss.teacher_geometry)
         objective = objective or make_objective(cfg, teacher)
         patch = getattr(getattr(model, "config", None), "patch_size", 14)
-        scenes = load_scenes(cfg.data.path, patch, cfg.data.max_scenes, cfg.data.allow_outside)
         views = cfg.data.source_views + cfg.data.target_views
         fewest = cfg.data.min_source_views or cfg.data.source_views
-        sampler = ViewSampler([len(s.images) for s in scenes], views, cfg.seed,
-                              [tuple(s.images.shape[2:]) for s in scenes])
-        if sampler.left_out and ddp.rank == 0:
+        stream = cfg.data.loader == "stream"
+        if stream:  # scenes read when drawn (distill.data.stream)
+            sampler = SceneStream(list_scenes(cfg.data.path, cfg.data.max_scenes), views, cfg.seed, patch,
+                                  cfg.data.allow_outside, ddp.rank, ddp.world)
+        else:
+            scenes = load_scenes(cfg.data.path, patch, cfg.data.max_scenes, cfg.data.allow_outside)
+            sampler = ViewSampler([len(s.images) for s in scenes], views, cfg.seed,
+                                  [tuple(s.images.shape[2:]) for s in scenes])
+        if not stream and sampler.left_out and ddp.rank == 0:
             print(f"train: {len(sampler.left_out)} of {len(scenes)} scenes have fewer than {views} views "
                   "(source_views + target_views) and are left out", file=sys.stderr)
         optimizer = make_optimizer(model, cfg)
@@ -428,7 +456,8 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
         step = 0
         if resume and ckpt_path.exists():
             state = load_checkpoint(ckpt_path)
-            diff = _config_diff(to_dict(cfg), state["config"])
+            diff = _config_diff(to_dict(cfg), _with_defaults(state["config"], to_dict(TrainConfig())))
+            diff = [d for d in diff if not d.startswith(LAYOUT_SETTINGS)]
             if extend:
                 diff = [d for d in diff if not d.startswith("steps ")]
                 if cfg.steps <= int(state["step"]):
@@ -438,8 +467,11 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
                 raise ConfigError(f"--resume: the config differs from the checkpoint's in {'; '.join(diff[:3])}; "
                                   "resume with the same config (only steps=N may grow, with --extend) or train "
                                   "into another out=FOLDER")
-            model.load_state_dict(state["model"])
-            optimizer.load_state_dict(state["optimizer"])
+            if sharded:
+                parallel.load_full_state(model, optimizer, state["model"], state["optimizer"])
+            else:
+                model.load_state_dict(state["model"])
+                optimizer.load_state_dict(state["optimizer"])
             scheduler.load_state_dict(state["scheduler"])
             sampler.load_state_dict(state["sampler"])
             _set_rng_state(state["rng"])
@@ -457,10 +489,9 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
             atomic_text(out / "config.yaml", _yaml(to_dict(cfg)))
 
         net = model
-        if ddp.active:
+        if ddp.active and not sharded:
             net = nn.parallel.DistributedDataParallel(
                 model, device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=True)
-        use_amp = cfg.amp and device.type == "cuda"
 
         def amp():
             return torch.autocast("cuda", dtype=torch.bfloat16) if use_amp else contextlib.nullcontext()
@@ -472,20 +503,30 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
             from tqdm import tqdm
             bar = tqdm(total=cfg.steps, initial=step, desc="train", unit="step", dynamic_ncols=True)
         per_rank = cfg.batch_size // ddp.world
+        reader = sampler.reader(cfg.data.workers) if stream and step < cfg.steps else None
         record: dict = {}
         with open(metrics_path, "a") if ddp.rank == 0 else contextlib.nullcontext() as log:
             while step < cfg.steps:
                 t0 = time.perf_counter()
-                picks = sampler.draw(cfg.batch_size)[ddp.rank * per_rank:(ddp.rank + 1) * per_rank]
+                if stream:  # this process's share of the global batch, its views already drawn, in draw order
+                    picks = [(next(reader)[1], list(range(views))) for _ in range(per_rank)]
+                    sampler.position += cfg.batch_size
+                else:
+                    picks = [(scenes[i], v) for i, v in
+                             sampler.draw(cfg.batch_size)[ddp.rank * per_rank:(ddp.rank + 1) * per_rank]]
                 S = cfg.data.source_views
                 if fewest < S:  # the same draw on every process (same seed): one S per global batch
                     S = int(torch.randint(fewest, S + 1, (1,)))
-                batch = collate([make_sample(scenes[i], v[:S] + v[cfg.data.source_views:], S) for i, v in picks],
-                                device)
+                if len({sc.images.shape[2:] for sc, _ in picks}) > 1:  # the memory sampler never mixes sizes
+                    sizes = ", ".join(f"{sc.name} {sc.images.shape[3]}x{sc.images.shape[2]}" for sc, _ in picks)
+                    raise DistillError(f"data.loader=stream: one batch holds scenes of different image sizes "
+                                       f"({sizes}); bring the set to one size or use data.loader=memory")
+                batch = collate([make_sample(sc, v[:S] + v[cfg.data.source_views:], S) for sc, v in picks], device)
                 loss, metrics = objective(net, batch, amp)
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
-                grad_norm = torch.nn.utils.clip_grad_norm_(params, o.grad_clip if o.grad_clip > 0 else float("inf"))
+                grad_norm = parallel.full_norm(torch.nn.utils.clip_grad_norm_(
+                    params, o.grad_clip if o.grad_clip > 0 else float("inf")))
                 optimizer.step()
                 lr = optimizer.param_groups[0]["lr"]  # the rate this step used
                 scheduler.step()
@@ -510,17 +551,23 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
                     bar.set_postfix(loss=f"{float(values[0]):.4f}")
                     bar.update(1)
                 if step % cfg.checkpoint_every == 0 or step == cfg.steps:
+                    if sharded:  # a collective: every rank gathers, rank 0 keeps the result
+                        model_sd, optim_sd = parallel.full_state(model, optimizer)
+                    elif ddp.rank == 0:
+                        model_sd, optim_sd = model.state_dict(), optimizer.state_dict()
                     if ddp.rank == 0:
                         save_checkpoint(ckpt_path, {
-                            "step": step, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+                            "step": step, "model": model_sd, "optimizer": optim_sd,
                             "scheduler": scheduler.state_dict(), "sampler": sampler.state_dict(),
                             "rng": _rng_state(), "config": to_dict(cfg)})
         if bar is not None:
             bar.close()
         if writer is not None:
             writer.close()
-        if ddp.rank == 0 and hasattr(model, "save_pretrained"):
-            model.save_pretrained(out / "model")
+        if hasattr(model, "save_pretrained"):
+            final = parallel.full_state(model)[0] if sharded else None
+            if ddp.rank == 0:
+                model.save_pretrained(out / "model", *([final] if sharded else []))
         if ddp.active:
             dist.barrier()
         return record
