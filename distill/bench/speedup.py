@@ -164,24 +164,32 @@ def _write_csv(path: str, rows: list[dict]) -> None:
     os.replace(tmp, path)
 
 
-def run(args: argparse.Namespace) -> int:
+def check(config: str, layers: list[int] | None, frames: int, size: int | None, scenes: int,
+          flag: str = "--") -> tuple[list[int], int]:
+    """(settings with the exact model, 0, first; image size) of a sweep, or a DistillError naming the option
+    (`flag` + its name: `--layers`, or `--speedup-layers` from `distill bench tradeoff`)."""
     from model import get_config
 
     try:
-        depth = get_config(args.config).depth
+        cfg = get_config(config)
     except ValueError as exc:
-        raise DistillError(f"--config {args.config!r}: {exc}") from None
-    layers = args.layers if args.layers is not None else sorted({0, *range(max(depth // 4, 1), depth + 1,
-                                                                         max(depth // 4, 1))})
-    if any(not 0 <= k <= depth for k in layers):
-        raise DistillError(f"--layers {layers}: each setting must lie in 0..{depth} (the config's depth)")
-    layers = [0] + [k for k in layers if k != 0]  # the exact model first: the reference
-    size = args.size or (126 if args.config == "tiny" else 112)
-    patch = get_config(args.config).patch_size
-    if size <= 0 or size % patch:
-        raise DistillError(f"--size {size}: use a positive multiple of the patch size {patch}")
-    if args.frames < 2 or args.scenes < 1:
-        raise DistillError("--frames must be >= 2 (camera pairs) and --scenes >= 1")
+        raise DistillError(f"{flag}config {config!r}: {exc}") from None
+    depth = cfg.depth
+    if layers is None:
+        layers = sorted({0, *range(max(depth // 4, 1), depth + 1, max(depth // 4, 1))})
+    if any(not isinstance(k, int) or not 0 <= k <= depth for k in layers):
+        raise DistillError(f"{flag}layers {list(layers)}: each setting must lie in 0..{depth} (the config's depth)")
+    layers = [0] + [k for k in dict.fromkeys(layers) if k != 0]  # the exact model first: the reference
+    size = size or (126 if config == "tiny" else 112)
+    if size <= 0 or size % cfg.patch_size:
+        raise DistillError(f"{flag}size {size}: use a positive multiple of the patch size {cfg.patch_size}")
+    if frames < 2 or scenes < 1:
+        raise DistillError(f"{flag}frames must be >= 2 (camera pairs) and {flag}scenes >= 1 (got {frames}, {scenes})")
+    return layers, size
+
+
+def run(args: argparse.Namespace) -> int:
+    layers, size = check(args.config, args.layers, args.frames, args.size, args.scenes)
     if args.device.startswith("cuda"):
         import torch
         if not torch.cuda.is_available():

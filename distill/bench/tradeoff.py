@@ -1,6 +1,7 @@
-"""Accuracy against time: renderer x spp x max_depth x resolution, bake faces x texture size, model config.
+"""Accuracy against time: renderer x spp x max_depth x resolution, bake faces x texture size, model config, and
+the model's training-free speed-up (`global_frame_layers`).
 
-Three sweeps, each against its own reference, written to --out as tradeoff.csv, tradeoff.png (time against
+Four sweeps, each against its own reference, written to --out as tradeoff.csv, tradeoff.png (time against
 PSNR and SSIM, Pareto fronts highlighted) and tradeoff.md (a table):
 - render: zoo scenes (distill.data.zoo) at each resolution with GL (supersampled), Mitsuba `direct` and `path`
   (spp x max_depth) and the effect planner's choice, against Mitsuba `path` max_depth 12 at --ref-spp (another
@@ -10,11 +11,15 @@ PSNR and SSIM, Pareto fronts highlighted) and tradeoff.md (a table):
   Time: decimate + atlas + bake.
 - model: forward time of model.nvs.VGGTNVS per generated view (S sources + 1 target) for each config. Random
   weights, so no accuracy: those rows have time only.
+- speedup: `distill bench speedup`'s sweep (distill.bench.speedup.sweep) of k = global_frame_layers (the first k
+  global blocks attend within frames) with the shipped tiny weights on procedural scenes; time per forward
+  against camera AUC@30 (higher is better) and depth AbsRel (lower is better) relative to the exact model (k = 0).
 Examples:
   distill bench tradeoff --quick                 # under a minute on 2 cores
   distill bench tradeoff                         # a few minutes
   distill bench tradeoff --scenes cornell --sizes 48 --ref-spp 8192 --no-bake --no-model   # interreflection
   distill bench tradeoff --scenes cornell --sizes 64 --spp 16 256 --depths 3 6 12 --no-bake --no-model
+  distill bench tradeoff --no-render --no-bake --no-model --speedup-frames 32   # the speed-up alone
 """
 from __future__ import annotations
 
@@ -55,6 +60,11 @@ class TradeoffSettings:
     models: tuple[str, ...] = ("tiny", "tiny-dino", "small")
     model_size: int = 112
     model_frames: int = 4
+    speedup_layers: tuple[int, ...] = (0, 1, 2, 3, 4)  # global_frame_layers of the tiny config (depth 4)
+    speedup_frames: int = 16  # at 8 frames of 126² global attention is too small a share for k to change time
+    speedup_size: int = 126
+    speedup_scenes: int = 1
+    speedup_repeats: int = 1
     repeats: int = 2
     seed: int = 0
     threads: int = 1  # torch intra-op threads (0: torch's default); Dr.Jit keeps its own pool
@@ -65,15 +75,22 @@ PRESETS = {
     "quick": TradeoffSettings(scenes=("occluders",), sizes=(32, 64), spp=(4, 32, 256), depths=(3, 12),
                               supersample=(1, 5), ref_spp=1024, faces=(300, 3000), textures=(64, 256),
                               bake_size=64, bake_views=6, models=("tiny", "tiny-dino"), model_size=56,
-                              model_frames=2, repeats=2),
+                              model_frames=2, speedup_layers=(0, 2, 4), speedup_frames=4, speedup_size=56,
+                              repeats=2),
 }
 _FLAGS = {"scenes": "--scenes", "sizes": "--sizes", "spp": "--spp", "depths": "--depths",
           "supersample": "--supersample", "ref_spp": "--ref-spp", "faces": "--faces", "textures": "--textures",
           "bake_size": "--bake-size", "bake_views": "--bake-views", "models": "--models",
-          "model_size": "--model-size", "model_frames": "--model-frames", "repeats": "--repeats", "seed": "--seed",
-          "threads": "--threads"}
+          "model_size": "--model-size", "model_frames": "--model-frames", "speedup_layers": "--speedup-layers",
+          "speedup_frames": "--speedup-frames", "speedup_size": "--speedup-size", "speedup_scenes": "--speedup-scenes",
+          "speedup_repeats": "--speedup-repeats", "repeats": "--repeats", "seed": "--seed", "threads": "--threads"}
 COLUMNS = ("axis", "scene", "setting", "renderer", "integrator", "supersample", "spp", "max_depth", "size",
-           "faces", "texture", "model", "time_s", "psnr", "ssim", "pareto_psnr", "pareto_ssim", "note")
+           "faces", "texture", "model", "time_s", "psnr", "ssim", "pareto_psnr", "pareto_ssim", "note",
+           "layers", "frames", "auc5", "auc30", "absrel", "chamfer_rel", "pareto_auc30", "pareto_absrel")
+SPEEDUP_COLUMNS = COLUMNS[COLUMNS.index("layers"):]  # the speedup axis's own; CSVs written before it lack them
+# the two accuracies each axis is plotted and Pareto-marked against, and whether higher is better
+METRICS = {"render": (("psnr", True), ("ssim", True)), "bake": (("psnr", True), ("ssim", True)),
+           "model": (("psnr", True), ("ssim", True)), "speedup": (("auc30", True), ("absrel", False))}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -98,6 +115,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model-size", type=int, default=None, help="image size of the model sweep (px)")
     p.add_argument("--model-frames", type=int, default=None, help="source frames per generated view")
     p.add_argument("--no-model", action="store_true", help="skip the model sweep")
+    p.add_argument("--speedup-layers", type=int, nargs="+", default=None,
+                   help="global_frame_layers settings of the speed-up sweep (tiny weights; 0, the exact model, "
+                        "is always run first)")
+    p.add_argument("--speedup-frames", type=int, default=None, help="frames per scene of the speed-up sweep")
+    p.add_argument("--speedup-size", type=int, default=None, help="image size of the speed-up sweep (px)")
+    p.add_argument("--speedup-scenes", type=int, default=None, help="procedural scenes of the speed-up sweep")
+    p.add_argument("--speedup-repeats", type=int, default=None,
+                   help="timed forwards per setting and scene of the speed-up sweep (best kept)")
+    p.add_argument("--no-speedup", action="store_true", help="skip the speed-up sweep")
+    p.add_argument("--no-render", action="store_true", help="skip the render sweep")
     p.add_argument("--repeats", type=int, default=None, help="timed runs per point (best is kept)")
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--threads", type=int, default=None,
@@ -117,6 +144,10 @@ def settings_from_args(args: argparse.Namespace) -> TradeoffSettings:
         changes["faces"] = ()
     if getattr(args, "no_model", False):
         changes["models"] = ()
+    if getattr(args, "no_speedup", False):
+        changes["speedup_layers"] = ()
+    if getattr(args, "no_render", False):
+        changes["scenes"] = ()
     st = TradeoffSettings(**{**asdict(base), **changes})
     check_settings(st)
     return st
@@ -160,6 +191,12 @@ def check_settings(st: TradeoffSettings) -> None:
         if st.model_size % patch:
             raise DistillError(f"--model-size {st.model_size}: config {m!r} needs a multiple of its patch size "
                                f"{patch}; pass e.g. --model-size {max(patch, st.model_size // patch * patch)}")
+    if st.speedup_layers:
+        from .speedup import check
+
+        positive("speedup_repeats", [st.speedup_repeats])
+        check("tiny", list(st.speedup_layers), st.speedup_frames, st.speedup_size, st.speedup_scenes,
+              flag="--speedup-")
 
 
 def command_for(st: TradeoffSettings) -> str:
@@ -178,6 +215,10 @@ def command_for(st: TradeoffSettings) -> str:
         parts.append("--no-bake")
     if not st.models:
         parts.append("--no-model")
+    if not st.speedup_layers:
+        parts.append("--no-speedup")
+    if not st.scenes:
+        parts.append("--no-render")
     return " ".join(parts)
 
 
@@ -221,7 +262,8 @@ def _best_time(fn, repeats: int, budget_s: float = 0.25, max_runs: int = 10):
 
 def _row(**kw) -> dict:
     row = dict.fromkeys(COLUMNS, "")
-    row.update(psnr=math.nan, ssim=math.nan, pareto_psnr=False, pareto_ssim=False)
+    row.update(psnr=math.nan, ssim=math.nan, pareto_psnr=False, pareto_ssim=False, auc5=math.nan, auc30=math.nan,
+               absrel=math.nan, chamfer_rel=math.nan, pareto_auc30=False, pareto_absrel=False)
     row.update(kw)
     return row
 
@@ -360,15 +402,36 @@ def sweep_model(st: TradeoffSettings, bar=None) -> list[dict]:
     return rows
 
 
+def sweep_speedup(st: TradeoffSettings, bar=None) -> list[dict]:
+    """`distill bench speedup`'s sweep (shipped tiny weights, procedural scenes) as tradeoff rows: time per forward
+    (best of `speedup_repeats`, mean over the scenes) against the agreement with the exact model (k = 0)."""
+    from .speedup import check, sweep
+
+    layers, size = check("tiny", list(st.speedup_layers), st.speedup_frames, st.speedup_size, st.speedup_scenes,
+                         flag="--speedup-")
+    rows = []
+    for r in sweep("tiny", layers, st.speedup_frames, size, st.speedup_scenes, st.speedup_repeats, "cpu", st.seed):
+        k = r["layers"]
+        rows.append(_row(axis="speedup", scene="procedural", setting=f"k={k}", renderer="model", model="tiny",
+                         size=size, time_s=r["seconds"] / st.speedup_scenes, layers=k, frames=r["frames"],
+                         auc5=r["auc5"], auc30=r["auc30"], absrel=r["absrel"], chamfer_rel=r["chamfer_rel"],
+                         note=("exact model" if k == 0 else f"first {k} global blocks within frames")
+                         + f", {st.speedup_scenes} scene(s) x {r['frames']} frames, {r['speedup']:.2f}x"))
+        if bar is not None:
+            bar.update(1)
+    return rows
+
+
 def mark_pareto(rows: list[dict]) -> None:
-    """Set pareto_psnr / pareto_ssim within each (axis, scene, size) group."""
+    """Set pareto_<metric> for the axis's two METRICS within each (axis, scene, size) group."""
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
         groups.setdefault((r["axis"], r["scene"], r["size"]), []).append(r)
-    for group in groups.values():
+    for (axis, _, _), group in groups.items():
         t = [r["time_s"] for r in group]
-        for metric in ("psnr", "ssim"):
-            for r, on in zip(group, pareto_mask(t, [r[metric] for r in group])):
+        for metric, higher in METRICS.get(axis, METRICS["render"]):
+            sign = 1.0 if higher else -1.0
+            for r, on in zip(group, pareto_mask(t, [sign * r[metric] for r in group])):
                 r[f"pareto_{metric}"] = on
 
 
@@ -377,7 +440,8 @@ def sweep(st: TradeoffSettings, progress: bool = True) -> tuple[list[dict], list
     from tqdm import tqdm
 
     per_size = 1 + len(render_points(st)) + int(st.plan)
-    total = len(st.scenes) * len(st.sizes) * per_size + len(st.faces) * len(st.textures) + len(st.models)
+    total = (len(st.scenes) * len(st.sizes) * per_size + len(st.faces) * len(st.textures) + len(st.models)
+             + len(dict.fromkeys((0, *st.speedup_layers))) * bool(st.speedup_layers))
     rows, refs = [], []
     threads = torch.get_num_threads()
     if st.threads:
@@ -391,6 +455,8 @@ def sweep(st: TradeoffSettings, progress: bool = True) -> tuple[list[dict], list
                 rows += sweep_bake(st, bar)
             if st.models:
                 rows += sweep_model(st, bar)
+            if st.speedup_layers:
+                rows += sweep_speedup(st, bar)
     finally:
         torch.set_num_threads(threads)
     mark_pareto(rows)
@@ -425,13 +491,32 @@ def markdown(rows: list[dict], refs: list[dict], st: TradeoffSettings) -> str:
                      "decimate + atlas + bake")
     if any(r["axis"] == "model" for r in rows):
         lines.append("- model rows: VGGTNVS forward per generated view, random weights (time only)")
-    lines += ["", "| axis | scene | size | setting | time s | PSNR dB | SSIM | front (PSNR/SSIM) |",
-              "|---|---|---|---|---|---|---|---|"]
-    for r in rows:
+    images = [r for r in rows if r["axis"] != "speedup"]
+    if images:
+        lines += ["", "| axis | scene | size | setting | time s | PSNR dB | SSIM | front (PSNR/SSIM) |",
+                  "|---|---|---|---|---|---|---|---|"]
+    for r in images:
         front = "/".join("yes" if r[f"pareto_{m}"] else "-" for m in ("psnr", "ssim"))
         setting = f"**{r['setting']}**" if r["pareto_psnr"] else r["setting"]
         lines.append(f"| {r['axis']} | {r['scene']} | {r['size']} | {setting} | {_fmt(r['time_s'], 3)} | "
                      f"{_fmt(r['psnr'])} | {_fmt(r['ssim'], 4)} | {front} |")
+    speedup = [r for r in rows if r["axis"] == "speedup"]
+    if speedup:
+        lines += ["", "## Model speed-up: early global layers as frame attention", "",
+                  "`global_frame_layers` = k: the first k global blocks of the shipped tiny weights attend within "
+                  "frames (`distill bench speedup`'s sweep, procedural scenes). Time: one forward, best of the "
+                  "timed runs, mean over the scenes. Accuracy against the exact model (k = 0) on the same inputs: "
+                  "camera AUC@5 / AUC@30 of the relative poses (higher is better; 100 = the exact cameras), depth "
+                  "AbsRel (frame-median scaling) and point Chamfer over the scene's extent (lower is better; 0 = "
+                  "exact). **bold**: on the Pareto front of time against AUC@30.", "",
+                  "| k | frames | size | time s | speedup | AUC@5 | AUC@30 | AbsRel | Chamfer/ext | "
+                  "front (AUC@30/AbsRel) |", "|---|---|---|---|---|---|---|---|---|---|"]
+        for r in speedup:
+            front = "/".join("yes" if r[f"pareto_{m}"] else "-" for m in ("auc30", "absrel"))
+            k = f"**{r['layers']}**" if r["pareto_auc30"] else str(r["layers"])
+            lines.append(f"| {k} | {r['frames']} | {r['size']} | {_fmt(r['time_s'], 3)} | "
+                         f"{_fmt(speedup[0]['time_s'] / r['time_s'])} | {_fmt(r['auc5'], 1)} | "
+                         f"{_fmt(r['auc30'], 1)} | {_fmt(r['absrel'], 4)} | {_fmt(r['chamfer_rel'], 4)} | {front} |")
     return "\n".join(lines) + "\n"
 
 
@@ -452,16 +537,17 @@ def read_csv(path: str | os.PathLike) -> list[dict]:
     rows = []
     with open(p, newline="") as f:
         reader = csv.DictReader(f)
-        missing = set(COLUMNS) - set(reader.fieldnames or ())
+        missing = set(COLUMNS) - set(SPEEDUP_COLUMNS) - set(reader.fieldnames or ())
         if missing:
             raise DistillError(f"{p}: not a tradeoff CSV (missing columns {sorted(missing)}); write it with "
                                "`distill bench tradeoff`")
         for r in reader:
-            for k in ("time_s", "psnr", "ssim"):
+            r = {**dict.fromkeys(SPEEDUP_COLUMNS, ""), **r}
+            for k in ("time_s", "psnr", "ssim", "auc5", "auc30", "absrel", "chamfer_rel"):
                 r[k] = float(r[k]) if r[k] not in ("", "nan") else math.nan
-            for k in ("pareto_psnr", "pareto_ssim"):
+            for k in ("pareto_psnr", "pareto_ssim", "pareto_auc30", "pareto_absrel"):
                 r[k] = r[k] == "True"
-            for k in ("supersample", "spp", "max_depth", "size", "faces", "texture"):
+            for k in ("supersample", "spp", "max_depth", "size", "faces", "texture", "layers", "frames"):
                 r[k] = int(r[k]) if r[k] not in ("",) else ""
             rows.append(r)
     return rows
@@ -479,7 +565,8 @@ def _family(r: dict) -> str:
 
 def plot(rows: list[dict], path: str | os.PathLike | None = None):
     """The Pareto figure: time (log) against PSNR (top) and SSIM (bottom) per render scene and for the bake
-    sweep, fronts drawn as steps; model forward times as bars. Saved to `path` (PNG) when given."""
+    sweep, against camera AUC@30 (top) and depth AbsRel (bottom) for the model's speed-up, fronts drawn as
+    steps; model forward times as bars. Saved to `path` (PNG) when given."""
     import matplotlib
     if path is not None:
         matplotlib.use("Agg")
@@ -488,6 +575,7 @@ def plot(rows: list[dict], path: str | os.PathLike | None = None):
     scenes = list(dict.fromkeys(r["scene"] for r in rows if r["axis"] == "render"))
     panels = [("render", s) for s in scenes] + ([("bake", "sphere")] if any(r["axis"] == "bake" for r in rows)
                                                   else [])
+    panels += [("speedup", "procedural")] if any(r["axis"] == "speedup" for r in rows) else []
     models = [r for r in rows if r["axis"] == "model"]
     ncol = len(panels) + bool(models)
     if ncol == 0:
@@ -501,6 +589,9 @@ def plot(rows: list[dict], path: str | os.PathLike | None = None):
         if axis == "render":
             keys = list(dict.fromkeys(_family(r) for r in group))
             key_of, mark_of = _family, (lambda r: markers[sizes.index(r["size"]) % len(markers)])
+        elif axis == "speedup":
+            keys = [f"{f} frames" for f in sorted({r["frames"] for r in group})]
+            key_of, mark_of = (lambda r: f"{r['frames']} frames"), (lambda r: markers[sizes.index(r["size"]) % 8])
         else:
             keys = [f"faces={f}" for f in sorted({r["faces"] for r in group})]
             texs = sorted({r["texture"] for r in group})
@@ -510,7 +601,7 @@ def plot(rows: list[dict], path: str | os.PathLike | None = None):
 
         def cmap(i):
             return palette[i % len(palette)]
-        for row_i, metric in enumerate(("psnr", "ssim")):
+        for row_i, (metric, higher) in enumerate(METRICS[axis]):
             ax = fig.add_subplot(gs[row_i, c])
             for r in group:
                 if not math.isfinite(r[metric]):
@@ -518,17 +609,29 @@ def plot(rows: list[dict], path: str | os.PathLike | None = None):
                 ax.scatter(r["time_s"], r[metric], color=cmap(keys.index(key_of(r))), marker=mark_of(r),
                            s=60 if r[f"pareto_{metric}"] else 28, edgecolors="k" if r[f"pareto_{metric}"] else "none",
                            linewidths=1.2, zorder=3)
+                if axis == "speedup":
+                    ax.annotate(f"k={r['layers']}", (r["time_s"], r[metric]), xytext=(4, 4),
+                                textcoords="offset points", fontsize=7)
             for size in sizes:
                 front = sorted((r["time_s"], r[metric]) for r in group if r["size"] == size and r[f"pareto_{metric}"])
                 if front:
                     ax.step(*zip(*front), where="post", color="k", lw=1.0, alpha=0.6, zorder=2)
             ax.set_xscale("log")
             ax.grid(True, which="both", alpha=0.3)
-            ax.set_xlabel("time per frame (s)" if axis == "render" else "decimate + atlas + bake (s)")
-            ax.set_ylabel("PSNR (dB)" if metric == "psnr" else "SSIM")
-            title = f"render: {scene}" if axis == "render" else "bake: faces x texture (held-out views)"
-            ax.set_title(title, fontsize=10)
-            if row_i == 0:
+            ax.set_xlabel({"render": "time per frame (s)", "bake": "decimate + atlas + bake (s)",
+                           "speedup": "time per forward (s)"}[axis])
+            ax.set_ylabel({"psnr": "PSNR (dB)", "ssim": "SSIM",
+                           "auc30": "camera AUC@30 vs exact (higher is better)",
+                           "absrel": "depth AbsRel vs exact (lower is better)"}[metric])
+            ax.set_title({"render": f"render: {scene}", "bake": "bake: faces x texture (held-out views)",
+                          "speedup": "model speed-up: first k global blocks\nwithin frames (tiny weights)"}[axis],
+                         fontsize=10)
+            if row_i == 0 and axis == "speedup":
+                handles = [plt.Line2D([], [], ls="", marker=markers[i % 8], color="gray", mfc="none",
+                                      label=f"{s} px") for i, s in enumerate(sizes)]
+                handles += [plt.Line2D([], [], ls="", marker="o", color=cmap(i), label=k) for i, k in enumerate(keys)]
+                ax.legend(handles=handles, fontsize=7, loc="best", framealpha=0.7)
+            elif row_i == 0:
                 handles = [plt.Line2D([], [], ls="", marker="o", color=cmap(i), label=k)
                            for i, k in enumerate(keys)]
                 if axis == "render":

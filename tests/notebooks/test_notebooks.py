@@ -13,10 +13,10 @@ pytest.importorskip("ipykernel")
 ROOT = Path(__file__).resolve().parents[2]
 NOTEBOOKS = ROOT / "notebooks"
 KERNEL = "vggt-distill-tests"
-# a sweep of a few seconds: one scene at 24 px, two spp, no planner, one face budget, one model config
+# a sweep of a few seconds: one scene at 24 px, two spp, no planner, one face budget, one model config, two k
 TINY_SWEEP = ("--scenes occluders --sizes 24 --spp 4 32 --depths 3 --supersample 1 --ref-spp 128 --no-plan "
               "--faces 300 --textures 32 64 --bake-size 32 --bake-views 4 --models tiny --model-size 28 "
-              "--model-frames 2 --repeats 1")
+              "--model-frames 2 --speedup-layers 0 4 --speedup-frames 2 --speedup-size 28 --repeats 1")
 
 
 @pytest.fixture(scope="module")
