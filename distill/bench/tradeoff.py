@@ -564,7 +564,7 @@ def _family(r: dict) -> str:
 
 
 def plot(rows: list[dict], path: str | os.PathLike | None = None):
-    """The Pareto figure: time (log) against PSNR (top) and SSIM (bottom) per render scene and for the bake
+    """The Pareto figure: time (log; linear for the speed-up) against PSNR (top) and SSIM (bottom) per render scene and for the bake
     sweep, against camera AUC@30 (top) and depth AbsRel (bottom) for the model's speed-up, fronts drawn as
     steps; model forward times as bars. Saved to `path` (PNG) when given."""
     import matplotlib
@@ -616,7 +616,7 @@ def plot(rows: list[dict], path: str | os.PathLike | None = None):
                 front = sorted((r["time_s"], r[metric]) for r in group if r["size"] == size and r[f"pareto_{metric}"])
                 if front:
                     ax.step(*zip(*front), where="post", color="k", lw=1.0, alpha=0.6, zorder=2)
-            ax.set_xscale("log")
+            ax.set_xscale("linear" if axis == "speedup" else "log")  # k moves time by tens of percent, not decades
             ax.grid(True, which="both", alpha=0.3)
             ax.set_xlabel({"render": "time per frame (s)", "bake": "decimate + atlas + bake (s)",
                            "speedup": "time per forward (s)"}[axis])
