@@ -20,6 +20,8 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from distill.errors import DistillError
+
 MESHES = ("sphere", "torus", "blob")
 INTEGRATORS = ("direct_projective", "prb_projective")
 PARAMS = ("translation", "rotation", "displacement")
@@ -82,7 +84,7 @@ def mesh_geometry(name: str):
         bump = 1.0 + 0.15 * torch.sin(3.0 * v[:, 0]) * torch.cos(2.0 * v[:, 1]) + 0.1 * v[:, 2]
         colours = 0.25 + 0.5 * (v / 0.75 * 0.5 + 0.5)
         return v * bump[:, None], f, None, colours.clamp(0, 1)
-    raise ValueError(f"mesh: unknown {name!r}; use one of {MESHES}")
+    raise DistillError(f"mesh: unknown {name!r}; use one of {MESHES}")
 
 
 def _texture(n: int = 16) -> torch.Tensor:
@@ -132,7 +134,7 @@ def deformation(param: str, v0: torch.Tensor, faces: torch.Tensor):
         fields = torch.stack([torch.sin(3 * x[:, 0] + 1), torch.cos(2 * x[:, 1]) * x[:, 2] * 2,
                               1 + 0 * x[:, 0]], 1)                        # [V, 3] smooth
         return (lambda p: v0 + normals * (fields @ p)[:, None]), 0.02 * extent
-    raise ValueError(f"param: unknown {param!r}; use one of {PARAMS}")
+    raise DistillError(f"param: unknown {param!r}; use one of {PARAMS}")
 
 
 def scene_fn(mesh: str, integrator: str, param: str):

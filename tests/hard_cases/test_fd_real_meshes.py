@@ -23,3 +23,12 @@ def test_geometry_gradient_matches_finite_differences(mesh, integrator, param):
     assert r.fd_agree <= 0.5 * fd.THRESHOLD["geometry"], f"FD steps disagree ({r.fd_agree:.3f}): no reference"
     assert r.rel <= fd.THRESHOLD["geometry"], fd.format_row(r)
     assert r.cos >= fd.THRESHOLD["cosine"], fd.format_row(r)
+
+
+def test_unknown_mesh_or_parameter_is_a_named_error():
+    from distill.errors import DistillError
+    with pytest.raises(DistillError, match="mesh: unknown 'cube'"):
+        fd.mesh_geometry("cube")
+    v, f, _, _ = fd.mesh_geometry("sphere")
+    with pytest.raises(DistillError, match="param: unknown 'scale'"):
+        fd.deformation("scale", v, f)
