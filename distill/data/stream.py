@@ -144,12 +144,15 @@ class SceneStream(IterableDataset):
             self, batch_size=None, num_workers=workers,
             worker_init_fn=functools.partial(_seed_worker, self.seed, self.rank),
             generator=torch.Generator().manual_seed(_mix(self.seed, self.rank, self.position))))
+        error = None
         for position, scene in items:
             if isinstance(scene, DistillError):
+                error = scene
                 break
             yield position, scene
         del items  # the workers stop now, not when the error's traceback is let go
-        raise scene
+        if error is not None:
+            raise error
 
     def state_dict(self) -> dict:
         return {"position": self.position}
