@@ -170,5 +170,11 @@ if __name__ == "__main__":  # the worker of the test above, under torchrun
     dist.init_process_group("gloo")
     loss, norm, gathered = _objective_under_cpu_autocast(Path(sys.argv[1]), dist.get_rank())
     if dist.get_rank() == 0:
-        print(json.dumps({"loss": loss, "grad_norm": norm, "gathered": gathered}))
+        print(json.dumps({"loss": loss, "grad_norm": norm, "gathered": gathered}), flush=True)
+    # every rank past its last collective before either tears gloo down, then leave without interpreter
+    # finalisation: a gloo worker thread still holding a tensor when Python's objects are torn down aborts the
+    # process ("terminate called without an active exception"), seen once in ~100 CI runs on a loaded machine
+    dist.barrier()
     dist.destroy_process_group()
+    sys.stderr.flush()
+    os._exit(0)
