@@ -20,6 +20,8 @@ anywhere (no two viewing directions closer than 10 degrees), a horizontal fov in
 of the objects' centre; cameras stay upright (z up) and the views are written in random order.
 --azimuth-span DEG keeps a scene's azimuths in one arc of DEG degrees (a random start per scene): narrower
 baselines whose views overlap more (a curriculum for pose).
+--ground-texture noise replaces the one periodic checkerboard ground of every scene with aperiodic noise drawn
+per scene (objects, lights and cameras unchanged for a seed): a ground that tells views apart.
 --min-views N draws each scene's number of views uniformly in [N, --views] (default: always --views).
 --sizes HxW ... gives each scene one of these image sizes (seeded); training batches scenes of one size.
 The rig and its parameters are recorded in transforms.json ("vggt_distill" -> "rig").
@@ -64,6 +66,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="full: path tracing with every effect, whatever the scene needs")
     p.add_argument("--noise-target", type=float, default=0.02, help="per-pixel noise std the planner aims for")
     p.add_argument("--spp", type=int, default=64, help="samples per pixel with --renderer mitsuba")
+    p.add_argument("--ground-texture", choices=("checker", "noise"), default="checker",
+                   help="procedural scenes' ground: checker (default; periodic, one for all scenes) or noise "
+                        "(aperiodic, drawn per scene: the ground itself tells views' azimuths apart)")
     p.add_argument("--glossy", action="store_true", help="one glossy metal object per scene")
     p.add_argument("--glass", action="store_true", help="one glass object per scene")
     p.add_argument("--mesh", type=Path, default=None, metavar="FILE",
@@ -105,8 +110,8 @@ def run(args: argparse.Namespace) -> int:
             raise DistillError(f"--sizes: {' '.join(args.sizes)} is not a list of HxW sizes; e.g. 126x126 112x168")
     if args.mesh is None and (args.no_ground or args.mesh_units is not None):
         raise DistillError("--mesh-units and --no-ground apply to --mesh; add --mesh FILE or drop them")
-    if args.mesh is not None and (args.glossy or args.glass):
-        raise DistillError("--glossy / --glass apply to procedural scenes; drop them with --mesh")
+    if args.mesh is not None and (args.glossy or args.glass or args.ground_texture != "checker"):
+        raise DistillError("--glossy / --glass / --ground-texture apply to procedural scenes; drop them with --mesh")
     if min(min(t) for t in sizes) < 8:
         raise DistillError(f"--size / --sizes: {sizes} has a size under 8 pixels; use at least 8 x 8")
     from renderers import GLRenderer, MitsubaRenderer
@@ -139,7 +144,7 @@ def _render(args, sizes, min_views, elevation, fov, span, fixed, user_mesh) -> i
             skipped += 1
             continue
         if user_mesh is None:
-            proc = make_scene(seed, glossy=args.glossy, glass=args.glass)
+            proc = make_scene(seed, glossy=args.glossy, glass=args.glass, ground_texture=args.ground_texture)
         else:
             proc = mesh_scene(user_mesh, seed, ground=not args.no_ground)
         H, W = sizes[0] if len(sizes) == 1 else sizes[int(torch.randint(
@@ -166,6 +171,8 @@ def _render(args, sizes, min_views, elevation, fov, span, fixed, user_mesh) -> i
         write_scene_dataset(out, res.rgb, cams, res.depth, res.mask,
                             meta={"seed": seed, "shapes": proc.shapes, "renderer": how,
                                   "world": "z-up, metres", "rig": rig,
+                                  **({} if args.ground_texture == "checker" or user_mesh is not None
+                                     else {"ground_texture": args.ground_texture}),
                                   **({} if args.mesh is None else {"mesh": {
                                       "file": str(args.mesh), "up": args.mesh_up, "units": args.mesh_units,
                                       "ground": not args.no_ground}})}, overwrite=True)

@@ -149,6 +149,24 @@ class ProceduralScene:
                                      width=width, height=height)
 
 
+GROUND_SEED_OFFSET = 3_000_017  # make_scene(ground_texture="noise")'s ground draws apart from the scene's own
+
+
+def ground_noise(seed: int, size: int = 256) -> torch.Tensor:
+    """The aperiodic ground of make_scene(seed, ground_texture="noise"): 5-octave value noise (features from
+    about 0.75 m down to a few cm on the 6 m ground), histogram-equalised (a sum of octaves bunches around
+    its mean; ranks spread it evenly, for contrast at every scale), between a dark and a light colour of
+    random hue."""
+    g = torch.Generator().manual_seed(int(seed) + GROUND_SEED_OFFSET)
+    light = torch.rand(3, generator=g) * 0.3 + 0.6
+    dark = torch.rand(3, generator=g) * 0.25 + 0.1
+    n = textures.noise(size, g, octaves=5, base_cells=8, palette=((0.0,) * 3, (1.0,) * 3))[..., 0]
+    rank = torch.empty(n.numel())
+    rank[n.flatten().argsort()] = torch.linspace(0.0, 1.0, n.numel())
+    t = rank.view(size, size, 1)
+    return (dark * (1 - t) + light * t).float()
+
+
 RIG_SEED_OFFSET = 1_000_003  # rig_generator(seed) draws independently of make_scene(seed)'s own generator
 
 
@@ -213,14 +231,21 @@ def draw_lights(g: torch.Generator, lights: str = "mixed", scale: float = 1.0) -
 def make_scene(seed: int, *, num_objects: int | None = None, texture_size: int = 256,
                materials: Literal["diffuse", "mixed"] = "diffuse", glossy: bool = False, glass: bool = False,
                lights: Literal["point", "area", "environment", "mixed"] = "mixed",
-               unlit: bool = False, ground: bool = True) -> ProceduralScene:
+               unlit: bool = False, ground: bool = True,
+               ground_texture: Literal["checker", "noise"] = "checker") -> ProceduralScene:
     """A seeded scene: `num_objects` (default 2-4) shapes on a ground plane, procedural textures.
 
     glossy / glass turn one object into a rough conductor / rough dielectric; `unlit` gives every mesh
     Material.unlit() (the colour as is, for exact backend comparisons). Same seed, same scene.
+    `ground_texture`: "checker" (default) is one fixed 12 x 12 checkerboard, periodic, so the ground alone
+    cannot tell two views' azimuths apart beyond a quarter turn and one square; "noise" is aperiodic
+    multi-octave noise in two contrasting colours, drawn from a generator of its own (seed +
+    GROUND_SEED_OFFSET), so the objects, lights and cameras are those of the checker scene of that seed.
     """
     if num_objects is not None and not 1 <= num_objects <= 12:
         raise DistillError(f"num_objects: expected 1 to 12, got {num_objects}")
+    if ground_texture not in ("checker", "noise"):
+        raise DistillError(f"ground_texture: {ground_texture!r} is not checker or noise")
     g = torch.Generator().manual_seed(int(seed))
     n = int(torch.randint(2, 5, (1,), generator=g)) if num_objects is None else num_objects
     meshes, shapes, placed = [], [], []
@@ -269,7 +294,8 @@ def make_scene(seed: int, *, num_objects: int | None = None, texture_size: int =
     radius = float((allv - center).norm(dim=-1).max())
     if ground:
         gv, gf, guv = prim.grid_plane((6.0, 6.0), (0.0, 0.0, 0.0), n=4)
-        gtex = textures.checker(texture_size, 12, (0.8, 0.78, 0.72), (0.35, 0.33, 0.3))
+        gtex = textures.checker(texture_size, 12, (0.8, 0.78, 0.72), (0.35, 0.33, 0.3)) \
+            if ground_texture == "checker" else ground_noise(seed, texture_size)
         meshes.append(Mesh(gv, gf, uv=guv, texture=gtex, material=Material.unlit() if unlit else Material.diffuse(),
                            name="ground"))
     light_list = [] if unlit else draw_lights(g, lights)

@@ -180,3 +180,45 @@ def test_render_dataset_azimuth_span_is_recorded(tmp_path):
     rig = json.loads((out / "scene_0007" / "transforms.json").read_text())["vggt_distill"]["rig"]
     assert rig["azimuth_span_deg"] == 45.0
     assert main(["render-dataset", "--azimuth-span", "45", "--scenes", "1", "--out", str(tmp_path / "x")]) == 2
+
+
+def _period_match(tex, shift):
+    """Mean absolute difference of a texture and itself moved by `shift` texels along both axes."""
+    return float((tex - torch.roll(tex, (shift, shift), dims=(0, 1))).abs().mean())
+
+
+def test_noise_ground_is_aperiodic_and_leaves_the_rest_of_the_scene_alone():
+    for seed in (0, 5):
+        checker = make_scene(seed, texture_size=96)
+        noisy = make_scene(seed, texture_size=96, ground_texture="noise")
+        assert [m.name for m in checker.scene.meshes] == [m.name for m in noisy.scene.meshes]
+        for a, b in zip(checker.scene.meshes, noisy.scene.meshes):
+            assert torch.equal(a.vertices, b.vertices)
+            if a.name != "ground":
+                assert torch.equal(a.texture, b.texture)
+        assert torch.equal(checker.center, noisy.center) and checker.shapes == noisy.shapes
+        g_check, g_noise = checker.scene.meshes[-1].texture, noisy.scene.meshes[-1].texture
+        # the checkerboard (12 cells over 96 texels) repeats every 2 cells (16 texels); the noise does not
+        assert _period_match(g_check, 16) == 0.0
+        assert _period_match(g_noise, 16) > 0.2 * float((g_noise - g_noise.mean((0, 1))).abs().mean())
+        assert float(g_noise.std()) > 0.1  # contrast the views can be matched by
+    a, b = (make_scene(s, texture_size=32, ground_texture="noise").scene.meshes[-1].texture for s in (0, 1))
+    assert not torch.equal(a, b)  # drawn per scene
+    assert torch.equal(a, make_scene(0, texture_size=32, ground_texture="noise").scene.meshes[-1].texture)
+    with pytest.raises(DistillError, match="ground_texture"):
+        make_scene(0, ground_texture="marble")
+
+
+def test_render_dataset_ground_texture(tmp_path, capsys):
+    out = tmp_path / "noise"
+    assert main(["render-dataset", "--rig", "varied", "--ground-texture", "noise", "--scenes", "1", "--views", "2",
+                 "--size", "28", "28", "--renderer", "gl", "--out", str(out), "--seed", "3"]) == 0
+    meta = json.loads((out / "scene_0003" / "transforms.json").read_text())["vggt_distill"]
+    assert meta["ground_texture"] == "noise"
+    plain = tmp_path / "checker"
+    assert main(["render-dataset", "--rig", "varied", "--scenes", "1", "--views", "2", "--size", "28", "28",
+                 "--renderer", "gl", "--out", str(plain), "--seed", "3"]) == 0
+    assert "ground_texture" not in json.loads((plain / "scene_0003" / "transforms.json").read_text())["vggt_distill"]
+    assert main(["render-dataset", "--mesh", str(tmp_path / "any.obj"), "--ground-texture", "noise",
+                 "--out", str(tmp_path / "m")]) == 2
+    assert "--ground-texture" in capsys.readouterr().err
