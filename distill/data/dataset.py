@@ -133,7 +133,9 @@ def load_dataset(path, background=(1.0, 1.0, 1.0), max_frames: int | None = None
 
     RGBA images are composited on `background`. Depth (the exact .npy of EXACT_DEPTH_KEY, else
     `depth_file_path` with the file's depth_unit_scale_factor: see _read_depth) and masks (`mask_path`) are read
-    when listed. Cameras as distill.data.transforms_json reads them (distortion other than zero is refused). The
+    when listed. Cameras as distill.data.transforms_json reads them (distortion other than zero is refused;
+    images at another size than the file's w and h, such as nerfstudio's images_2/, get fl_x, fl_y, cx and cy
+    scaled to them, another aspect ratio is refused). The
     whole file is validated before any image is read (each error names the frame and the key); files it names
     must lie inside the dataset's folder unless `allow_outside`.
     """

@@ -151,6 +151,21 @@ class Transforms:
                                    "(data.allow_outside=true) to trust it")
         return p
 
+    def _image_scale(self, i: int, read: bool, w: float, h: float) -> tuple[float, float]:
+        """(sx, sy): how much larger the image read is than the file's w and h, which fl_x, fl_y, cx and cy are
+        in pixels of (nerfstudio's images_2/, a resized copy); (1, 1) without them. A size of another aspect
+        ratio (beyond a pixel's rounding) is refused: the intrinsics cannot be carried over."""
+        fw, fh = self.get(i, "w"), self.get(i, "h")
+        if not read or fw is None or fh is None or (float(fw), float(fh)) == (float(w), float(h)):
+            return 1.0, 1.0
+        sx, sy = w / float(fw), h / float(fh)
+        # rounding a downscaled size moves it by under a pixel: w = round(fw * s) and h = round(fh * s), one s
+        if abs(w - float(fw) * sy) > 1.0 and abs(h - float(fh) * sx) > 1.0:
+            raise DistillError(f"{self.path}: {self.where[i]} says its image is {float(fw):g}x{float(fh):g} "
+                               f"(w, h) but the image is {w:g}x{h:g}, another aspect ratio, so fl_x/fl_y/cx/cy "
+                               "cannot be scaled to it; give the images at the size the file says, or fix w and h")
+        return sx, sy
+
     def intrinsics(self, sizes: Sequence[tuple[int, int]] | None = None) -> tuple[torch.Tensor,
                                                                                    list[tuple[int, int]]]:
         """K [N, 3, 3] float64 in OpenCV (pixel centres at integers) and the image sizes [(height, width)] they
@@ -167,7 +182,10 @@ class Transforms:
             if self.get(i, "fl_x") is not None:
                 fx = float(self.get(i, "fl_x"))
                 fy = float(self.get(i, "fl_y", fx))
-                cx, cy = float(self.get(i, "cx", w / 2)), float(self.get(i, "cy", h / 2))
+                sx, sy = self._image_scale(i, sizes is not None, w, h)
+                fx, fy = fx * sx, fy * sy
+                cx = float(self.get(i, "cx")) * sx if self.get(i, "cx") is not None else w / 2
+                cy = float(self.get(i, "cy")) * sy if self.get(i, "cy") is not None else h / 2
             else:  # Blender synthetic: square pixels, centred principal point
                 fx = fy = camera_angle_to_focal(float(self.get(i, "camera_angle_x")), w)
                 cx, cy = w / 2, h / 2

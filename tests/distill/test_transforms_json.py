@@ -126,3 +126,25 @@ def test_rotations_are_orthonormalised_and_non_rotations_refused(tmp_path):
         mirrored["frames"][1]["transform_matrix"])).tolist()
     with pytest.raises(DistillError, match=r"frame 1 \(b.png\) transform_matrix rotation is a reflection"):
         read_transforms(_write(tmp_path / "transforms.json", mirrored))
+
+
+def test_images_at_another_size_than_w_h_get_their_intrinsics_scaled(tmp_path):
+    """nerfstudio's images_2/: fl_x, fl_y, cx, cy are in pixels of the file's w x h; an image at half that
+    size has half of each (in pixel-edge units, then the -0.5 of pixel centres), an image of another aspect
+    ratio is refused naming the frame."""
+    doc = {"fl_x": 100.0, "fl_y": 110.0, "cx": 64.0, "cy": 40.0, "w": 128, "h": 81,
+           "frames": [{"file_path": "a", "transform_matrix": np.eye(4).tolist()}]}
+    t = read_transforms(_write(tmp_path / "transforms.json", doc))
+    K_file, _ = t.intrinsics()
+    K_half, _ = t.intrinsics([(41, 64)])  # 81 / 2 rounded up
+    assert (K_file[0, 0, 0], K_file[0, 0, 2]) == (100.0, 63.5)
+    assert K_half[0, 0, 0] == pytest.approx(50.0) and K_half[0, 1, 1] == pytest.approx(110.0 * 41 / 81)
+    assert K_half[0, 0, 2] == pytest.approx(32.0 - 0.5) and K_half[0, 1, 2] == pytest.approx(40.0 * 41 / 81 - 0.5)
+    torch.testing.assert_close(t.intrinsics([(81, 128)])[0], K_file)  # the file's size: as is
+    with pytest.raises(DistillError, match=r"frame 0.*128x81.*64x64.*aspect ratio"):
+        t.intrinsics([(64, 64)])
+    # the loader reads the image's size: a half-size PNG gets the half-size K
+    Image.fromarray(np.zeros((41, 64, 3), np.uint8)).save(tmp_path / "a.png")
+    doc["frames"][0]["file_path"] = "a.png"
+    _write(tmp_path / "transforms.json", doc)
+    torch.testing.assert_close(load_dataset(tmp_path).cameras.K[0].double(), K_half[0], atol=1e-5, rtol=0)
