@@ -17,8 +17,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import os
-import tempfile
 import time
 
 from distill.errors import DistillError
@@ -154,14 +152,17 @@ def sweep(config: str, layers: list[int], frames: int, size: int, scenes: int, r
 
 
 def _write_csv(path: str, rows: list[dict]) -> None:
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".speedup.", suffix=".csv")
-    with os.fdopen(fd, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=COLUMNS)
-        writer.writeheader()
-        writer.writerows({k: r[k] for k in COLUMNS} for r in rows)
-    os.replace(tmp, path)
+    """The table as CSV at `path`, atomically (distill.fsio: a temporary file renamed into place, the umask's
+    mode, nothing left behind on failure)."""
+    import io
+
+    from ..fsio import atomic_text
+
+    buf = io.StringIO(newline="")
+    writer = csv.DictWriter(buf, fieldnames=COLUMNS)
+    writer.writeheader()
+    writer.writerows({k: r[k] for k in COLUMNS} for r in rows)
+    atomic_text(path, buf.getvalue())
 
 
 def check(config: str, layers: list[int] | None, frames: int, size: int | None, scenes: int,

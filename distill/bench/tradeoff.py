@@ -28,7 +28,6 @@ import csv
 import io
 import math
 import os
-import tempfile
 import time
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -656,18 +655,14 @@ def plot(rows: list[dict], path: str | os.PathLike | None = None):
 
 
 def _atomic_write(path: Path, write) -> None:
-    """write(file object opened in binary mode) into a temporary file next to `path`, then rename it into place."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
+    """write(file object opened in binary mode), atomically at `path` (distill.fsio.atomic_write)."""
+    from ..fsio import atomic_write
+
+    def to(tmp: Path) -> None:
+        with open(tmp, "wb") as f:
             write(f)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 would outlive the rename
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+
+    atomic_write(path, to)
 
 
 def write_outputs(rows: list[dict], refs: list[dict], st: TradeoffSettings, out: str | os.PathLike,
