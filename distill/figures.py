@@ -63,13 +63,18 @@ def colorbar_png(lo: float, hi: float, cmap: str, label: str, width_px: int = 24
     return _png(fig)
 
 
+PSNR_PLOT_WIDE = (8.0, 3.0)     # inches at 100 dpi: 800 x 300 px, shown at its size on wide screens
+PSNR_PLOT_NARROW = (4.0, 3.2)   # 400 x 320 px for phones (390 px): the wide one scaled down there has 5 px text
+
+
 def psnr_plot_png(n_views: int, series: Sequence[tuple[str, Sequence[int], Sequence[float], str]],
-                  title: str = "") -> bytes:
+                  title: str = "", size: tuple[float, float] = PSNR_PLOT_WIDE) -> bytes:
     """PSNR (dB) against the index of the novel camera along the path: series of (label, indices, values, style),
-    style "line" (every view) or "points" (the few views with truth). Non-finite values are left out."""
+    style "line" (every view) or "points" (the few views with truth). Non-finite values are left out. `size`:
+    (width, height) in inches at 100 dpi (PSNR_PLOT_NARROW for narrow screens; the legend goes to one column)."""
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(8.0, 3.0), dpi=100, layout="constrained")
+    fig = Figure(figsize=size, dpi=100, layout="constrained")
     ax = fig.add_subplot()
     markers = iter("osD^v")
     drawn = 0
@@ -92,5 +97,5 @@ def psnr_plot_png(n_views: int, series: Sequence[tuple[str, Sequence[int], Seque
     if title:
         ax.set_title(title, fontsize=9)
     if drawn:
-        fig.legend(fontsize=8, loc="outside lower center", ncols=2, frameon=False)
+        fig.legend(fontsize=8, loc="outside lower center", ncols=2 if size[0] >= 6 else 1, frameon=False)
     return _png(fig)

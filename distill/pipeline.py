@@ -16,8 +16,8 @@ import torch
 
 from .data.images import read_photo
 from .errors import DistillError
-from .figures import (DEPTH_CMAP, ERROR_CMAP, ERROR_MAX, colorbar_png, depth_range, error_map, psnr_plot_png,
-                      scalar_map)
+from .figures import (DEPTH_CMAP, ERROR_CMAP, ERROR_MAX, PSNR_PLOT_NARROW, colorbar_png, depth_range, error_map,
+                      psnr_plot_png, scalar_map)
 from .fsio import atomic_folder, regular_file
 from .metrics import psnr
 
@@ -617,7 +617,8 @@ def _psnr_plot(rep, n: int, rows, consistency) -> None:
     rep.heading("PSNR along the camera path", "PSNR (dB) per novel camera, by the index the strip and the rows "
                 "above use; against truth only where truth was rendered; self-consistency is agreement with the "
                 "geometry, not accuracy")
-    rep.plot(psnr_plot_png(n, series), "PSNR per novel camera along the path")
+    rep.plot(psnr_plot_png(n, series), "PSNR per novel camera along the path",
+             narrow=psnr_plot_png(n, series, size=PSNR_PLOT_NARROW))
 
 
 def reconstruct(out: Path, src, names: Sequence[str], path, progress: Progress, settings: OutputSettings, *,

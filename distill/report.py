@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Sequence
 
 THREE_VERSION = "0.170.0"
+NARROW_PX = 600  # screens up to this width get the narrow layout (and plots drawn for it)
 _THREE_FILES = {  # import-map specifier -> vendored file
     "three": "three.module.min.js",
     "three/addons/controls/OrbitControls.js": "OrbitControls.js",
@@ -95,11 +96,16 @@ class Report:
                         f'<figcaption>{esc(cap)}</figcaption></figure>')
         self.parts.append(f'<div class="{esc(cls)}">{"".join(figs)}</div>')
 
-    def plot(self, png: bytes, alt: str) -> None:
-        """A figure inlined as a data: URI (the page stays one file with the images next to it)."""
+    def plot(self, png: bytes, alt: str, narrow: bytes | None = None) -> None:
+        """A figure inlined as a data: URI (the page stays one file with the images next to it); `narrow`, a
+        variant drawn for screens up to NARROW_PX wide, is what those screens show instead (<picture>)."""
         data = base64.b64encode(png).decode()
-        self.parts.append(f'<figure class="plot"><img src="data:image/png;base64,{data}" alt="{esc(alt)}">'
-                          '</figure>')
+        img = f'<img src="data:image/png;base64,{data}" alt="{esc(alt)}">'
+        if narrow is not None:
+            small = base64.b64encode(narrow).decode()
+            img = (f'<picture><source media="(max-width: {NARROW_PX}px)" srcset="data:image/png;base64,{small}">'
+                   f'{img}</picture>')
+        self.parts.append(f'<figure class="plot">{img}</figure>')
 
     def preformatted(self, text: str) -> None:
         self.parts.append(f"<pre>{esc(text)}</pre>")
@@ -129,7 +135,7 @@ class Report:
                       f'<script id="view-data" type="application/json">{json.dumps(self.view)}</script>\n'
                       f'<script type="module">{_VIEWER_JS}</script>')
         return _PAGE.format(title=esc(self.title), subtitle=esc(self.subtitle), body=body, viewer=viewer,
-                            three=THREE_VERSION)
+                            three=THREE_VERSION, NARROW_PX=NARROW_PX)
 
     def write(self, path) -> Path:
         """Write the page (the caller owns atomicity: the demo and reconstruct write into a temporary folder)."""
@@ -146,7 +152,7 @@ _PAGE = """<!doctype html>
 *, *::before, *::after {{ box-sizing: border-box; }}
 body {{ font: 14px/1.45 system-ui, sans-serif; margin: 0 auto; max-width: 1100px; padding: 16px 24px; color: #222;
        overflow-wrap: anywhere; }}
-@media (max-width: 600px) {{ body {{ padding: 10px; }} }}
+@media (max-width: {NARROW_PX}px) {{ body {{ padding: 10px; }} }}
 h1 {{ font-size: 22px; margin: 4px 0; }} h2 {{ font-size: 17px; margin: 22px 0 6px; border-bottom: 1px solid #ddd; }}
 h3 {{ font-size: 14px; margin: 12px 0 4px; }}
 .subtitle {{ color: #555; margin: 0 0 8px; }} .note {{ color: #666; margin: 2px 0 8px; }}
@@ -162,7 +168,7 @@ h3 {{ font-size: 14px; margin: 12px 0 4px; }}
 .bars img {{ width: 240px; image-rendering: auto; outline: none; }}
 .strip img.bar {{ width: 100%; image-rendering: auto; outline: none; margin-top: 2px; }}
 .camera-row {{ margin-bottom: 10px; }} .camera-row figure {{ width: 170px; }} .camera-row img {{ width: 100%; }}
-@media (max-width: 600px) {{ .camera-row figure {{ width: calc(50% - 3px); }} }}
+@media (max-width: {NARROW_PX}px) {{ .camera-row figure {{ width: calc(50% - 3px); }} }}
 figcaption {{ font-size: 11px; color: #555; }}
 figure.plot {{ margin: 6px 0; }} figure.plot img {{ display: block; width: 100%; max-width: 800px; height: auto; }}
 .summary {{ display: flex; flex-wrap: wrap; gap: 8px; margin: 8px 0; }}

@@ -156,9 +156,10 @@ _LAYOUT_JS = """(() => {
   const rows = [...document.querySelectorAll('.camera-row')].map(r =>
       [...r.children].map(f => { const b = f.getBoundingClientRect(); return [b.left, b.top, b.width]; }));
   const imgs = [...document.images].map(i => [i.getAttribute('src').slice(0, 40), i.complete, i.naturalWidth]);
+  const plots = [...document.querySelectorAll('figure.plot img')].map(i => i.naturalWidth);
   const c = canvas ? canvas.getBoundingClientRect() : null;
   return {inner: window.innerWidth, scroll: de.scrollWidth, height: de.scrollHeight,
-          canvas: c ? [c.left, c.width, c.height] : null, rows, imgs};
+          canvas: c ? [c.left, c.width, c.height] : null, rows, imgs, plots};
 })()"""
 
 
@@ -292,7 +293,8 @@ def test_demo_report_headline_and_held_out_rows(demo):
         err = np.abs(shown - gt).mean(-1)
         heat = np.asarray(Image.open(out / want[-2]).convert("L"), np.float32)
         assert np.corrcoef(np.minimum(err, ERROR_MAX).ravel(), heat.ravel())[0, 1] > 0.9
-    assert page.count('<figure class="plot"><img src="data:image/png;base64,') == 1
+    assert page.count('<figure class="plot"><picture><source media="(max-width: 600px)" '
+                      'srcset="data:image/png;base64,') == 1
 
 
 def test_strip_shows_every_camera_with_truth():
@@ -328,6 +330,8 @@ def test_demo_report_fits_narrow_and_wide_screens(demo):
         assert len({round(top) for _, top, _ in row}) == 1 and [x for x, _, _ in row] == sorted(
             x for x, _, _ in row), row
     assert any(len({round(top) for _, top, _ in row}) > 1 for row in narrow["rows"])  # and they wrap when narrow
+    # the PSNR plot: drawn for the screen (800 px wide, or 400 px on a phone, not the wide one scaled to 5 px text)
+    assert wide["plots"] == [800] and narrow["plots"] == [400], (wide["plots"], narrow["plots"])
 
 
 def test_demo_refuses_existing_output(tmp_path):
