@@ -562,6 +562,19 @@ def _family(r: dict) -> str:
     return f"Mitsuba path d={r['max_depth']}"
 
 
+def _log_ticks(ax) -> None:
+    """The x axis of `ax` (log, its data plotted) labelled in plain numbers (0.2, 0.5, 1, 2) at 1, 2 and 5 per
+    decade when it spans under 1.5 decades, at the decades otherwise; minor ticks unlabelled. matplotlib's
+    default labels a sub-decade span's minor ticks in 10^x notation, and they run into each other."""
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
+
+    lo, hi = ax.get_xlim()
+    subs = (1.0, 2.0, 5.0) if lo > 0 and math.log10(hi / lo) < 1.5 else (1.0,)
+    ax.xaxis.set_major_locator(LogLocator(base=10, subs=subs))
+    ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+    ax.xaxis.set_minor_formatter(NullFormatter())
+
+
 def plot(rows: list[dict], path: str | os.PathLike | None = None):
     """The Pareto figure: time (log; linear for the speed-up) against PSNR (top) and SSIM (bottom) per render scene and for the bake
     sweep, against camera AUC@30 (top) and depth AbsRel (bottom) for the model's speed-up, fronts drawn as
@@ -616,6 +629,8 @@ def plot(rows: list[dict], path: str | os.PathLike | None = None):
                 if front:
                     ax.step(*zip(*front), where="post", color="k", lw=1.0, alpha=0.6, zorder=2)
             ax.set_xscale("linear" if axis == "speedup" else "log")  # k moves time by tens of percent, not decades
+            if axis != "speedup":
+                _log_ticks(ax)
             ax.grid(True, which="both", alpha=0.3)
             ax.set_xlabel({"render": "time per frame (s)", "bake": "decimate + atlas + bake (s)",
                            "speedup": "time per forward (s)"}[axis])

@@ -66,3 +66,35 @@ def test_bad_inputs_name_the_option_and_the_fix(tmp_path):
     (tmp_path / "x.csv").write_text("a,b\n1,2\n")
     with pytest.raises(DistillError, match="missing columns"):
         tradeoff.read_csv(tmp_path / "x.csv")
+
+
+def _overlaps(labels, renderer):
+    boxes = [t.get_window_extent(renderer) for t in labels if t.get_visible() and t.get_text()]
+    return [(a, b) for i, a in enumerate(boxes) for b in boxes[i + 1:] if a.overlaps(b)]
+
+
+def test_log_time_axes_label_without_overlap():
+    """A bake sweep within one decade of time (0.6-3 s, as the sphere's is) on a log axis: its tick labels
+    (major and minor) do not overlap, and there are at least two of them to read a value by."""
+    mk = tradeoff._row
+    rows = [mk(axis="bake", scene="sphere", setting=f"f{f} t{t}", faces=f, texture=t, size=64,
+               time_s=0.6 * (1.35 ** k), psnr=20.0 + k, ssim=0.8 + 0.01 * k)
+            for k, (f, t) in enumerate((f, t) for f in (500, 2000, 8000) for t in (128, 256, 512))]
+    # and a render scene over five decades (GL at a millisecond to Mitsuba at tens of seconds)
+    rows += [mk(axis="render", scene="s", setting=f"r{k}", renderer="mitsuba", integrator="path", supersample=1,
+                spp=2 ** k, max_depth=3, size=64, time_s=0.0011 * 3.1 ** k, psnr=20.0 + k, ssim=0.8 + 0.01 * k)
+             for k in range(10)]
+    tradeoff.mark_pareto(rows)
+    fig = tradeoff.plot(rows)
+    try:
+        fig.canvas.draw()
+        renderer = fig.canvas.get_renderer()
+        for ax in fig.axes:
+            labels = ax.get_xticklabels(minor=False) + ax.get_xticklabels(minor=True)
+            lo, hi = ax.get_xlim()
+            shown = [t for t in labels if t.get_visible() and t.get_text() and lo <= t.get_position()[0] <= hi]
+            assert not _overlaps(shown, renderer), [t.get_text() for t in shown]
+            assert len(shown) >= 2, [t.get_text() for t in shown]
+    finally:
+        import matplotlib.pyplot as plt
+        plt.close(fig)
