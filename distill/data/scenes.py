@@ -162,7 +162,7 @@ def ground_noise(seed: int, size: int = 256) -> torch.Tensor:
     dark = torch.rand(3, generator=g) * 0.25 + 0.1
     n = textures.noise(size, g, octaves=5, base_cells=8, palette=((0.0,) * 3, (1.0,) * 3))[..., 0]
     rank = torch.empty(n.numel())
-    rank[n.flatten().argsort()] = torch.linspace(0.0, 1.0, n.numel())
+    rank[n.flatten().argsort(stable=True)] = torch.linspace(0.0, 1.0, n.numel())
     t = rank.view(size, size, 1)
     return (dark * (1 - t) + light * t).float()
 
