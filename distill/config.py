@@ -131,6 +131,21 @@ class DistributedConfig:
 
 
 @dataclass
+class EvalConfig:
+    """Geometry on a held-out split while training (off when `data` is empty): at every checkpoint, or every
+    `every` steps, rank 0 scores the model as `distill eval-geometry` does (distill.geometry_eval: VGGT's pair
+    protocol, median-scaled depth) on the first `views` views of each scene of `data` (`max_scenes`, 0 = all),
+    appends a row to OUT/curve.jsonl (step, training minutes, metrics) and prints one line; the run's end prints
+    the curve as a table. The evaluation leaves the training's random state and numbers as they were, and these
+    settings may change on --resume."""
+
+    data: str = ""
+    every: int = 0                    # steps; 0 = at every checkpoint
+    views: int = 8
+    max_scenes: int = 0
+
+
+@dataclass
 class TrainConfig:
     """One training run. batch_size is the global batch: samples per step over all processes (it must divide
     by the number of processes). amp: bf16 autocast on CUDA; on the CPU everything runs in fp32."""
@@ -151,9 +166,14 @@ class TrainConfig:
     optim: OptimConfig = field(default_factory=OptimConfig)
     reprojection: ReprojectionConfig = field(default_factory=ReprojectionConfig)
     distributed: DistributedConfig = field(default_factory=DistributedConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
 
     def validate(self) -> "TrainConfig":
         problems = []
+        if self.eval.every < 0 or self.eval.views < 2 or self.eval.max_scenes < 0:
+            problems.append(f"eval.every={self.eval.every}, eval.views={self.eval.views}, eval.max_scenes="
+                            f"{self.eval.max_scenes}: use every >= 0 (0: at each checkpoint), views >= 2 (camera "
+                            "pairs) and max_scenes >= 0 (0: all)")
         if self.steps < 1 or self.batch_size < 1 or self.checkpoint_every < 1 or self.log_every < 1:
             problems.append("steps, batch_size, checkpoint_every and log_every must be >= 1")
         if self.threads < 0:

@@ -37,6 +37,9 @@ from .fsio import atomic_text, atomic_write, check_output, clean_leftovers, outp
 
 CHECKPOINT = "checkpoint.pt"
 METRICS = "metrics.jsonl"
+CURVE = "curve.jsonl"  # eval.data: held-out geometry against training minutes, one row per evaluation
+CURVE_KEYS = ("rra15", "rta15", "rra30", "rta30", "auc5", "auc15", "auc30", "absrel_frame", "delta1_frame",
+              "chamfer_rel")
 
 # objective(model, batch, amp) -> (loss [] to minimise, metrics {name: [] tensor}); `amp` is a context factory
 Objective = Callable[[nn.Module, dict, Callable], tuple[Tensor, dict]]
@@ -324,7 +327,7 @@ def _with_defaults(saved: dict, defaults: dict) -> dict:
 
 
 # how the work is laid out over processes, not what is computed: a resume may change them
-LAYOUT_SETTINGS = ("distributed.strategy ", "data.workers ")
+LAYOUT_SETTINGS = ("distributed.strategy ", "data.workers ", "eval.")  # may change on --resume
 
 
 def _config_diff(a: dict, b: dict, prefix: str = "") -> list[str]:
@@ -384,10 +387,14 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
 
     Writes into cfg.out: checkpoint.pt (every checkpoint_every steps and at the end), metrics.jsonl (one JSON
     line per logged step: step, loss, the loss terms, lr, grad_norm, seconds), config.yaml, and model/
-    (config.json + model.safetensors of the final weights, see VGGT.save_pretrained). `model` / `objective`
-    replace the ones the config names (tests train other models through the same machinery); `teacher` feeds
-    the consistency terms (see make_objective).
+    (config.json + model.safetensors of the final weights, see VGGT.save_pretrained), and with eval.data
+    curve.jsonl (the held-out geometry at each evaluation against training minutes; see EvalConfig). `model` /
+    `objective` replace the ones the config names (tests train other models through the same machinery);
+    `teacher` feeds the consistency terms (see make_objective).
     """
+    if cfg.eval.data and not Path(cfg.eval.data).is_dir():  # before any output or minutes of work
+        raise ConfigError(f"eval.data={cfg.eval.data}: no such folder; render a held-out split (e.g. "
+                          "`distill render-dataset ... --seed 1000 --out data/eval`) or drop eval.data")
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
@@ -397,11 +404,15 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
     resume = resume or extend
     held = contextlib.ExitStack()
     try:
+        if cfg.eval.data and ddp.active and cfg.distributed.strategy == "fsdp":
+            raise ConfigError(f"eval.data: not with distributed.strategy=fsdp over {ddp.world} processes (one "
+                              "process cannot run a sharded model alone); drop eval.data and score the "
+                              "checkpoints with `distill eval-geometry`")
         if ddp.rank == 0:  # one run per out: a second is refused; a stale lock is taken over, leftovers removed
             check_output(out, (cfg.data.path, cfg.model.init or None), overwrite=True, folder=False, what="out=")
             if note := held.enter_context(output_lock(out, "out=")):
                 print(f"train: {note}", file=sys.stderr)
-            report_leftovers(clean_leftovers(out, [CHECKPOINT, METRICS, "config.yaml"])
+            report_leftovers(clean_leftovers(out, [CHECKPOINT, METRICS, CURVE, "config.yaml"])
                              + clean_leftovers(out / "model", ["model.safetensors", "config.json"]), "train")
         device = _device(cfg, ddp.local_rank)
         if cfg.batch_size % ddp.world:
@@ -413,7 +424,7 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
         if ddp.rank == 0:
             out.mkdir(parents=True, exist_ok=True)
             if overwrite and not resume:
-                for p in (ckpt_path, metrics_path):
+                for p in (ckpt_path, metrics_path, out / CURVE):
                     p.unlink(missing_ok=True)
         if ddp.active:
             dist.barrier()
@@ -454,8 +465,10 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
             optimizer, lambda s: lr_factor(s, cfg.steps, o.warmup_steps, o.min_lr_ratio))
 
         step = 0
+        train_seconds = 0.0  # the step loop's wall-clock time over every session of this run, evaluations left out
         if resume and ckpt_path.exists():
             state = load_checkpoint(ckpt_path)
+            train_seconds = float(state.get("train_seconds", 0.0))
             diff = _config_diff(to_dict(cfg), _with_defaults(state["config"], to_dict(TrainConfig())))
             diff = [d for d in diff if not d.startswith(LAYOUT_SETTINGS)]
             if extend:
@@ -486,6 +499,7 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
             print(f"train: no checkpoint in {out}; starting from step 0", file=sys.stderr)
         if ddp.rank == 0:
             _rewrite_metrics(metrics_path, step)
+            _rewrite_metrics(out / CURVE, step)
             atomic_text(out / "config.yaml", _yaml(to_dict(cfg)))
 
         net = model
@@ -559,7 +573,12 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
                         save_checkpoint(ckpt_path, {
                             "step": step, "model": model_sd, "optimizer": optim_sd,
                             "scheduler": scheduler.state_dict(), "sampler": sampler.state_dict(),
-                            "rng": _rng_state(), "config": to_dict(cfg)})
+                            "rng": _rng_state(), "config": to_dict(cfg),
+                            "train_seconds": train_seconds + time.perf_counter() - t0})
+                train_seconds += time.perf_counter() - t0
+                every = cfg.eval.every or cfg.checkpoint_every
+                if cfg.eval.data and ddp.rank == 0 and (step % every == 0 or step == cfg.steps):
+                    _evaluate_into_curve(model, cfg, step, train_seconds / 60, device, out / CURVE, bar)
         if bar is not None:
             bar.close()
         if writer is not None:
@@ -574,6 +593,55 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
     finally:
         held.close()
         ddp.close()
+
+
+def _evaluate_into_curve(model: nn.Module, cfg: TrainConfig, step: int, minutes: float, device: torch.device,
+                         path: Path, bar) -> dict:
+    """eval.data: the model's geometry on the held-out split (distill.geometry_eval), appended to `path` and
+    printed in one line (through the progress bar when there is one); the random state is restored after, so
+    training draws what it would have drawn without the evaluation."""
+    from .geometry_eval import GeometrySettings, evaluate_geometry
+
+    rng = _rng_state()
+    try:
+        with torch.no_grad():
+            table = evaluate_geometry(model, cfg.eval.data, GeometrySettings(
+                views=cfg.eval.views, max_scenes=cfg.eval.max_scenes, allow_outside=cfg.data.allow_outside),
+                device=str(device), progress=False)
+    finally:
+        model.train()
+        _set_rng_state(rng)
+    r = table.rows["model"]
+    row = {"step": step, "minutes": round(minutes, 4), "data": cfg.eval.data, "pairs": r["pairs"],
+           **{k: float(r[k]) for k in CURVE_KEYS}}
+    with open(path, "a") as f:
+        f.write(json.dumps(row) + "\n")
+    line = (f"eval step {step} ({minutes:.1f} training min) on {cfg.eval.data}: cameras AUC@30 {r['auc30']:.1f} "
+            f"RRA@15 {r['rra15']:.1f} RTA@15 {r['rta15']:.1f}; depth AbsRel {r['absrel_frame']:.3f} "
+            f"δ1 {r['delta1_frame']:.1f}")
+    (bar.write if bar is not None else lambda m: print(m, file=sys.stderr))(line)
+    return row
+
+
+def curve_markdown(path: Path) -> str:
+    """The rows of a run's curve.jsonl as a markdown table (step, training minutes, cameras, depth); "" without
+    it. Cameras in percent (VGGT's pair protocol), depth AbsRel after per-frame median scaling, δ1 in percent."""
+    if not Path(path).exists():
+        return ""
+    rows = []
+    for line in Path(path).read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    if not rows:
+        return ""
+    head = "| step | training min | RRA@15 | RTA@15 | AUC@5 | AUC@15 | AUC@30 | AbsRel | δ1 |"
+    out = [head, "|---" * 9 + "|"]
+    for r in rows:
+        out.append(f"| {r['step']} | {r['minutes']:.1f} | {r['rra15']:.1f} | {r['rta15']:.1f} | {r['auc5']:.1f} | "
+                   f"{r['auc15']:.1f} | {r['auc30']:.1f} | {r['absrel_frame']:.3f} | {r['delta1_frame']:.1f} |")
+    return "\n".join(out)
 
 
 def _yaml(data: dict) -> str:
@@ -594,4 +662,5 @@ if __name__ == "__main__":  # the old entry; a silent no-op would leave a launch
              "torch.distributed.run ... -m distill train CONFIG ...`)")
 
 
-__all__ = ["train", "make_objective", "build_model", "lr_factor", "save_checkpoint", "load_checkpoint"]
+__all__ = ["train", "make_objective", "build_model", "lr_factor", "save_checkpoint", "load_checkpoint",
+           "curve_markdown"]

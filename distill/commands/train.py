@@ -5,12 +5,16 @@ Examples:
   distill train configs/tiny_nvs.yaml data.path=data/train --resume      # continue after a crash or kill
   distill train configs/tiny_nvs.yaml data.path=data/train steps=4000 --extend   # a finished run, longer
   python -m torch.distributed.run --standalone --nproc_per_node=2 -m distill train configs/tiny_nvs.yaml
-Writes checkpoint.pt, metrics.jsonl, config.yaml and model/ (the final weights) into `out`.
+  distill train configs/tiny_nvs_cpu_geometry_arc.yaml eval.data=data/eval_varied   # + a held-out geometry curve
+Writes checkpoint.pt, metrics.jsonl, config.yaml and model/ (the final weights) into `out`; with eval.data, the
+held-out geometry at each checkpoint (cameras AUC / RRA / RTA, depth AbsRel / δ1) against training minutes in
+curve.jsonl, one line per evaluation on stderr and the table at the end.
 """
 from __future__ import annotations
 
 import argparse
 import os
+from pathlib import Path
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -27,7 +31,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ..config import ConfigError, load_config
-    from ..train import train
+    from ..train import CURVE, curve_markdown, train
 
     cfg = load_config(args.config, args.overrides)
     if args.extend and args.overwrite:
@@ -35,5 +39,7 @@ def run(args: argparse.Namespace) -> int:
     record = train(cfg, resume=args.resume, overwrite=args.overwrite, progress=not args.no_progress,
                    extend=args.extend)
     if record and int(os.environ.get("RANK", "0")) == 0:  # torchrun: one line per run, not one per process
+        if cfg.eval.data and (table := curve_markdown(Path(cfg.out) / CURVE)):
+            print(f"train: held-out geometry on {cfg.eval.data} against training time ({CURVE}):\n{table}")
         print(f"train: step {record['step']} loss {record['loss']:.5f}; checkpoint and model in {cfg.out}")
     return 0

@@ -559,3 +559,49 @@ def test_patch_position_features_can_be_added_to_an_init_checkpoint(data, tmp_pa
     assert not model.aggregator.patch_embed.position.proj.weight.any()  # zero: the checkpoint's function
     with pytest.raises(ConfigError, match="model.patch_pos_embed"):
         _cfg(data, tmp_path / "o", **{"model.patch_pos_embed": "learned"}).validate()
+
+
+def test_eval_data_writes_a_held_out_geometry_curve_without_touching_training(data, tmp_path, capsys):
+    """eval.data: rows at each checkpoint with the minutes of training so far (kept across --extend), the
+    metrics distill.geometry_eval gives for the same weights, and training numbers identical to a run without it;
+    a missing folder is refused before any work, and eval.* may change on resume."""
+    from distill.commands.train import run as train_command
+    from distill.geometry_eval import GeometrySettings, evaluate_geometry
+    from distill.train import build_model, curve_markdown
+
+    held_out = _write_scenes(tmp_path / "held_out", n_scenes=2, n_views=3, first=7)
+    over = {"model.kind": "vggt", "data.target_views": 0, "loss.depth": 1.0, "loss.camera": 1.0}
+    plain = tmp_path / "plain"
+    train(_cfg(data, plain, **over), progress=False)
+    out = tmp_path / "curve"
+    train(_cfg(data, out, **over, **{"eval.data": held_out}), progress=False)
+    assert _records(out) == _records(plain)  # the evaluation draws no random number training would have drawn
+    rows = [json.loads(x) for x in (out / "curve.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [2, 4] and 0 < rows[0]["minutes"] < rows[1]["minutes"]
+    assert rows[0]["pairs"] == 2 * 3  # 2 scenes, the pairs i < j of 3 views each
+    cfg = _cfg(data, out, **over, **{"eval.data": held_out})
+    model = build_model(cfg)
+    from safetensors.torch import load_file
+    model.load_state_dict(load_file(out / "model" / "model.safetensors"))
+    want = evaluate_geometry(model, held_out, GeometrySettings(), progress=False).rows["model"]
+    for k in ("auc30", "rra15", "rta15", "absrel_frame", "delta1_frame"):
+        assert rows[1][k] == pytest.approx(want[k], abs=1e-9), k
+    # --extend keeps the curve and the minutes go on from the checkpoint's
+    train(_cfg(data, out, **over, steps=6, **{"eval.data": held_out, "eval.every": 3}), extend=True, progress=False)
+    rows = [json.loads(x) for x in (out / "curve.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [2, 4, 6] and rows[2]["minutes"] > rows[1]["minutes"]
+    table = curve_markdown(out / "curve.jsonl")
+    assert table.splitlines()[0].startswith("| step | training min |") and len(table.splitlines()) == 2 + 3
+    # the command prints one line per evaluation and the table at the end
+    import argparse
+    args = argparse.Namespace(config=None, overrides=[f"{k}={v}" for k, v in {
+        "data.path": data, "out": tmp_path / "cli", "steps": 2, "batch_size": 2, "checkpoint_every": 2,
+        "threads": 1, "loss.ssim_window": 5, "eval.data": held_out, **over}.items()],
+        resume=False, overwrite=False, extend=False, no_progress=True)
+    assert train_command(args) == 0
+    captured = capsys.readouterr()
+    assert "eval step 2" in captured.err and "AUC@30" in captured.err
+    assert "held-out geometry" in captured.out and "| 2 |" in captured.out
+    with pytest.raises(ConfigError, match="eval.data=.*no such folder"):
+        train(_cfg(data, tmp_path / "nope", **over, **{"eval.data": tmp_path / "missing"}), progress=False)
+    assert not (tmp_path / "nope").exists()
