@@ -156,7 +156,7 @@ def ground_noise(seed: int, size: int = 256) -> torch.Tensor:
     """The aperiodic ground of make_scene(seed, ground_texture="noise"): 5-octave value noise (features from
     about 0.75 m down to a few cm on the 6 m ground), histogram-equalised (a sum of octaves bunches around
     its mean; ranks spread it evenly, for contrast at every scale), between a dark and a light colour of
-    random hue."""
+    random hue: [size, size, 3] float32 sRGB in [0, 1], as distill.data.textures gives."""
     g = torch.Generator().manual_seed(int(seed) + GROUND_SEED_OFFSET)
     light = torch.rand(3, generator=g) * 0.3 + 0.6
     dark = torch.rand(3, generator=g) * 0.25 + 0.1

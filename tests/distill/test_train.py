@@ -579,10 +579,7 @@ def test_eval_data_writes_a_held_out_geometry_curve_without_touching_training(da
     rows = [json.loads(x) for x in (out / "curve.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [2, 4] and 0 < rows[0]["minutes"] < rows[1]["minutes"]
     assert rows[0]["pairs"] == 2 * 3  # 2 scenes, the pairs i < j of 3 views each
-    cfg = _cfg(data, out, **over, **{"eval.data": held_out})
-    model = build_model(cfg)
-    from safetensors.torch import load_file
-    model.load_state_dict(load_file(out / "model" / "model.safetensors"))
+    model = build_model(_cfg(data, out, **over, **{"model.init": out / "model"}))  # the saved final weights
     want = evaluate_geometry(model, held_out, GeometrySettings(), progress=False).rows["model"]
     for k in ("auc30", "rra15", "rta15", "absrel_frame", "delta1_frame"):
         assert rows[1][k] == pytest.approx(want[k], abs=1e-9), k
