@@ -26,7 +26,9 @@ corresponding valid pixels; then, on one seeded subsample of those pixels (the s
 accuracy = mean distance from each aligned predicted point to its nearest true point, completeness = mean
 distance from each true point to its nearest aligned predicted point, Chamfer = their mean; in the truth's
 units and divided by the scene's extent (the mean distance of the valid true points to their centroid: *_rel).
-Methods: the model, "identity" (every camera at the first camera's pose, a constant depth equal to the median
+Methods: the model, "colmap" when asked (`GeometrySettings.colmap`: COLMAP's SIFT, matching and incremental
+mapping on the same views, `distill.sfm`; cameras only, and a view it does not register fails every pair it is
+in), "identity" (every camera at the first camera's pose, a constant depth equal to the median
 true depth, points = that depth unprojected by the true K from the first camera: what knowing nothing gives)
 and "oracle" (the truth itself: AUC 100, AbsRel 0, Chamfer 0; the sanity row).
 Aggregation: the "mean" rows pool the pairs of all scenes for the camera metrics (as the release pools a
@@ -45,7 +47,7 @@ from torch import Tensor
 from .errors import DistillError
 from .geometry import rotation_angle_deg as _rotation_angle_deg
 
-METHODS = ("model", "identity", "oracle")
+METHODS = ("model", "colmap", "identity", "oracle")
 THRESHOLDS = (5, 15, 30)
 CAMERA_KEYS = tuple(f"{m}{t}" for m in ("rra", "rta", "auc") for t in THRESHOLDS)
 DEPTH_KEYS = ("absrel_frame", "delta1_frame", "absrel_scene", "delta1_scene")
@@ -255,6 +257,7 @@ class GeometrySettings:
     max_points: int = 20000     # points per cloud for accuracy / completeness
     patch_size: int = 14        # crop to multiples of this without a model (a model gives its own)
     allow_outside: bool = False  # read files a transforms.json names outside its scene folder
+    colmap: bool = False        # add COLMAP's cameras as a baseline row (distill.sfm; seconds a scene)
 
 
 @dataclass
@@ -276,6 +279,10 @@ class GeometryTable:
         lines += [row(m, self.rows[m]) for m in METHODS if m in self.rows]
         if per_scene:
             lines += [row(f"{m} · {s['scene']}", s[m]) for s in self.per_scene for m in METHODS if m in s]
+        if "colmap" in self.rows:
+            r = self.rows["colmap"]
+            lines += ["", f"colmap registered {r['registered']} of {r['views']} views (a pair with an unregistered "
+                          "view counts as failed); it gives no depth or points"]
         return "\n".join(lines)
 
 
@@ -357,7 +364,8 @@ def evaluate_geometry(model, data_path, settings: GeometrySettings | None = None
     scenes = load_scenes(Path(data_path), patch, st.max_scenes, st.allow_outside)
     if model is not None:
         model = model.to(device).eval()
-    methods = [m for m in METHODS if m != "model" or model is not None]
+    methods = [m for m in METHODS if (m != "model" or model is not None) and (m != "colmap" or st.colmap)]
+    registered: list[int] = []
     table = GeometryTable()
     pairs: dict = {m: ([], []) for m in methods}
     sums: dict = {m: {} for m in methods}
@@ -373,6 +381,12 @@ def evaluate_geometry(model, data_path, settings: GeometrySettings | None = None
         preds = {"identity": _identity(sample), "oracle": truth}
         if model is not None:
             preds["model"] = _predict(model, sample["images"], device)
+        if st.colmap:
+            from .sfm import colmap_cameras
+
+            sfm = colmap_cameras(sample["images"], seed=st.seed + si)
+            preds["colmap"] = {"E": sfm.cam_from_world, "depth": None, "points": None}
+            registered.append(sfm.registered)
         scene_row = {"scene": scene.name, "views": len(views)}
         for m in methods:
             r, (rot, trans) = _score(preds[m], sample, has_depth, st.max_points, st.seed + si)
@@ -388,5 +402,10 @@ def evaluate_geometry(model, data_path, settings: GeometrySettings | None = None
         row = pose_metrics(rot, trans) if rot.numel() else {k: float("nan") for k in CAMERA_KEYS}
         row |= {k: float(np.mean(sums[m][k])) if sums[m].get(k) else float("nan") for k in DEPTH_KEYS + POINT_KEYS}
         row["pairs"] = int(rot.numel())
+        if m == "colmap":
+            row["registered"] = sum(registered)
+            row["views"] = sum(s["views"] for s in table.per_scene)
+            for s, n in zip(table.per_scene, registered):
+                s["colmap"]["registered"] = n
         table.rows[m] = row
     return table

@@ -1,9 +1,11 @@
 """Evaluate geometry on scenes with cameras: RRA / RTA / AUC of the cameras, AbsRel / δ1 of the depth, accuracy /
-completeness / Chamfer of the points, against an identity baseline and the oracle (the truth: the sanity row).
+completeness / Chamfer of the points, against an identity baseline and the oracle (the truth: the sanity row);
+with --colmap also against COLMAP's cameras on the same views (the classical peer; pycolmap, seconds a scene).
 
 Examples:
   distill eval-geometry --data data/eval                      # the shipped weights
   distill eval-geometry --data data/eval --weights runs/tiny_nvs/model --views 8 --out out/geometry.json
+  distill eval-geometry --data data/eval_varied --colmap        # + COLMAP (SIFT, matching, incremental mapping)
 The protocol (VGGT's for the cameras; median-scaled depth; Umeyama-aligned points) is in distill/geometry_eval.py.
 """
 from __future__ import annotations
@@ -24,6 +26,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--weights", type=Path, help="VGGT or VGGTNVS weights (file or folder); default: the shipped weights")
     p.add_argument("--config", default=None, help="model config name when the weights carry none (e.g. tiny)")
     p.add_argument("--baselines-only", action="store_true", help="no model: only the identity and oracle rows")
+    p.add_argument("--colmap", action="store_true",
+                   help="add COLMAP's cameras (SIFT, exhaustive matching, incremental mapping on the same views; "
+                        "distill/sfm.py) as a baseline row; views it does not register fail their pairs")
     p.add_argument("--views", type=int, default=8, help="the first N views of each scene (all when fewer)")
     p.add_argument("--max-scenes", type=int, default=0, help="0: every scene")
     p.add_argument("--max-points", type=int, default=20000, help="points per cloud for accuracy / completeness")
@@ -60,7 +65,7 @@ def _run(args: argparse.Namespace) -> int:
     if not args.data.exists():
         raise FileNotFoundError(f"--data {args.data}: no such folder; render one with `distill render-dataset`")
     st = GeometrySettings(views=args.views, max_scenes=args.max_scenes, seed=args.seed, max_points=args.max_points,
-                          allow_outside=args.allow_outside)
+                          allow_outside=args.allow_outside, colmap=args.colmap)
     model, weights = None, None
     if not args.baselines_only:
         from model.nvs import VGGTNVS

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from distill.cli import main
+from distill.errors import DistillError
 from distill.geometry_eval import (GeometrySettings, depth_metrics, evaluate_geometry, point_metrics, pose_auc,
                                    pose_metrics, relative_pose_errors, umeyama)
 
@@ -219,3 +220,62 @@ def test_cli_writes_json_and_refuses_bad_input(dataset, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "views" in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
     assert main(["eval-geometry", "--data", str(tmp_path / "nothing"), "--baselines-only"]) == 2
+
+
+@pytest.fixture(scope="module")
+def textured_views(tmp_path_factory):
+    """Five GL views 252 px square of one scene with an aperiodic ground, elevations 25-35 degrees and azimuths
+    in a 40-degree arc: what classical SfM can pose."""
+    root = tmp_path_factory.mktemp("sfm")
+    assert main(["render-dataset", "--rig", "varied", "--azimuth-span", "40", "--elevation", "25", "35",
+                 "--ground-texture", "noise", "--size", "252", "252", "--scenes", "1", "--views", "5",
+                 "--renderer", "gl", "--seed", "323", "--out", str(root)]) == 0
+    return root
+
+
+def test_colmap_poses_a_textured_scene_and_scores_as_a_baseline(textured_views):
+    from distill.data import load_scenes, make_sample
+    from distill.sfm import colmap_cameras
+
+    scene = load_scenes(textured_views, 14)[0]
+    sample = make_sample(scene, list(range(5)), 5)
+    res = colmap_cameras(sample["images"], seed=0)
+    assert res.registered == 5 and res.models >= 1
+    rot, trans = relative_pose_errors(res.cam_from_world, sample["cam_from_world"].to(F64))
+    assert float(rot.max()) < 3.0 and float(trans.max()) < 10.0, (rot, trans)   # COLMAP's convention is OpenCV's
+    again = colmap_cameras(sample["images"], seed=0)
+    assert torch.equal(again.cam_from_world, res.cam_from_world)               # one thread and a seed: reproducible
+
+    table = evaluate_geometry(None, textured_views, GeometrySettings(colmap=True, max_points=500), progress=False)
+    assert list(table.rows) == ["colmap", "identity", "oracle"]
+    c = table.rows["colmap"]
+    assert c["registered"] == 5 and c["views"] == 5 and table.per_scene[0]["colmap"]["registered"] == 5
+    assert c["rra5"] == 100.0 and c["auc30"] > 80.0
+    assert math.isnan(c["absrel_frame"]) and math.isnan(c["chamfer"])          # cameras only
+    md = table.markdown()
+    assert "| colmap | 100.0 |" in md and "colmap registered 5 of 5 views" in md
+
+
+def test_cli_colmap_row(textured_views, tmp_path, capsys):
+    out = tmp_path / "g.json"
+    assert main(["eval-geometry", "--data", str(textured_views), "--baselines-only", "--colmap", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "| colmap | 100.0 |" in printed and "colmap registered 5 of 5 views" in printed
+    doc = json.loads(out.read_text())
+    assert doc["settings"]["colmap"] is True and doc["table"]["colmap"]["registered"] == 5
+    assert doc["table"]["colmap"]["absrel_frame"] is None          # no depth: null, strict JSON
+
+
+def test_colmap_without_features_registers_nothing_and_every_pair_fails():
+    from distill.sfm import colmap_cameras
+
+    flat = torch.full((3, 3, 56, 56), 0.5)
+    res = colmap_cameras(flat)
+    assert res.registered == 0 and res.models == 0 and torch.isnan(res.cam_from_world).all()
+    rot, trans = relative_pose_errors(res.cam_from_world, _random_cameras(3, 1))
+    m = pose_metrics(rot, trans)
+    assert m["auc30"] == 0.0 and m["rra30"] == 0.0      # an unposed view is a failure, not a skipped pair
+    with pytest.raises(DistillError, match="at least 2 views"):
+        colmap_cameras(flat[:1])
+    with pytest.raises(DistillError, match=r"\[S, 3, H, W\]"):
+        colmap_cameras(flat[0])
