@@ -252,7 +252,8 @@ def use_known_cameras(src, known, names: Sequence[str], frames, mode: str, padde
     given, scale = src.with_cameras(K, E)
     kind = "transforms.json" if known.source.endswith(".json") else "COLMAP"
     rows = None
-    note = (f"Cameras: given ({kind}, {known.source}), moved to the first one as the world and scaled by {scale:.4g} "
+    what = "COLMAP, run on the frames" if known.source == "colmap" else f"{kind}, {known.source}"  # distill.sfm
+    note = (f"Cameras: given ({what}), moved to the first one as the world and scaled by {scale:.4g} "
             "to the predicted depth's (VGGT's) scale; fusion, bake, teacher and warp use them.")
     if len(names) > 1:
         rot, trans = relative_pose_errors(predicted.cam_from_world, given.cameras.cam_from_world)

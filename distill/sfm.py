@@ -35,6 +35,7 @@ ADAPTED = {"min_model_size": 2,                 # 10: a model of at least this m
 @dataclass
 class SfmResult:
     cam_from_world: Tensor   # [S, 3, 4] float64, NaN rows for the views COLMAP did not register
+    K: Tensor                # [S, 3, 3] float64 as COLMAP refined them (pixel centres at integers), NaN likewise
     registered: int          # how many of the S views the largest model posed
     models: int              # how many separate models the mapper made (0: none)
 
@@ -46,19 +47,13 @@ def _set(options, dotted: str, value) -> None:
     setattr(options, name, value)
 
 
-def colmap_cameras(images: Tensor, seed: int = 0, adapted: bool = True) -> SfmResult:
-    """COLMAP's cameras for the views `images` [S, 3, H, W] (RGB in [0, 1]); see the module docstring."""
+def _run_colmap(pixels: list[np.ndarray], seed: int, adapted: bool) -> tuple[Tensor, Tensor, int]:
+    """COLMAP on RGB uint8 views [H, W, 3] (sizes may differ) -> (cam_from_world [S, 3, 4], K [S, 3, 3], both
+    float64 with NaN for unregistered views, in OpenCV's convention: pixel centres at integers; models made)."""
     import pycolmap
     from PIL import Image
 
-    if not isinstance(images, Tensor) or images.dim() != 4 or images.shape[1] != 3:
-        got = list(images.shape) if isinstance(images, Tensor) else type(images).__name__
-        raise DistillError(f"images: expected a tensor [S, 3, H, W] of RGB views, got {got}")
-    S = images.shape[0]
-    if S < 2:
-        raise DistillError(f"images: COLMAP needs at least 2 views, got {S}")
-    pixels = (images.detach().to("cpu", torch.float32).clamp(0, 1).permute(0, 2, 3, 1).numpy() * 255 + 0.5)
-    pixels = pixels.astype(np.uint8)
+    S = len(pixels)
     pycolmap.set_random_seed(int(seed))
     level = pycolmap.logging.minloglevel
     pycolmap.logging.minloglevel = 3  # COLMAP's progress and "no model" lines are not this tool's output
@@ -89,13 +84,49 @@ def colmap_cameras(images: Tensor, seed: int = 0, adapted: bool = True) -> SfmRe
     finally:
         pycolmap.logging.minloglevel = level
     E = torch.full((S, 3, 4), float("nan"), dtype=torch.float64)
+    K = torch.full((S, 3, 3), float("nan"), dtype=torch.float64)
     if models:
         best = max(models.values(), key=lambda r: r.num_reg_images())
         for image in best.images.values():
             if image.has_pose:
-                E[names.index(image.name)] = torch.as_tensor(image.cam_from_world().matrix(), dtype=torch.float64)
-    registered = int(torch.isfinite(E[:, 0, 0]).sum())
-    return SfmResult(cam_from_world=E, registered=registered, models=len(models or {}))
+                k = names.index(image.name)
+                E[k] = torch.as_tensor(image.cam_from_world().matrix(), dtype=torch.float64)
+                K[k] = torch.as_tensor(best.cameras[image.camera_id].calibration_matrix(), dtype=torch.float64)
+                K[k, :2, 2] -= 0.5  # COLMAP puts the first pixel's centre at 0.5, OpenCV at 0
+    return E, K, len(models or {})
 
 
-__all__ = ["ADAPTED", "SfmResult", "colmap_cameras"]
+def colmap_cameras(images: Tensor, seed: int = 0, adapted: bool = True) -> SfmResult:
+    """COLMAP's cameras for the views `images` [S, 3, H, W] (RGB in [0, 1]); see the module docstring."""
+    if not isinstance(images, Tensor) or images.dim() != 4 or images.shape[1] != 3:
+        got = list(images.shape) if isinstance(images, Tensor) else type(images).__name__
+        raise DistillError(f"images: expected a tensor [S, 3, H, W] of RGB views, got {got}")
+    if images.shape[0] < 2:
+        raise DistillError(f"images: COLMAP needs at least 2 views, got {images.shape[0]}")
+    pixels = images.detach().to("cpu", torch.float32).clamp(0, 1).permute(0, 2, 3, 1).numpy() * 255 + 0.5
+    E, K, models = _run_colmap(list(pixels.astype(np.uint8)), seed, adapted)
+    return SfmResult(cam_from_world=E, K=K, registered=int(torch.isfinite(E[:, 0, 0]).sum()), models=models)
+
+
+def colmap_known_cameras(frames: list, names: list[str], seed: int = 0, adapted: bool = True):
+    """COLMAP's cameras of photos (PIL images at their own sizes, named `names`) as distill.known_cameras does
+    known ones -> (KnownCameras of the registered frames, the names of the others)."""
+    from .known_cameras import CamerasError, KnownCameras
+
+    if len(frames) < 2:
+        raise CamerasError(f"--cameras colmap: COLMAP needs at least 2 frames, got {len(frames)}")
+    pixels = [np.asarray(f.convert("RGB"), dtype=np.uint8) for f in frames]
+    E, K, _ = _run_colmap(pixels, seed, adapted)
+    ok = torch.isfinite(E[:, 0, 0]).tolist()
+    kept = [i for i, o in enumerate(ok) if o]
+    dropped = [n for n, o in zip(names, ok) if not o]
+    if len(kept) < 2:
+        raise CamerasError(f"--cameras colmap: COLMAP posed {len(kept)} of {len(frames)} frames (too few features "
+                           "or too little overlap between them); pass cameras you have (--cameras FILE) or more, "
+                           "overlapping photos")
+    known = KnownCameras(K[kept], E[kept], [tuple(pixels[i].shape[:2]) for i in kept], [names[i] for i in kept],
+                         "colmap")
+    return known, dropped
+
+
+__all__ = ["ADAPTED", "SfmResult", "colmap_cameras", "colmap_known_cameras"]

@@ -41,10 +41,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--faces", type=int, default=30_000, help="face budget of the mesh")
     p.add_argument("--texture", type=int, default=1024, help="texture size (texels a side)")
     p.add_argument("--path-steps", type=int, default=6, help="novel views between consecutive predicted cameras")
-    p.add_argument("--cameras", type=Path, default=None,
+    p.add_argument("--cameras", default=None, metavar="FILE|colmap",
                    help="known cameras of the frames: a transforms.json or a COLMAP model folder (text or binary), "
                         "matched by file name; the predicted depth is brought to their frame and scale, and fusion, "
-                        "bake, teacher and warp use them (the report says how far the predicted ones were)")
+                        "bake, teacher and warp use them (the report says how far the predicted ones were). "
+                        "'colmap' runs COLMAP on the frames themselves (pycolmap: SIFT, exhaustive matching, "
+                        "incremental mapping; distill/sfm.py) and uses the frames it poses, dropping the others "
+                        "(a folder named colmap: pass ./colmap/)")
     add_common(p)
 
 
@@ -70,8 +73,13 @@ def resolve_device(name: str) -> torch.device:
     return dev
 
 
+def _camera_file(args: argparse.Namespace) -> Path | None:
+    """--cameras as a path (None when absent or the keyword colmap)."""
+    return None if args.cameras in (None, "colmap") else Path(args.cameras)
+
+
 def run(args: argparse.Namespace) -> int:
-    with guarded_output(args.out, (args.input, args.weights, args.cameras), overwrite=args.overwrite,
+    with guarded_output(args.out, (args.input, args.weights, _camera_file(args)), overwrite=args.overwrite,
                         command="reconstruct"):
         return _run(args)
 
@@ -93,14 +101,23 @@ def _run(args: argparse.Namespace) -> int:
     device = resolve_device(args.device)
     torch.manual_seed(args.seed)
     frames, names = pl.read_frames(args.input, args.max_frames)      # bad input fails before any work
-    known = None
-    if args.cameras is not None:
+    known, dropped = None, []
+    if args.cameras not in (None, "colmap"):
         from ..known_cameras import read_known_cameras
-        known = read_known_cameras(args.cameras)                     # a bad camera file fails before any work too
+        known = read_known_cameras(_camera_file(args))               # a bad camera file fails before any work too
         known.for_frames(names, [(im.size[1], im.size[0]) for im in frames], args.mode)
-    sizes = sorted({im.size for im in frames})
     is_nvs = pl.has_generative_head(args.weights)                   # a bad weights file fails before any work
-    progress = pl.Progress(8 + is_nvs, "reconstruct")                 # + the generative head's views
+    # + the generative head's views, + COLMAP
+    progress = pl.Progress(8 + is_nvs + (args.cameras == "colmap"), "reconstruct")
+    if args.cameras == "colmap":
+        from ..sfm import colmap_known_cameras
+        with progress.stage(f"COLMAP on {len(frames)} frames"):
+            known, dropped = colmap_known_cameras(frames, names, seed=args.seed)
+        keep = [i for i, n in enumerate(names) if n not in set(dropped)]
+        frames, names = [frames[i] for i in keep], [names[i] for i in keep]
+        print(f"reconstruct: COLMAP posed {len(names)} of {len(names) + len(dropped)} frames"
+              + (f"; the others are left out ({', '.join(dropped)})" if dropped else ""), flush=True)
+    sizes = sorted({im.size for im in frames})
     with progress.stage(f"loading weights {args.weights}"):
         model, _ = pl.load_model(args.weights, args.config, device, args.chunk, is_nvs)
     src, images, camera_note, camera_rows = pl.photo_geometry(
@@ -113,6 +130,9 @@ def _run(args: argparse.Namespace) -> int:
                                "generative (VGGTNVS) head."]
     if len(sizes) > 1:
         notes.append(f"Input frames had {len(sizes)} different sizes; they were padded to one size as upstream does.")
+    if dropped:
+        notes.append(f"COLMAP did not pose {len(dropped)} frame{'s' if len(dropped) > 1 else ''} "
+                     f"({', '.join(dropped)}); they were left out.")
     if camera_note:
         notes.append(camera_note)
         print(f"reconstruct: {camera_note}", flush=True)
@@ -123,7 +143,10 @@ def _run(args: argparse.Namespace) -> int:
                    cameras="given" if known is not None else "predicted")
     tables = []
     if known is not None:
-        context.update(cameras_file=str(args.cameras), predicted_vs_given_cameras=camera_rows)
+        context.update(cameras_file=("colmap (run on the frames; distill/sfm.py)" if args.cameras == "colmap"
+                                     else str(args.cameras)), predicted_vs_given_cameras=camera_rows)
+        if dropped:
+            context.update(frames_not_posed=dropped)
         if camera_rows:
             tables.append((camera_rows, "the model's predicted cameras against the given ones (all pairs; AUC as "
                            "VGGT's protocol, distill.geometry_eval)"))

@@ -241,6 +241,9 @@ def test_colmap_poses_a_textured_scene_and_scores_as_a_baseline(textured_views):
     sample = make_sample(scene, list(range(5)), 5)
     res = colmap_cameras(sample["images"], seed=0)
     assert res.registered == 5 and res.models >= 1
+    W = sample["images"].shape[-1]
+    torch.testing.assert_close(res.K[:, 0, 0], sample["K"][:, 0, 0].to(F64), rtol=0.03, atol=0)   # focal refined
+    assert torch.all(res.K[:, 0, 2] == (W - 1) / 2)        # SIMPLE_PINHOLE: the image centre, in OpenCV pixels
     rot, trans = relative_pose_errors(res.cam_from_world, sample["cam_from_world"].to(F64))
     assert float(rot.max()) < 3.0 and float(trans.max()) < 10.0, (rot, trans)   # COLMAP's convention is OpenCV's
     again = colmap_cameras(sample["images"], seed=0)

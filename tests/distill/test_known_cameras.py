@@ -170,3 +170,42 @@ def test_reconstruct_refuses_bad_transforms_json_cameras_by_frame_and_key(tmp_pa
     err = capsys.readouterr().err.strip()
     assert rc == 2 and len(err.splitlines()) == 1 and "Traceback" not in err, (rc, err)
     assert all(n in err for n in needles) and "transforms.json" in err, err
+
+
+def test_reconstruct_with_colmap_cameras(tmp_path):
+    """--cameras colmap: COLMAP runs on the photos themselves (a scene it can pose), the outputs are in its cameras'
+    frame (relative poses of the export equal the true ones up to COLMAP's error), and photos it cannot pose are
+    refused with one line."""
+    from PIL import Image
+
+    from distill.export import read_transforms_json
+    from distill.geometry_eval import relative_pose_errors
+    from distill.weights import shipped_weights
+
+    data = tmp_path / "data"
+    assert _h.cli("render-dataset", "--rig", "varied", "--azimuth-span", "40", "--elevation", "25", "35",
+                  "--ground-texture", "noise", "--size", "252", "252", "--scenes", "1", "--views", "5",
+                  "--renderer", "gl", "--seed", "323", "--out", data).returncode == 0
+    scene = next(data.iterdir())
+    truth, _ = read_transforms_json(scene / "transforms.json")
+    out = tmp_path / "out"
+    r = _h.cli("reconstruct", scene / "images", "--weights", shipped_weights()[0], "--out", out, "--device", "cpu",
+               "--cameras", "colmap", "--resolution", "126", "--mesh", "views", "--texture", "128", "--faces", "2000",
+               "--path-steps", "2")
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    assert "COLMAP posed 5 of 5 frames" in r.stdout and "Cameras: given (COLMAP, run on the frames)" in r.stdout
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["cameras"] == "given" and m["cameras_file"].startswith("colmap")
+    assert m["predicted_vs_given_cameras"][0]["pairs"] == 10
+    exported, _ = read_transforms_json(out / "transforms.json")
+    rot, trans = relative_pose_errors(exported.cam_from_world, truth.cam_from_world)
+    assert float(rot.max()) < 3.0 and float(trans.max()) < 10.0, (rot, trans)
+
+    flat = tmp_path / "flat"
+    flat.mkdir()
+    for i in range(3):
+        Image.new("RGB", (96, 96), (90, 120, 150)).save(flat / f"{i}.png")
+    bad = _h.cli("reconstruct", flat, "--weights", shipped_weights()[0], "--out", tmp_path / "o2", "--device", "cpu",
+                 "--cameras", "colmap")
+    _h.assert_one_line_error(bad, "COLMAP posed 0 of 3 frames")
+    assert not (tmp_path / "o2").exists()
