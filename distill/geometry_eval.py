@@ -26,13 +26,15 @@ corresponding valid pixels; then, on one seeded subsample of those pixels (the s
 accuracy = mean distance from each aligned predicted point to its nearest true point, completeness = mean
 distance from each true point to its nearest aligned predicted point, Chamfer = their mean; in the truth's
 units and divided by the scene's extent (the mean distance of the valid true points to their centroid: *_rel).
+Intrinsics: FoV err = the mean |predicted - true| horizontal field of view 2 atan(W / 2 fx) in degrees over the
+views (a method's views with a finite K; identity has none).
 Methods: the model, "colmap" when asked (`GeometrySettings.colmap`: COLMAP's SIFT, matching and incremental
 mapping on the same views, `distill.sfm`; cameras only, and a view it does not register fails every pair it is
 in), "identity" (every camera at the first camera's pose, a constant depth equal to the median
 true depth, points = that depth unprojected by the true K from the first camera: what knowing nothing gives)
 and "oracle" (the truth itself: AUC 100, AbsRel 0, Chamfer 0; the sanity row).
 Aggregation: the "mean" rows pool the pairs of all scenes for the camera metrics (as the release pools a
-category's sequences) and average the per-scene values for depth and points.
+category's sequences) and average the per-scene values for the FoV, depth and points.
 """
 from __future__ import annotations
 
@@ -50,11 +52,12 @@ from .geometry import rotation_angle_deg as _rotation_angle_deg
 METHODS = ("model", "colmap", "identity", "oracle")
 THRESHOLDS = (5, 15, 30)
 CAMERA_KEYS = tuple(f"{m}{t}" for m in ("rra", "rta", "auc") for t in THRESHOLDS)
+INTRINSIC_KEYS = ("fov_err",)
 DEPTH_KEYS = ("absrel_frame", "delta1_frame", "absrel_scene", "delta1_scene")
 POINT_KEYS = ("acc", "comp", "chamfer", "acc_rel", "comp_rel", "chamfer_rel")
 # the table's columns: key -> (header, format)
 COLUMNS = {"rra15": ("RRA@15", "{:.1f}"), "rta15": ("RTA@15", "{:.1f}"), "auc5": ("AUC@5", "{:.1f}"),
-           "auc15": ("AUC@15", "{:.1f}"), "auc30": ("AUC@30", "{:.1f}"),
+           "auc15": ("AUC@15", "{:.1f}"), "auc30": ("AUC@30", "{:.1f}"), "fov_err": ("FoV err (°)", "{:.1f}"),
            "absrel_frame": ("AbsRel (frame median)", "{:.3f}"), "delta1_frame": ("δ1 (frame)", "{:.1f}"),
            "absrel_scene": ("AbsRel (scene scale)", "{:.3f}"), "delta1_scene": ("δ1 (scene)", "{:.1f}"),
            "acc": ("Acc", "{:.4f}"), "comp": ("Comp", "{:.4f}"), "chamfer": ("Chamfer", "{:.4f}")}
@@ -294,14 +297,24 @@ def _predict(model, images: Tensor, device: str) -> dict:
     H, W = images.shape[-2:]
     x = images[None].to(device)
     out = model(x, heads={"camera", "depth", "point"}) if isinstance(model, VGGTNVS) else model(x)
-    pred = {"E": None, "depth": None, "points": None}
+    pred = {"E": None, "K": None, "depth": None, "points": None}
     if "pose_enc" in out:
-        pred["E"], _ = decode_pose(out["pose_enc"][0].float(), (H, W))
+        pred["E"], pred["K"] = decode_pose(out["pose_enc"][0].float(), (H, W))
     if "depth" in out:
         pred["depth"] = out["depth"][0, ..., 0]
     if "world_points" in out:
         pred["points"] = out["world_points"][0]
     return {k: None if v is None else v.detach().to("cpu", F64) for k, v in pred.items()}
+
+
+def fov_error_deg(K_pred: Tensor, K_true: Tensor, width: int) -> float:
+    """Mean |predicted - true| horizontal field of view, 2 atan(W / 2 fx), in degrees over the views whose
+    predicted K is finite (NaN when none is)."""
+    fp = 2 * torch.atan(width / 2 / K_pred[:, 0, 0].to(F64))
+    ft = 2 * torch.atan(width / 2 / K_true[:, 0, 0].to(F64))
+    err = torch.rad2deg((fp - ft).abs())
+    err = err[torch.isfinite(err)]
+    return float(err.mean()) if err.numel() else float("nan")
 
 
 def _identity(sample: dict) -> dict:
@@ -314,7 +327,7 @@ def _identity(sample: dict) -> dict:
     E = torch.eye(3, 4, dtype=F64).repeat(S, 1, 1)
     z = float(_median(depth_true[valid])) if valid.any() else 1.0
     depth = torch.full_like(depth_true, z)
-    return {"E": E, "depth": depth, "points": depth_to_world_points(depth, sample["K"].to(F64), E)}
+    return {"E": E, "K": None, "depth": depth, "points": depth_to_world_points(depth, sample["K"].to(F64), E)}
 
 
 def _score(pred: dict, sample: dict, has_depth: bool, max_points: int, seed: int) -> tuple[dict, tuple]:
@@ -327,6 +340,8 @@ def _score(pred: dict, sample: dict, has_depth: bool, max_points: int, seed: int
     else:
         rot = trans = torch.empty(0, dtype=F64)
         row |= {k: float("nan") for k in CAMERA_KEYS}
+    row["fov_err"] = fov_error_deg(pred["K"], sample["K"], sample["images"].shape[-1]) if pred.get("K") is not None \
+        else float("nan")
     valid = sample["valid"]
     if has_depth and pred["depth"] is not None:
         row |= depth_metrics(pred["depth"], sample["depth"], valid)
@@ -376,7 +391,7 @@ def evaluate_geometry(model, data_path, settings: GeometrySettings | None = None
         views = list(range(min(st.views, n)))
         sample = make_sample(scene, views, len(views))
         has_depth = bool(sample["has_depth"])
-        truth = {"E": sample["cam_from_world"].to(F64), "depth": sample["depth"].to(F64),
+        truth = {"E": sample["cam_from_world"].to(F64), "K": sample["K"].to(F64), "depth": sample["depth"].to(F64),
                  "points": sample["points"].to(F64)}
         preds = {"identity": _identity(sample), "oracle": truth}
         if model is not None:
@@ -385,7 +400,7 @@ def evaluate_geometry(model, data_path, settings: GeometrySettings | None = None
             from .sfm import colmap_cameras
 
             sfm = colmap_cameras(sample["images"], seed=st.seed + si)
-            preds["colmap"] = {"E": sfm.cam_from_world, "depth": None, "points": None}
+            preds["colmap"] = {"E": sfm.cam_from_world, "K": sfm.K, "depth": None, "points": None}
             registered.append(sfm.registered)
         scene_row = {"scene": scene.name, "views": len(views)}
         for m in methods:
@@ -393,14 +408,15 @@ def evaluate_geometry(model, data_path, settings: GeometrySettings | None = None
             scene_row[m] = r
             pairs[m][0].append(rot)
             pairs[m][1].append(trans)
-            for k in DEPTH_KEYS + POINT_KEYS:
+            for k in INTRINSIC_KEYS + DEPTH_KEYS + POINT_KEYS:
                 if math.isfinite(r[k]):
                     sums[m].setdefault(k, []).append(r[k])
         table.per_scene.append(scene_row)
     for m in methods:
         rot, trans = torch.cat(pairs[m][0]), torch.cat(pairs[m][1])
         row = pose_metrics(rot, trans) if rot.numel() else {k: float("nan") for k in CAMERA_KEYS}
-        row |= {k: float(np.mean(sums[m][k])) if sums[m].get(k) else float("nan") for k in DEPTH_KEYS + POINT_KEYS}
+        row |= {k: float(np.mean(sums[m][k])) if sums[m].get(k) else float("nan")
+                for k in INTRINSIC_KEYS + DEPTH_KEYS + POINT_KEYS}
         row["pairs"] = int(rot.numel())
         if m == "colmap":
             row["registered"] = sum(registered)

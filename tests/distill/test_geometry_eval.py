@@ -203,8 +203,11 @@ def test_geometry_table_end_to_end(dataset):
         assert math.isfinite(table.rows["identity"][k]), (k, table.rows["identity"])
     assert table.rows["identity"]["rta30"] == 0.0   # zero-length translations are 90 degrees off
     md = table.markdown()
-    assert md.splitlines()[0].startswith("| method | RRA@15 | RTA@15 | AUC@5 | AUC@15 | AUC@30 | AbsRel (frame median)")
-    assert "| oracle | 100.0 | 100.0 | 100.0 | 100.0 | 100.0 | 0.000 | 100.0 | 0.000 | 100.0 | 0.0000 | 0.0000 | 0.0000 |" in md
+    assert md.splitlines()[0].startswith("| method | RRA@15 | RTA@15 | AUC@5 | AUC@15 | AUC@30 | FoV err (°) | "
+                                         "AbsRel (frame median)")
+    assert ("| oracle | 100.0 | 100.0 | 100.0 | 100.0 | 100.0 | 0.0 | 0.000 | 100.0 | 0.000 | 100.0 | 0.0000 | 0.0000 "
+            "| 0.0000 |") in md
+    assert math.isnan(table.rows["identity"]["fov_err"]) and math.isfinite(table.rows["model"]["fov_err"])
     assert "model · scene_a" in md
 
 
@@ -253,7 +256,7 @@ def test_colmap_poses_a_textured_scene_and_scores_as_a_baseline(textured_views):
     assert list(table.rows) == ["colmap", "identity", "oracle"]
     c = table.rows["colmap"]
     assert c["registered"] == 5 and c["views"] == 5 and table.per_scene[0]["colmap"]["registered"] == 5
-    assert c["rra5"] == 100.0 and c["auc30"] > 80.0
+    assert c["rra5"] == 100.0 and c["auc30"] > 80.0 and c["fov_err"] < 1.0          # COLMAP's focal lengths
     assert math.isnan(c["absrel_frame"]) and math.isnan(c["chamfer"])          # cameras only
     md = table.markdown()
     assert "| colmap | 100.0 |" in md and "colmap registered 5 of 5 views" in md
@@ -267,6 +270,21 @@ def test_cli_colmap_row(textured_views, tmp_path, capsys):
     doc = json.loads(out.read_text())
     assert doc["settings"]["colmap"] is True and doc["table"]["colmap"]["registered"] == 5
     assert doc["table"]["colmap"]["absrel_frame"] is None          # no depth: null, strict JSON
+
+
+def test_fov_error_is_the_mean_absolute_angle():
+    from distill.geometry_eval import fov_error_deg
+
+    W = 100.0
+    def K(fov_deg):
+        f = W / 2 / math.tan(math.radians(fov_deg) / 2)
+        return torch.tensor([[f, 0.0, W / 2], [0.0, f, W / 2], [0.0, 0.0, 1.0]], dtype=F64)
+    true = torch.stack([K(50.0), K(60.0), K(40.0)])
+    pred = torch.stack([K(52.0), K(57.0), K(40.0)])
+    assert fov_error_deg(pred, true, int(W)) == pytest.approx(5.0 / 3, abs=1e-9)
+    pred[1] = float("nan")                                       # an unposed view is left out
+    assert fov_error_deg(pred, true, int(W)) == pytest.approx(1.0, abs=1e-9)
+    assert math.isnan(fov_error_deg(torch.full((3, 3, 3), float("nan")), true, int(W)))
 
 
 def test_colmap_without_features_registers_nothing_and_every_pair_fails():
