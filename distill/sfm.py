@@ -10,8 +10,9 @@ Each view gets its own SIMPLE_PINHOLE camera (a rendered image has no distortion
 COLMAP's default guess, 1.2 x the larger side, and bundle adjustment refines it): the model predicts its fov
 too, so neither is given the true intrinsics. COLMAP's mapper defaults are made for hundreds of photos of
 thousands of pixels (a model needs 10 images, its first pair 100 inliers); `ADAPTED` lowers the counts to what
-a few views of a hundred pixels can give, which registers more views here than the defaults (the numbers are
-in the weights README, stage 9). One thread and a fixed seed make a run reproducible.
+a few views of a hundred pixels can give, which registers more views here than the defaults (7 of the 64
+views of the first 8 scenes of data/eval_noise_arc90 with the defaults, 30 with these; the table is in
+distill/assets/weights/tiny_nvs/README.md). One thread and a fixed seed make a run reproducible.
 """
 from __future__ import annotations
 
