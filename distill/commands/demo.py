@@ -83,7 +83,7 @@ def _run(args: argparse.Namespace) -> int:
     if geometry == "auto":
         geometry = "oracle"
     why = ("" if geometry == "model" or args.geometry == "oracle" else
-           "the shipped tiny weights' camera head has collapsed (distill eval-geometry: AUC@30 0), so geometry is "
+           "the shipped tiny weights cannot pose views (distill eval-geometry: camera AUC@30 about 2), so geometry is "
            "the oracle (ground-truth depth and cameras: the generative head is given their reprojection and warps "
            "by them)" if weights is not None else
            "no shipped tiny weights under distill/assets/weights/, so geometry is the oracle (ground-truth depth)")
