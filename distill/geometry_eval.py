@@ -309,7 +309,8 @@ def _predict(model, images: Tensor, device: str) -> dict:
 
 def fov_error_deg(K_pred: Tensor, K_true: Tensor, width: int) -> float:
     """Mean |predicted - true| horizontal field of view, 2 atan(W / 2 fx), in degrees over the views whose
-    predicted K is finite (NaN when none is)."""
+    predicted K is finite (NaN when none is); K_pred, K_true [S, 3, 3] in pixels of images `width` wide. A metric
+    (a float), not a loss."""
     fp = 2 * torch.atan(width / 2 / K_pred[:, 0, 0].to(F64))
     ft = 2 * torch.atan(width / 2 / K_true[:, 0, 0].to(F64))
     err = torch.rad2deg((fp - ft).abs())

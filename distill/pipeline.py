@@ -252,7 +252,8 @@ def use_known_cameras(src, known, names: Sequence[str], frames, mode: str, padde
     given, scale = src.with_cameras(K, E)
     kind = "transforms.json" if known.source.endswith(".json") else "COLMAP"
     rows = None
-    what = "COLMAP, run on the frames" if known.source == "colmap" else f"{kind}, {known.source}"  # distill.sfm
+    from .sfm import SOURCE as RUN_ON_FRAMES
+    what = "COLMAP, run on the frames" if known.source == RUN_ON_FRAMES else f"{kind}, {known.source}"
     note = (f"Cameras: given ({what}), moved to the first one as the world and scaled by {scale:.4g} "
             "to the predicted depth's (VGGT's) scale; fusion, bake, teacher and warp use them.")
     if len(names) > 1:

@@ -26,6 +26,8 @@ from torch import Tensor
 
 from .errors import DistillError
 
+SOURCE = "colmap"  # KnownCameras.source of cameras COLMAP made from the frames themselves (colmap_known_cameras)
+
 # COLMAP's incremental-mapper settings changed for a few small views (defaults in the comments)
 ADAPTED = {"min_model_size": 2,                 # 10: a model of at least this many images
            "min_num_matches": 10,               # 15: matches for a pair to be used at all
@@ -98,7 +100,9 @@ def _run_colmap(pixels: list[np.ndarray], seed: int, adapted: bool) -> tuple[Ten
 
 
 def colmap_cameras(images: Tensor, seed: int = 0, adapted: bool = True) -> SfmResult:
-    """COLMAP's cameras for the views `images` [S, 3, H, W] (RGB in [0, 1]); see the module docstring."""
+    """COLMAP's cameras for the views `images` [S, 3, H, W] (RGB in [0, 1], quantised to 8 bits for COLMAP):
+    cam_from_world [S, 3, 4] and K [S, 3, 3] in OpenCV's convention (CONVENTIONS.md), NaN rows for views it did not
+    register; see the module docstring. Not differentiable (a discrete pipeline on a copy of the pixels)."""
     if not isinstance(images, Tensor) or images.dim() != 4 or images.shape[1] != 3:
         got = list(images.shape) if isinstance(images, Tensor) else type(images).__name__
         raise DistillError(f"images: expected a tensor [S, 3, H, W] of RGB views, got {got}")
@@ -126,8 +130,8 @@ def colmap_known_cameras(frames: list, names: list[str], seed: int = 0, adapted:
                            "or too little overlap between them); pass cameras you have (--cameras FILE) or more, "
                            "overlapping photos")
     known = KnownCameras(K[kept], E[kept], [tuple(pixels[i].shape[:2]) for i in kept], [names[i] for i in kept],
-                         "colmap")
+                         SOURCE)
     return known, dropped
 
 
-__all__ = ["ADAPTED", "SfmResult", "colmap_cameras", "colmap_known_cameras"]
+__all__ = ["ADAPTED", "SOURCE", "SfmResult", "colmap_cameras", "colmap_known_cameras"]

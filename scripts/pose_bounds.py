@@ -8,7 +8,7 @@ the true intrinsics or the model's predicted ones, and the solver's relative pos
 scores cameras (pairwise rotation / translation-direction errors, AUC@5/15/30):
   essential  COLMAP's calibrated two-view estimator (pycolmap, LO-RANSAC on E, 4 px): no depth used;
   pnp        COLMAP's absolute pose (P3P LO-RANSAC + refinement, 4 px) from view i's depth (true or predicted).
-A pair the solver cannot pose fails (rotation 180, translation 90). Run from the repository root:
+A pair the solver cannot pose fails every threshold. Run from the repository root:
   .venv/bin/python scripts/pose_bounds.py --data data/eval_noise_arc90 --matches exact --intrinsics true
   .venv/bin/python scripts/pose_bounds.py --data data/eval_noise_arc90 --matches patch --intrinsics predicted \\
       --weights runs/tiny_nvs_cpu_geometry_arc/model
@@ -26,8 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import distill  # noqa: E402,F401 - the thread policy before torch works
 from distill.data import load_scenes, make_sample  # noqa: E402
-from distill.geometry import rotation_angle_deg  # noqa: E402
-from distill.geometry_eval import pose_metrics  # noqa: E402
+from distill.geometry_eval import pose_metrics, relative_pose_errors  # noqa: E402
 
 F64 = torch.float64
 
@@ -132,16 +131,16 @@ def main() -> int:
             for j in range(i + 1, S):
                 xi, xj = true_matches(depth, K, E, i, j, a.cell, a.matches == "exact")
                 M = solve(a.solver, xi, xj, Kp[i], Kp[j], Dp[i], h, w)
-                R_true = E[j, :, :3] @ E[i, :, :3].T
-                t_true = E[j, :, 3] - R_true @ E[i, :, 3]
-                if M is None:
-                    rot.append(180.0), trans.append(90.0)
-                    continue
-                M = torch.as_tensor(M, dtype=F64)
-                rot.append(float(rotation_angle_deg(M[:, :3], R_true)))
-                c = float((M[:, 3] @ t_true).abs() / (M[:, 3].norm() * t_true.norm()).clamp_min(1e-12))
-                trans.append(float(np.degrees(np.arccos(min(c, 1.0)))))
-    m = pose_metrics(torch.tensor(rot, dtype=F64), torch.tensor(trans, dtype=F64))
+                # scored as distill.geometry_eval scores a method's cameras: view i at the origin, view j at M
+                # (NaN where the solver gave up, which fails every threshold)
+                pred = torch.full((2, 3, 4), float("nan"), dtype=F64)
+                pred[0] = torch.eye(3, 4, dtype=F64)
+                if M is not None:
+                    pred[1] = torch.as_tensor(M, dtype=F64)
+                r, t = relative_pose_errors(pred, E[[i, j]])
+                rot.append(r)
+                trans.append(t)
+    m = pose_metrics(torch.cat(rot), torch.cat(trans))
     print(f"{a.data} matches={a.matches} intrinsics={a.intrinsics} solver={a.solver}"
           + (f" depth={a.depth}" if a.solver == "pnp" else "") + f": {len(rot)} pairs")
     print("| RRA@15 | RTA@15 | AUC@5 | AUC@15 | AUC@30 |\n|---|---|---|---|---|")

@@ -113,8 +113,9 @@ def _run(args: argparse.Namespace) -> int:
         from ..sfm import colmap_known_cameras
         with progress.stage(f"COLMAP on {len(frames)} frames"):
             known, dropped = colmap_known_cameras(frames, names, seed=args.seed)
-        keep = [i for i, n in enumerate(names) if n not in set(dropped)]
-        frames, names = [frames[i] for i in keep], [names[i] for i in keep]
+        posed = set(known.names)
+        frames, names = zip(*[(f, n) for f, n in zip(frames, names) if n in posed])
+        frames, names = list(frames), list(names)
         print(f"reconstruct: COLMAP posed {len(names)} of {len(names) + len(dropped)} frames"
               + (f"; the others are left out ({', '.join(dropped)})" if dropped else ""), flush=True)
     sizes = sorted({im.size for im in frames})
