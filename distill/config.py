@@ -16,6 +16,11 @@ class ConfigError(DistillError):
     """A training config (file or override) that does not fit `TrainConfig`."""
 
 
+# A config is a few hundred settings, a few KB; YAML parses a 16 MB file for minutes, so larger files are refused
+# before they are read.
+MAX_CONFIG_BYTES = 1 << 20
+
+
 @dataclass
 class DataConfig:
     """path: a scene folder with transforms.json (`distill render-dataset` output or nerfstudio / Blender), or a
@@ -321,6 +326,10 @@ def load_config(path: str | Path | None, overrides: list[str] = ()) -> TrainConf
         p = Path(path)
         if not p.is_file():
             raise ConfigError(f"{p}: config file not found; pass a YAML file such as configs/tiny_nvs.yaml")
+        size = p.stat().st_size
+        if size > MAX_CONFIG_BYTES:
+            raise ConfigError(f"{p}: {size / 2**20:.1f} MB, over the limit of {MAX_CONFIG_BYTES >> 20} MB for a "
+                              "config; a config holds settings only (pass data as data.path=FOLDER)")
         try:
             data = yaml.safe_load(p.read_text()) or {}
         except yaml.YAMLError as exc:
