@@ -45,6 +45,15 @@ class ExportError(DistillError):
 # ----------------------------------------------------------------------------- files
 
 def _check_targets(paths: Sequence[Path], overwrite: bool) -> None:
+    """Refuse, before any work, a target that exists without `overwrite` or is a folder, and a file where a
+    target's folder goes (`out/colmap` a file: its mkdir would fail with a bare EEXIST after the compute)."""
+    for p in paths:
+        base = p.parent
+        while not base.exists() and base != base.parent:
+            base = base.parent
+        if not base.is_dir():
+            raise ExportError(f"{base}: is a file, where the folder {p.parent} for {p.name} goes; move it away "
+                              "or choose another output")
     for p in paths:
         if p.exists() and not overwrite:
             raise ExportError(f"{p}: exists; pass overwrite=True (--overwrite) to replace it or choose another output")

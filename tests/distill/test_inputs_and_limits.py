@@ -51,3 +51,30 @@ def test_a_huge_config_is_refused_by_its_size_at_once(tmp_path, capsys):
     assert time.perf_counter() - t0 < 2
     _one_line(capsys, main(["train", str(big), f"out={tmp_path / 'run'}"]), "big.yaml", "MB", "limit")
     assert not (tmp_path / "run").exists()
+
+
+# ------------------------------------------------------------------------------------------ 13: raw messages
+def _dataset(root: Path, n_views: int = 3, size: int = 30) -> Path:
+    from distill.data import write_scene_dataset
+
+    g = torch.Generator().manual_seed(0)
+    cams = Camera.orbit(n_views, 3.0, elevation_deg=20, fov_x_deg=60, width=size, height=size)
+    write_scene_dataset(root, torch.rand(n_views, size, size, 3, generator=g), cams,
+                        2.0 + torch.rand(n_views, size, size, generator=g),
+                        torch.ones(n_views, size, size, dtype=torch.bool))
+    return root
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    return _dataset(tmp_path_factory.mktemp("ds") / "scene_0000")
+
+
+def test_export_names_a_file_in_the_way_of_the_colmap_folder(tmp_path, scene, capsys):
+    out = tmp_path / "D"
+    out.mkdir()
+    (out / "colmap").write_text("my notes")
+    rc = main(["export", str(scene), "--out", str(out), "--formats", "colmap"])
+    err = _one_line(capsys, rc, str(out / "colmap"), "is a file", "move it away")
+    assert "Errno" not in err
+    assert (out / "colmap").read_text() == "my notes"
