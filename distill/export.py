@@ -431,12 +431,6 @@ class ColmapModel:
     tracks: list[np.ndarray]
 
 
-# COLMAP camera models this reader takes: the indices of (fx, fy, cx, cy) in the parameters, and where the distortion
-# parameters (all zero, or the model is refused) begin
-_UNDISTORTED = {"PINHOLE": ((0, 1, 2, 3), 4), "SIMPLE_PINHOLE": ((0, 0, 1, 2), 3), "SIMPLE_RADIAL": ((0, 0, 1, 2), 3),
-                "RADIAL": ((0, 0, 1, 2), 3), "OPENCV": ((0, 1, 2, 3), 4), "FULL_OPENCV": ((0, 1, 2, 3), 4)}
-
-
 @dataclass(frozen=True)
 class ColmapViews:
     """The images of a COLMAP model in image-id order: names, camera ids, K [N, 3, 3] float64 (OpenCV, pixel
@@ -450,13 +444,20 @@ class ColmapViews:
 
 
 def _read_reconstruction(d: Path):
-    """pycolmap's Reconstruction of the model in folder `d` (binary, else text). A model without points3D (cameras
-    made by hand) is read as one without points, as COLMAP's own empty points3D file would give."""
+    """pycolmap's Reconstruction of the model in folder `d` (binary, else text), its files checked before and after
+    the read (distill.colmap_files: truncated files, non-unit or non-finite quaternions, unsupported cameras, focal
+    lengths that are not positive; each refused naming the file, the line of a text model and the image or
+    camera). A model without points3D is read as one without points, as COLMAP's own empty points3D file would
+    give: cameras need only cameras and images, and models made by hand or by a capture rig often have no
+    points."""
     import pycolmap
+
+    from . import colmap_files
 
     ext = next((e for e in ("bin", "txt") if (d / f"cameras.{e}").is_file() and (d / f"images.{e}").is_file()), None)
     if ext is None:
         raise ExportError(f"{d}: no COLMAP model (cameras and images .bin or .txt); pass the folder that holds it")
+    lines = colmap_files.scan(d, ext)
     with tempfile.TemporaryDirectory(prefix="distill-colmap-") as tmp:
         src = d
         if not (d / f"points3D.{ext}").is_file():
@@ -465,12 +466,18 @@ def _read_reconstruction(d: Path):
                 os.symlink(f.resolve(), src / f.name)
             (src / f"points3D.{ext}").write_bytes(struct.pack("<Q", 0) if ext == "bin" else b"")
         try:
-            return pycolmap.Reconstruction(str(src))
+            rec = pycolmap.Reconstruction(str(src))
         except Exception as exc:  # noqa: BLE001 - pycolmap raises RuntimeError / ValueError for bad files
-            raise ExportError(f"{d}: unreadable COLMAP model ({str(exc).strip()[:120]})") from None
+            raise ExportError(f"{d}: unreadable COLMAP model ({str(exc).strip()[:120]}): one of its .{ext} files "
+                              f"is truncated or corrupt; {colmap_files.reexport(ext)}") from None
+    colmap_files.check_model(rec, d, ext, lines)
+    return rec
 
 
 def _views(rec, d: Path) -> ColmapViews:
+    """The images of a Reconstruction checked by distill.colmap_files.check_model."""
+    from .colmap_files import UNDISTORTED
+
     ids = sorted(rec.images)
     if not ids:
         raise ExportError(f"{d}: the COLMAP model holds no images")
@@ -478,13 +485,11 @@ def _views(rec, d: Path) -> ColmapViews:
     for i in ids:
         im = rec.images[i]
         cam = rec.cameras[im.camera_id]
-        model, p = cam.model.name, np.asarray(cam.params, dtype=np.float64)
-        if model not in _UNDISTORTED or np.any(p[_UNDISTORTED[model][1]:] != 0):
-            raise ExportError(f"{d}: camera {im.camera_id} is {model} with parameters {p.tolist()}; this reader takes "
-                              "models without distortion: undistort the model first (colmap image_undistorter)")
-        fx, fy, cx, cy = p[list(_UNDISTORTED[model][0])]
+        fx, fy, cx, cy = np.asarray(cam.params, dtype=np.float64)[list(UNDISTORTED[cam.model.name][0])]
         Ks.append([[fx, 0.0, cx - 0.5], [0.0, fy, cy - 0.5], [0.0, 0.0, 1.0]])
-        Es.append(im.cam_from_world().matrix())
+        pose = im.cam_from_world()  # a unit quaternion within colmap_files.QUAT_TOLERANCE: normalised here
+        x, y, z, w = pose.rotation.quat
+        Es.append(np.concatenate([quat_wxyz_to_rotation([w, x, y, z]), np.asarray(pose.translation)[:, None]], 1))
         sizes.append((int(cam.height), int(cam.width)))
     return ColmapViews([rec.images[i].name for i in ids], [int(rec.images[i].camera_id) for i in ids],
                        np.asarray(Ks, dtype=np.float64), np.asarray(Es, dtype=np.float64), sizes)

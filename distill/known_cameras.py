@@ -73,7 +73,9 @@ class KnownCameras:
 
 
 def _read_colmap(d: Path) -> KnownCameras:
-    """The cameras of a COLMAP model (pycolmap, through distill.export's reader)."""
+    """The cameras of a COLMAP model (pycolmap, through distill.export's reader, which refuses by file, line and
+    image what pycolmap would read wrong: distill.colmap_files). points3D may be missing: cameras need only
+    cameras and images."""
     from .export import ExportError, read_colmap_views
 
     try:

@@ -78,3 +78,152 @@ def test_export_names_a_file_in_the_way_of_the_colmap_folder(tmp_path, scene, ca
     err = _one_line(capsys, rc, str(out / "colmap"), "is a file", "move it away")
     assert "Errno" not in err
     assert (out / "colmap").read_text() == "my notes"
+
+
+# ------------------------------------------------------------------------------------------ 6, 8, 13: COLMAP files
+NAMES = ["a.png", "b.png", "c.png"]
+
+
+def _cams():
+    return Camera.orbit(3, 3.0, elevation_deg=25, width=160, height=120, fov_x_deg=55)
+
+
+def _text_model(d: Path, modern: bool = False) -> Path:
+    """A COLMAP text model as COLMAP writes it: cameras, images, points3D (and rigs, frames: `modern`, 3.12+)."""
+    import shutil
+
+    from distill.export import write_colmap
+
+    write_colmap(d / "full", _cams(), NAMES)
+    keep = ("cameras", "images", "points3D") + (("rigs", "frames") if modern else ())
+    for f in (d / "full").iterdir():
+        if f.suffix == ".txt" and f.stem in keep:
+            shutil.copy(f, d / f.name)
+    shutil.rmtree(d / "full")
+    return d
+
+
+def _edit_line(path: Path, first: str, index: int, value: str) -> int:
+    """Set field `index` of the data line starting with `first` to `value`; returns its line number (from 1)."""
+    lines = path.read_text().splitlines()
+    no = next(i for i, l in enumerate(lines) if l.split()[:1] == [first])
+    fields = lines[no].split()
+    fields[index] = value
+    lines[no] = " ".join(fields)
+    path.write_text("\n".join(lines) + "\n")
+    return no + 1
+
+
+def _binary_model(d: Path, quats=None, trans=None, params=None, model_id: int = 1, points3d: bool = True) -> Path:
+    """A COLMAP binary model (cameras.bin, images.bin, points3D.bin as COLMAP before 3.12 writes them) of _cams()
+    with the given quaternions (w, x, y, z), translations or camera parameters in place of the true ones."""
+    from distill.export import rotation_to_quat_wxyz
+
+    d.mkdir(parents=True)
+    cams = _cams()
+    K, E = cams.K.double().numpy(), cams.cam_from_world.double().numpy()
+    with open(d / "cameras.bin", "wb") as f:
+        f.write(struct.pack("<Q", 3))
+        for i in range(3):
+            p = params[i] if params else (K[i, 0, 0], K[i, 1, 1], K[i, 0, 2] + 0.5, K[i, 1, 2] + 0.5)
+            f.write(struct.pack("<iiQQ", i + 1, model_id, 160, 120) + struct.pack(f"<{len(p)}d", *p))
+    with open(d / "images.bin", "wb") as f:
+        f.write(struct.pack("<Q", 3))
+        for i in range(3):
+            q = quats[i] if quats else rotation_to_quat_wxyz(E[i, :, :3])
+            t = trans[i] if trans else E[i, :, 3]
+            f.write(struct.pack("<idddddddi", i + 1, *q, *t, i + 1) + NAMES[i].encode() + b"\0")
+            f.write(struct.pack("<Q", 1) + struct.pack("<ddq", 1.0, 2.0, -1))
+    if points3d:
+        (d / "points3D.bin").write_bytes(struct.pack("<Q", 0))
+    return d
+
+
+def _refused(src: Path, *needles) -> str:
+    from distill.known_cameras import CamerasError, read_known_cameras
+
+    with pytest.raises(CamerasError) as info:
+        read_known_cameras(src)
+    msg = str(info.value)
+    assert "\n" not in msg and all(n.lower() in msg.lower() for n in needles), (needles, msg)
+    return msg
+
+
+@pytest.mark.parametrize("value, needle", [("0 0 0 0", "norm 0"), ("0.76 1.19 1.19 -0.76", "norm 2"),
+                                           ("nan 0 0 1", "not a number"), ("1 inf 0 0", "not a number")])
+def test_colmap_text_quaternions_not_a_rotation_are_refused_by_file_line_and_image(tmp_path, value, needle):
+    d = _text_model(tmp_path / "m")
+    lines = (d / "images.txt").read_text().splitlines()
+    no = next(i for i, l in enumerate(lines) if l.startswith("2 "))
+    fields = lines[no].split()
+    fields[1:5] = value.split()
+    lines[no] = " ".join(fields)
+    (d / "images.txt").write_text("\n".join(lines) + "\n")
+    _refused(d, str(d / "images.txt"), f"line {no + 1}", "'b.png'", "quaternion", needle)
+
+
+def test_colmap_frames_txt_quaternion_is_checked_too(tmp_path):
+    d = _text_model(tmp_path / "m", modern=True)
+    no = None
+    for k in range(2, 6):
+        no = _edit_line(d / "frames.txt", "3", k, "0")
+    _refused(d, str(d / "frames.txt"), f"line {no}", "'c.png'", "norm 0")
+
+
+@pytest.mark.parametrize("quats, trans, needle", [
+    ([(1, 0, 0, 0), (0, 0, 0, 0), (1, 0, 0, 0)], None, "norm 0"),
+    ([(1, 0, 0, 0), (1, 0, 0, 0), (2, 0, 0, 0)], None, "norm 2"),
+    ([(1, 0, 0, 0), (float("nan"), 0, 0, 0), (1, 0, 0, 0)], None, "not a number"),
+    (None, [(0, 0, 3), (0, 0, 3), (0, float("inf"), 3)], "translation"),
+])
+def test_colmap_binary_poses_are_checked_by_file_and_image(tmp_path, quats, trans, needle):
+    d = _binary_model(tmp_path / "m", quats, trans)
+    bad = "'b.png'" if quats and quats[1] != (1, 0, 0, 0) else "'c.png'"
+    _refused(d, str(d / "images.bin"), bad, needle)
+
+
+@pytest.mark.parametrize("value", ["0", "-150", "nan"])
+def test_colmap_focal_length_must_be_positive_naming_file_line_and_camera(tmp_path, value):
+    d = _text_model(tmp_path / "m")
+    no = _edit_line(d / "cameras.txt", "2", 4, value)
+    _refused(d, str(d / "cameras.txt"), f"line {no}", "camera 2", "focal length" if value != "nan" else "not a number")
+    b = _binary_model(tmp_path / "b", params=[(150, 150, 80, 60), (float(value), 150, 80, 60), (150, 150, 80, 60)])
+    _refused(b, str(b / "cameras.bin"), "camera 2", "focal length" if value != "nan" else "not finite")
+
+
+@pytest.mark.parametrize("model, params", [("OPENCV_FISHEYE", "150 150 80 60 0.1 0 0 0"),
+                                           ("FULL_OPENCV", "150 150 80 60 0.1 0 0 0 0 0 0 0"),
+                                           ("FOV", "150 150 80 60 0.2")])
+def test_unsupported_colmap_camera_models_are_refused_listing_the_supported(tmp_path, model, params):
+    d = _text_model(tmp_path / "m")
+    lines = (d / "cameras.txt").read_text().splitlines()
+    no = next(i for i, l in enumerate(lines) if l.startswith("1 "))
+    lines[no] = f"1 {model} 160 120 {params}"
+    (d / "cameras.txt").write_text("\n".join(lines) + "\n")
+    _refused(d, str(d / "cameras.txt"), f"line {no + 1}", "camera 1", model, "SIMPLE_PINHOLE, PINHOLE",
+             "undistort")
+
+
+def test_a_colmap_model_without_points3d_is_read(tmp_path):
+    from distill.known_cameras import read_known_cameras
+
+    d = _text_model(tmp_path / "t")
+    (d / "points3D.txt").unlink()
+    b = _binary_model(tmp_path / "b", points3d=False)
+    for src in (d, b):
+        k = read_known_cameras(src)
+        assert k.names == NAMES
+        torch.testing.assert_close(k.cam_from_world.float(), _cams().cam_from_world, atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("which", ["images.bin", "cameras.bin"])
+def test_a_truncated_colmap_binary_is_named_with_what_to_do(tmp_path, capsys, which):
+    d = _binary_model(tmp_path / "m")
+    data = (d / which).read_bytes()
+    (d / which).write_bytes(data[:len(data) // 2])
+    _refused(d, str(d / which), "truncated", "re-export")
+    photos = _photos(tmp_path / "photos", NAMES, (160, 120))
+    rc = main(["reconstruct", str(photos), "--weights", str(WEIGHTS), "--out", str(tmp_path / "out"),
+               "--cameras", str(d), "--resolution", "28"])
+    err = _one_line(capsys, rc, "--cameras", str(d / which), "truncated")
+    assert "unordered_map" not in err and not (tmp_path / "out").exists()
