@@ -1,16 +1,19 @@
 """Known cameras for the source views: read from a nerfstudio transforms.json (distill.data.transforms_json)
 or a COLMAP model (text or binary, through pycolmap as distill.export reads it), matched to the input frames by
-file name, and carried through VGGT's preprocessing.
+file name and, where several listed images share it, by the longest run of folders their paths share (`match`),
+and carried through VGGT's preprocessing.
 
 Users often have cameras from COLMAP or a capture rig. `read_known_cameras` reads them (OpenCV convention, pixel
-centres at integers, intrinsics of each image at the size the model was made for); `for_frames` picks the
+centres at integers, intrinsics of each image at the size the model was made for); `select` keeps those of
+the frames, named as the frames; `for_frames` picks the
 entries of the given frames in their order and maps each K through the resize / crop / pad that
 `model.preprocess_images` applied (`model.preprocess_intrinsics`); `GeometrySource.with_cameras` then puts the
 predicted depth into the given cameras' frame.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+import os
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Sequence
 
@@ -38,25 +41,63 @@ class KnownCameras:
     def __len__(self) -> int:
         return len(self.names)
 
-    def for_frames(self, names: Sequence[str], frame_sizes: Sequence[tuple[int, int]], mode: str = "crop",
-                   padded: tuple[int, int] | None = None, final: tuple[int, int] | None = None
-                   ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(K [S, 3, 3], cam_from_world [S, 3, 4]) of the frames `names` (matched by file name without folder,
-        then without extension) whose decoded sizes are `frame_sizes` (height, width), through VGGT's
-        preprocessing (`mode`, the padding of mixed sizes to `padded`, then a resize to `final`, both (H, W))."""
-        from model.images import preprocess_intrinsics, scale_intrinsics
-
-        index = {}
-        for i, n in enumerate(self.names):
-            index.setdefault(Path(n).name, i)
-            index.setdefault(Path(n).stem, i)
-        Ks, Es = [], []
-        for name, (h, w) in zip(names, frame_sizes):
-            i = index.get(Path(name).name, index.get(Path(name).stem))
-            if i is None:
+    def match(self, names: Sequence[str], folder=None) -> list[int]:
+        """The index of each frame's camera. Frame `name` (a path, under `folder` when given) takes the listed
+        image of the same file name (else of the same name without extension) whose path shares the longest
+        run of trailing folders with the frame's: a transforms.json that lists other/0001.png before
+        images/0001.png gives images/0001.png to the photo images/0001.png. The listed paths of a
+        transforms.json are taken from its folder (so ../images/... compares as the real folder), COLMAP's as
+        listed. A tie is refused, listing the candidates, as are a frame without a camera and two frames that
+        take the same one."""
+        base = os.path.dirname(os.path.abspath(self.source)) if self.source.endswith(".json") else None
+        listed = [_parts(os.path.join(base, n) if base else n) for n in self.names]
+        by_name: dict[str, list[int]] = {}
+        by_stem: dict[str, list[int]] = {}
+        for i, p in enumerate(listed):
+            by_name.setdefault(p[-1], []).append(i)
+            by_stem.setdefault(Path(p[-1]).stem, []).append(i)
+        picked: dict[int, str] = {}
+        out = []
+        for name in names:
+            frame = _parts(os.path.abspath(os.path.join(folder, name)) if folder is not None else name)
+            same = by_name.get(frame[-1]) or by_stem.get(Path(frame[-1]).stem)
+            if not same:
                 raise CamerasError(f"--cameras {self.source}: no camera for frame {name!r}; the file lists "
                                    f"{len(self.names)} images (e.g. {self.names[0]!r}); name the frames as the "
                                    "camera file does")
+            shared = {i: _shared_suffix(listed[i], frame) for i in same}
+            best = [i for i in same if shared[i] == max(shared.values())]
+            if len(best) > 1:
+                folders = sorted({os.path.dirname(self.names[i]) for i in best} - {""})
+                raise CamerasError(f"--cameras {self.source}: frame {name!r} matches {len(best)} images of the file "
+                                   f"equally ({', '.join(repr(self.names[i]) for i in best[:4])}); "
+                                   + (f"pass the photos from the folder the file names ({', '.join(folders[:4])}) "
+                                      "or list each image once" if folders else "list each image once"))
+            if best[0] in picked:
+                raise CamerasError(f"--cameras {self.source}: frames {picked[best[0]]!r} and {name!r} both match "
+                                   f"{self.names[best[0]]!r}; give each frame the name of its own image")
+            picked[best[0]] = name
+            out.append(best[0])
+        return out
+
+    def select(self, names: Sequence[str], folder=None) -> "KnownCameras":
+        """The cameras of frames `names` (under `folder`) in their order, named as the frames (see `match`), so
+        that later look-ups by frame name are exact."""
+        idx = self.match(names, folder)
+        return replace(self, K=self.K[idx], cam_from_world=self.cam_from_world[idx],
+                       sizes=[self.sizes[i] for i in idx], names=list(names),
+                       camera_ids=tuple(self.camera_ids[i] for i in idx) if self.camera_ids else ())
+
+    def for_frames(self, names: Sequence[str], frame_sizes: Sequence[tuple[int, int]], mode: str = "crop",
+                   padded: tuple[int, int] | None = None, final: tuple[int, int] | None = None
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(K [S, 3, 3], cam_from_world [S, 3, 4]) of the frames `names` (matched by path, see `match`) whose
+        decoded sizes are `frame_sizes` (height, width), through VGGT's preprocessing (`mode`, the padding of
+        mixed sizes to `padded`, then a resize to `final`, both (H, W))."""
+        from model.images import preprocess_intrinsics, scale_intrinsics
+
+        Ks, Es = [], []
+        for name, (h, w), i in zip(names, frame_sizes, self.match(names)):
             K = self.K[i].double()
             kh, kw = self.sizes[i]
             if (kh, kw) != (h, w):  # cameras calibrated at another resolution of the same image
@@ -70,6 +111,19 @@ class KnownCameras:
             Ks.append(K.float())
             Es.append(self.cam_from_world[i].float())
         return torch.stack(Ks), torch.stack(Es)
+
+
+def _parts(path: str) -> tuple[str, ...]:
+    """The components of a path, normalised (`a/./b/../c` -> a, c), without a root."""
+    return tuple(p for p in Path(os.path.normpath(path)).parts if p not in ("/", "."))
+
+
+def _shared_suffix(a: tuple[str, ...], b: tuple[str, ...]) -> int:
+    """How many folders above the file name two paths share, counted from the end."""
+    n = 0
+    while n + 1 < min(len(a), len(b)) and a[-2 - n] == b[-2 - n]:
+        n += 1
+    return n
 
 
 def _read_colmap(d: Path) -> KnownCameras:

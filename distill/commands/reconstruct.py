@@ -43,11 +43,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--path-steps", type=int, default=6, help="novel views between consecutive predicted cameras")
     p.add_argument("--cameras", default=None, metavar="FILE|colmap",
                    help="known cameras of the frames: a transforms.json or a COLMAP model folder (text or binary), "
-                        "matched by file name; the predicted depth is brought to their frame and scale, and fusion, "
-                        "bake, teacher and warp use them (the report says how far the predicted ones were). "
-                        "'colmap' runs COLMAP on the frames themselves (pycolmap: SIFT, exhaustive matching, "
-                        "incremental mapping; distill/sfm.py) and uses the frames it poses, dropping the others "
-                        "(a folder named colmap: pass ./colmap/)")
+                        "matched by file name (and by folder where several images share it); the predicted depth "
+                        "is brought to their frame and scale, and fusion, bake, teacher and warp use them (the "
+                        "report says how far the predicted ones were). 'colmap' runs COLMAP on the frames "
+                        "themselves (pycolmap: SIFT, exhaustive matching, incremental mapping; distill/sfm.py) and "
+                        "uses the frames it poses, dropping the others (a folder named colmap: pass ./colmap/)")
     add_common(p)
 
 
@@ -105,6 +105,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.cameras not in (None, "colmap"):
         from ..known_cameras import read_known_cameras
         known = read_known_cameras(_camera_file(args))               # a bad camera file fails before any work too
+        known = known.select(names, args.input if args.input.is_dir() else args.input.parent)  # matched by path
         known.for_frames(names, [(im.size[1], im.size[0]) for im in frames], args.mode)
     is_nvs = pl.has_generative_head(args.weights)                   # a bad weights file fails before any work
     # + the generative head's views, + COLMAP

@@ -227,3 +227,58 @@ def test_a_truncated_colmap_binary_is_named_with_what_to_do(tmp_path, capsys, wh
                "--cameras", str(d), "--resolution", "28"])
     err = _one_line(capsys, rc, "--cameras", str(d / which), "truncated")
     assert "unordered_map" not in err and not (tmp_path / "out").exists()
+
+
+# ------------------------------------------------------------------------------------------ 7: frames by path
+def _capture(root: Path) -> tuple[Path, Camera]:
+    """A transforms.json at `root` listing other/0001.png before images/0001.png (other poses), then
+    images/0002.png; photos in root/images."""
+    from distill.export import write_transforms_json
+
+    cams = Camera.orbit(3, 3.0, elevation_deg=25, width=64, height=48, fov_x_deg=55)
+    root.mkdir()
+    tf = write_transforms_json(root / "transforms.json", cams, ["0001.png", "0001.png", "0002.png"], image_dir="")
+    doc = json.loads(tf.read_text())
+    for fr, path in zip(doc["frames"], ["other/0001.png", "images/0001.png", "images/0002.png"]):
+        fr["file_path"] = path
+    tf.write_text(json.dumps(doc))
+    _photos(root / "images", ("0001.png", "0002.png"))
+    _photos(root / "other", ("0001.png",))
+    return tf, cams
+
+
+def test_frames_take_the_camera_of_the_longest_common_path(tmp_path):
+    from distill.known_cameras import read_known_cameras
+
+    tf, cams = _capture(tmp_path / "cap")
+    known = read_known_cameras(tf)
+    mine = known.select(["0001.png", "0002.png"], tmp_path / "cap" / "images")
+    assert mine.names == ["0001.png", "0002.png"]
+    torch.testing.assert_close(mine.cam_from_world.float(), cams.cam_from_world[1:], atol=1e-5, rtol=0)
+    other = known.select(["0001.png"], tmp_path / "cap" / "other")
+    torch.testing.assert_close(other.cam_from_world.float(), cams.cam_from_world[:1], atol=1e-5, rtol=0)
+    _, E = known.for_frames(["images/0001.png"], [(48, 64)])
+    torch.testing.assert_close(E, cams.cam_from_world[1:2], atol=1e-5, rtol=0)
+
+
+def test_a_frame_two_cameras_fit_equally_is_refused_listing_them(tmp_path, capsys):
+    from distill.known_cameras import CamerasError, read_known_cameras
+
+    tf, _ = _capture(tmp_path / "cap")
+    with pytest.raises(CamerasError, match=r"'0001.png' .*'other/0001.png', 'images/0001.png'"):
+        read_known_cameras(tf).for_frames(["0001.png"], [(48, 64)])
+    photos = _photos(tmp_path / "photos", ("0001.png", "0002.png"))  # copied out of the capture: no folder tells
+    rc = main(["reconstruct", str(photos), "--weights", str(WEIGHTS), "--out", str(tmp_path / "out"),
+               "--cameras", str(tf), "--resolution", "28"])
+    _one_line(capsys, rc, "'0001.png'", "other/0001.png", "images/0001.png", "equally")
+    assert not (tmp_path / "out").exists()
+
+
+def test_reconstruct_matches_the_photos_folder_to_the_camera_file(tmp_path, capsys):
+    tf, _ = _capture(tmp_path / "cap")
+    # the cameras match (images/0001.png is the only image listed at the photos' own path), so the next check
+    # before the work, the weights file, is what refuses
+    rc = main(["reconstruct", str(tmp_path / "cap" / "images"), "--weights", str(tmp_path / "none.pt"),
+               "--out", str(tmp_path / "out"), "--cameras", str(tf), "--resolution", "28"])
+    err = _one_line(capsys, rc, "none.pt")
+    assert "--cameras" not in err
