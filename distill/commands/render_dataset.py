@@ -30,6 +30,7 @@ Seeds: training data uses seeds from 0 (--seed 0), the held-out split seeds from
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 
 import torch
@@ -126,8 +127,25 @@ def run(args: argparse.Namespace) -> int:
     with guarded_output(args.out, overwrite=True, command="render-dataset", folder=False):
         args.out.mkdir(parents=True, exist_ok=True)
         names = [f"scene_{args.seed + i:04d}" for i in range(args.scenes)]
+        _check_scene_folders(args.out, names, args.overwrite)
         report_leftovers(clean_leftovers(args.out, names), "render-dataset")
         return _render(args, sizes, min_views, elevation, fov, span, fixed, user_mesh)
+
+
+def _check_scene_folders(out: Path, names: list[str], overwrite: bool) -> None:
+    """Before any rendering, refuse a scene folder that would be replaced but is not distill's (no MARKER: a
+    user's folder, or one an older distill wrote) or is a link; a complete scene kept without --overwrite is
+    fine as it is."""
+    from ..fsio import OutputError, is_ours, not_ours
+
+    for name in names:
+        p = out / name
+        if p.is_symlink():
+            raise OutputError(f"--out {out}: {name} is a symbolic link (to {os.readlink(p)}); render-dataset "
+                              "writes scene folders of its own: move it away or choose another --out")
+        kept = not overwrite and (p / "transforms.json").exists()
+        if p.exists() and not kept and not is_ours(p):
+            raise not_ours(p, "scene folder")
 
 
 def _render(args, sizes, min_views, elevation, fov, span, fixed, user_mesh) -> int:

@@ -17,7 +17,7 @@ from PIL import Image
 from renderers import Camera
 
 from ..errors import DistillError
-from ..fsio import atomic_folder, is_ours, regular_file
+from ..fsio import atomic_folder, is_ours, not_ours, regular_file
 from .images import as_float, open_image
 from .transforms_json import EXACT_DEPTH_KEY, _number, dumps, read_transforms, transforms_document
 
@@ -49,13 +49,13 @@ def write_scene_dataset(out_dir, images: torch.Tensor, cameras: Camera, depths: 
                         masks: torch.Tensor | None = None, meta: dict | None = None,
                         overwrite: bool = False) -> Path:
     """Write one scene: images [N, H, W, 3], depths [N, H, W], masks [N, H, W] bool. Atomic: the folder
-    appears complete or not at all."""
+    appears complete or not at all, with distill's MARKER; an existing folder is replaced only when it holds one
+    (`overwrite`), so a user's folder of that name is never deleted."""
     out = Path(out_dir)
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out}: exists; pass overwrite=True (--overwrite) to replace it")
     if out.exists() and not is_ours(out):
-        raise DistillError(f"{out}: exists and was not written by distill; --overwrite replaces only distill's own "
-                           "scene folders: move it away or choose another --out")
+        raise not_ours(out)
     n = images.shape[0]
     if len(cameras) != n:
         raise DistillError(f"cameras: {len(cameras)} cameras for {n} images")

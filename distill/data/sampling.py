@@ -29,7 +29,7 @@ def _scene_dirs(path: Path, max_scenes: int) -> list[Path]:
         return [path]
     if not path.is_dir():
         raise DistillError(f"data.path={path}: no such folder; render one with `distill render-dataset --out {path}`")
-    # hidden folders are temporaries of an interrupted write (.scene_0003.tmp-*), never data
+    # hidden folders are temporaries of an interrupted write (.scene_0003.distill-tmp-*), never data
     dirs = sorted(p for p in path.iterdir() if not p.name.startswith(".") and (p / "transforms.json").is_file())
     if not dirs:
         raise DistillError(f"data.path={path}: holds no transforms.json nor scene folders with one; "

@@ -223,7 +223,7 @@ def test_demo_writes_every_output(demo):
                  "colmap/cameras.txt", "colmap/images.txt", "colmap/points3D.txt", "transforms.json",
                  "flythrough.gif", "novel_strip.png"):
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
-    assert not list(out.parent.glob(".out.tmp-*")), "the temporary folder was left behind"
+    assert not list(out.parent.glob(".out.distill-*")), "the temporary folder was left behind"
     m = json.loads((out / "metrics.json").read_text())
     assert m["geometry"] in ("oracle", "vggt") and m["quick"] is True
     assert m["plan"]["backend"] == "mitsuba", m["plan"]  # an area light: the planner cannot pick GL

@@ -147,7 +147,7 @@ def test_a_stale_lock_after_a_crash_is_detected_and_taken_over(tmp_path):
     lock_path(tmp_path / "out").write_text("999999999")  # written by a run that was killed: nobody holds it
     with output_lock(tmp_path / "out") as note:
         assert "stale lock of pid 999999999" in note
-        assert lock_path(tmp_path / "out").read_text() == str(os.getpid())
+        assert lock_path(tmp_path / "out").read_text() == f"distill {os.getpid()}\n"
     assert not lock_path(tmp_path / "out").exists()
 
 
@@ -157,7 +157,7 @@ def test_temporary_scene_folders_are_never_read_as_scenes(tmp_path, scene):
 
     import shutil
     shutil.copytree(scene, tmp_path / "scene_0000")
-    shutil.copytree(scene, tmp_path / ".scene_0001.tmp-k2j3h4")  # killed just before its rename
+    shutil.copytree(scene, tmp_path / ".scene_0001.distill-tmp-999999999-k2j3h4")  # killed just before its rename
     assert [s.name for s in load_scenes(tmp_path, 14)] == ["scene_0000"]
 
 
@@ -165,19 +165,20 @@ def test_the_next_run_removes_what_a_killed_run_left(tmp_path, scene, capsys):
     from distill.config import load_config
     from distill.train import train
 
+    dead = 999999999  # the killed run's pid: above any pid_max, never running
     out = tmp_path / "data"
-    (out / ".scene_0000.tmp-x1y2z3" / "images").mkdir(parents=True)
+    (out / f".scene_0000.distill-tmp-{dead}-x1y2z3" / "images").mkdir(parents=True)
     rc = main(["render-dataset", "--scenes", "1", "--views", "2", "--size", "16", "16", "--renderer", "gl",
                "--out", str(out)])
     assert rc == 0 and sorted(p.name for p in out.iterdir()) == ["scene_0000"]
     assert "removed 1 leftover" in capsys.readouterr().err
     run = tmp_path / "run"
     run.mkdir()
-    (run / ".checkpoint.pt.u8v9w0").write_bytes(b"half a checkpoint")  # torch.save killed mid-write
+    (run / f".checkpoint.pt.distill-tmp-{dead}-u8v9w0").write_bytes(b"half a checkpoint")  # killed mid-write
     cfg = load_config(None, [f"data.path={scene}", f"out={run}", "steps=1", "threads=1", "loss.ssim_window=5",
                              "model.kind=vggt", "data.target_views=0", "loss.depth=1", "data.source_views=2"])
     train(cfg, progress=False)
-    assert not (run / ".checkpoint.pt.u8v9w0").exists() and (run / "checkpoint.pt").exists()
+    assert not (run / f".checkpoint.pt.distill-tmp-{dead}-u8v9w0").exists() and (run / "checkpoint.pt").exists()
 
 
 @pytest.mark.parametrize("entry", [["distill.cli", "train"], ["distill", "train"]])  # the CLI, and torchrun's
