@@ -33,11 +33,14 @@ from .config import ConfigError, LossConfig, TrainConfig, to_dict
 from .data.sampling import ViewSampler, collate, load_scenes, make_sample
 from .data.stream import SceneStream, list_scenes
 from .errors import DistillError
-from .fsio import atomic_text, atomic_write, check_output, clean_leftovers, output_lock, report_leftovers
+from .fsio import (OutputError, atomic_text, atomic_write, check_output, clean_leftovers, output_lock,
+                   report_leftovers)
 
 CHECKPOINT = "checkpoint.pt"
 METRICS = "metrics.jsonl"
 CURVE = "curve.jsonl"  # eval.data: held-out geometry against training minutes, one row per evaluation
+RUN_MARKER = ".distill-run"  # in out: the run files below are this tool's (out may hold the user's files too)
+RUN_FILES = (CHECKPOINT, METRICS, CURVE, "config.yaml", "model", "tensorboard")
 CURVE_KEYS = ("rra15", "rta15", "rra30", "rta30", "auc5", "auc15", "auc30", "absrel_frame", "delta1_frame",
               "chamfer_rel")
 
@@ -326,8 +329,9 @@ def _with_defaults(saved: dict, defaults: dict) -> dict:
     return out
 
 
-# how the work is laid out over processes, not what is computed: a resume may change them
-LAYOUT_SETTINGS = ("distributed.strategy ", "data.workers ", "eval.")  # may change on --resume
+# where the run lives, how often it reports and how the work is laid out over processes, not what is computed: a
+# resume may change them (a run folder moved or copied keeps going; out= is where it is now)
+LAYOUT_SETTINGS = ("out ", "log_every ", "checkpoint_every ", "distributed.strategy ", "data.workers ", "eval.")
 
 
 def _config_diff(a: dict, b: dict, prefix: str = "") -> list[str]:
@@ -339,6 +343,22 @@ def _config_diff(a: dict, b: dict, prefix: str = "") -> list[str]:
         elif va != vb:
             out.append(f"{prefix}{k} ({vb!r} in the checkpoint, {va!r} now)")
     return out
+
+
+def _check_run_folder(out: Path, resume: bool) -> None:
+    """Refuse, before any work, an out= whose run files (RUN_FILES: a config.yaml, a checkpoint.pt, ...) this
+    tool did not write: without RUN_MARKER they are the user's, or a run of a distill before the marker, which
+    --resume may continue (its checkpoint is loaded and checked before anything is written)."""
+    if (out / RUN_MARKER).is_file() and not (out / RUN_MARKER).is_symlink():
+        return
+    present = [n for n in RUN_FILES if os.path.lexists(out / n)]
+    if not present or (resume and (out / CHECKPOINT).is_file() and not (out / CHECKPOINT).is_symlink()):
+        return
+    import shlex
+    paths = " ".join(shlex.quote(str(out / n)) for n in present)
+    raise OutputError(f"out={out}: holds {', '.join(present)} but no {RUN_MARKER}, so not a run of this distill; "
+                      "train into another out=FOLDER, pass --resume to continue a run of an older distill, or if "
+                      f"they are not yours, remove them by hand (rm -r {paths})")
 
 
 # ------------------------------------------------------------------------------------------ the loop
@@ -388,7 +408,8 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
     Writes into cfg.out: checkpoint.pt (every checkpoint_every steps and at the end), metrics.jsonl (one JSON
     line per logged step: step, loss, the loss terms, lr, grad_norm, seconds), config.yaml, and model/
     (config.json + model.safetensors of the final weights, see VGGT.save_pretrained), and with eval.data
-    curve.jsonl (the held-out geometry at each evaluation against training minutes; see EvalConfig). `model` /
+    curve.jsonl (the held-out geometry at each evaluation against training minutes; see EvalConfig), and
+    RUN_MARKER, which makes those files its own: an out= holding them without it is refused. `model` /
     `objective` replace the ones the config names (tests train other models through the same machinery);
     `teacher` feeds the consistency terms (see make_objective).
     """
@@ -414,6 +435,7 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
                 print(f"train: {note}", file=sys.stderr)
             report_leftovers(clean_leftovers(out, [CHECKPOINT, METRICS, CURVE, "config.yaml"])
                              + clean_leftovers(out / "model", ["model.safetensors", "config.json"]), "train")
+            _check_run_folder(out, resume)
         device = _device(cfg, ddp.local_rank)
         if cfg.batch_size % ddp.world:
             raise ConfigError(f"batch_size={cfg.batch_size} does not divide among {ddp.world} processes; "
@@ -497,7 +519,8 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
             raise DistillError(f"--extend: no checkpoint in {out} to extend; train it first (or drop --extend)")
         elif resume and ddp.rank == 0:
             print(f"train: no checkpoint in {out}; starting from step 0", file=sys.stderr)
-        if ddp.rank == 0:
+        if ddp.rank == 0:  # the first write of a run file: mark them ours
+            atomic_text(out / RUN_MARKER, "the run files here were written by distill train\n")
             _rewrite_metrics(metrics_path, step)
             _rewrite_metrics(out / CURVE, step)
             atomic_text(out / "config.yaml", _yaml(to_dict(cfg)))

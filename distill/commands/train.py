@@ -8,7 +8,9 @@ Examples:
   distill train configs/tiny_nvs_cpu_geometry_arc.yaml eval.data=data/eval_varied   # + a held-out geometry curve
 Writes checkpoint.pt, metrics.jsonl, config.yaml and model/ (the final weights) into `out`; with eval.data, the
 held-out geometry at each checkpoint (cameras AUC / RRA / RTA, depth AbsRel / δ1) against training minutes in
-curve.jsonl, one line per evaluation on stderr and the table at the end.
+curve.jsonl, one line per evaluation on stderr and the table at the end. Flags and KEY=VALUE overrides may come in
+any order. A run folder may be moved or copied and resumed there (out=, log_every, checkpoint_every and eval.* may
+change on --resume; what is computed may not).
 """
 from __future__ import annotations
 
@@ -19,7 +21,7 @@ from pathlib import Path
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("config", help="YAML file of distill.config.TrainConfig settings (see configs/)")
-    p.add_argument("overrides", nargs="*", metavar="KEY=VALUE",
+    p.add_argument("overrides", nargs="*", default=[], metavar="KEY=VALUE",
                    help="settings that replace the file's, e.g. optim.lr=1e-4 data.path=data/train steps=500")
     p.add_argument("--resume", action="store_true", help="continue from out/checkpoint.pt exactly")
     p.add_argument("--extend", action="store_true",
