@@ -278,12 +278,15 @@ RNG_KEYS = ("torch", "python", "numpy")
 
 def save_checkpoint(path: Path, state: dict) -> None:
     """torch.save to a temporary file in the same folder, fsync, then os.replace (distill.fsio.atomic_write):
-    never half a checkpoint."""
-    def write(tmp: Path) -> None:
-        with open(tmp, "wb") as f:
-            torch.save(state, f)
+    never half a checkpoint. A disk without room for it beside the previous one is refused before the write, and
+    one that fills during it (torch.save says only `[enforce fail at inline_container.cc]`) is the same one-line
+    DiskFullError (distill.diskspace); the previous checkpoint is intact either way."""
+    from .diskspace import check_free, disk_full_as_error, tensor_bytes, torch_save
 
-    atomic_write(path, write)
+    what, hint = f"the checkpoint of step {state.get('step')}", "train into another out=FOLDER"
+    check_free(path, tensor_bytes(state), f"{what} (the previous one stays until it is written)", hint)
+    with disk_full_as_error(path, f"{what} was not written, the previous checkpoint is intact", hint):
+        atomic_write(path, lambda tmp: torch_save(state, tmp))
 
 
 def load_checkpoint(path: Path) -> dict:

@@ -282,3 +282,79 @@ def test_reconstruct_matches_the_photos_folder_to_the_camera_file(tmp_path, caps
                "--out", str(tmp_path / "out"), "--cameras", str(tf), "--resolution", "28"])
     err = _one_line(capsys, rc, "none.pt")
     assert "--cameras" not in err
+
+
+# ------------------------------------------------------------------------------------------ 9, 12: full disks
+@pytest.fixture
+def tmpfs(tmp_path):
+    """mount(name, size): a real tmpfs of `size` at tmp_path / name (needs root; skipped otherwise)."""
+    mounted = []
+
+    def mount(name, size):
+        d = tmp_path / name
+        d.mkdir()
+        cmd = ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(d)]
+        if os.geteuid() != 0 or subprocess.run(cmd, capture_output=True).returncode != 0:
+            pytest.skip("needs permission to mount a file system (root)")
+        mounted.append(d)
+        return d
+
+    yield mount
+    for d in reversed(mounted):
+        subprocess.run(["umount", "-l", str(d)], capture_output=True)
+
+
+def _train_config(tmp_path: Path, scene: Path) -> Path:
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(json.dumps({"data": {"path": str(scene), "target_views": 0, "source_views": 2},
+                               "model": {"kind": "vggt"}, "loss": {"depth": 1.0, "ssim_window": 5},
+                               "threads": 1, "checkpoint_every": 3}))
+    return cfg
+
+
+def _full_disk(monkeypatch, free: int) -> None:
+    """os.statvfs reports `free` bytes available wherever it is asked (a disk that is nearly full)."""
+    real = os.statvfs
+
+    def statvfs(path):
+        st = real(path)
+        return os.statvfs_result((st.f_bsize, 4096, st.f_blocks, free // 4096, free // 4096, *st[5:]))
+    monkeypatch.setattr(os, "statvfs", statvfs)
+
+
+def test_training_onto_a_full_disk_is_one_line_and_keeps_the_last_checkpoint(tmp_path, scene, tmpfs, capsys):
+    """A 50 MB disk holds the step-3 checkpoint (33 MB) but not a second one beside it."""
+    from distill.train import load_checkpoint
+
+    disk = tmpfs("disk", "50m")
+    rc = main(["train", str(_train_config(tmp_path, scene)), f"out={disk / 'run'}", "steps=6", "--no-progress"])
+    _one_line(capsys, rc, str(disk / "run" / "checkpoint.pt"), "disk is full", "free space")
+    assert load_checkpoint(disk / "run" / "checkpoint.pt")["step"] == 3
+    assert not [p for p in (disk / "run").iterdir() if ".tmp-" in p.name]
+
+
+def test_a_checkpoint_the_disk_fills_during_is_one_line(tmp_path, tmpfs, monkeypatch):
+    """The disk fills while torch.save writes (something else took the space after the check): torch's zip writer
+    reports it as `RuntimeError: [enforce fail at inline_container.cc]`; it must be the one-line disk-full error,
+    the previous checkpoint intact."""
+    from distill.diskspace import DiskFullError
+    from distill.train import load_checkpoint, save_checkpoint
+
+    disk = tmpfs("disk", "6m")
+    save_checkpoint(disk / "checkpoint.pt", {"step": 1, "model": {"w": torch.zeros(1 << 20)}})   # 4 MB
+    _full_disk(monkeypatch, 1 << 40)  # the check before the write sees room enough
+    with pytest.raises(DiskFullError, match=r"checkpoint.pt: the disk is full.*the previous checkpoint is intact"):
+        save_checkpoint(disk / "checkpoint.pt", {"step": 2, "model": {"w": torch.ones(1 << 20)}})
+    assert torch.load(disk / "checkpoint.pt")["step"] == 1 and len(list(disk.iterdir())) == 1
+
+
+def test_a_checkpoint_that_cannot_fit_is_refused_before_it_is_written(tmp_path, monkeypatch):
+    from distill.diskspace import DiskFullError
+    from distill.train import save_checkpoint
+
+    save_checkpoint(tmp_path / "checkpoint.pt", {"step": 1, "model": {"w": torch.zeros(1 << 20)}})
+    _full_disk(monkeypatch, 1 << 20)  # 1 MB free for a 4 MB checkpoint
+    with pytest.raises(DiskFullError, match=r"checkpoint.pt: the disk is full: 1\.0 MB free.*about \d\.\d MB "
+                                            r"needed.*out="):
+        save_checkpoint(tmp_path / "checkpoint.pt", {"step": 2, "model": {"w": torch.ones(1 << 20)}})
+    assert torch.load(tmp_path / "checkpoint.pt")["step"] == 1 and len(list(tmp_path.iterdir())) == 1
