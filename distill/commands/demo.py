@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from .. import pipeline as pl
+from ..diskspace import check_free, report_bytes
 from ..errors import DistillError
 from ..fsio import guarded_output
 from ..weights import shipped_weights
@@ -88,6 +89,8 @@ def _run(args: argparse.Namespace) -> int:
            "by them)" if weights is not None else
            "no shipped tiny weights under distill/assets/weights/, so geometry is the oracle (ground-truth depth)")
     size = s["size"] or (126 if generate else 168)
+    check_free(args.out, report_bytes(s["views"], s["frames"], size, size, s["faces"], s["texture"], s["truth"]),
+               "the demo's outputs", "choose another --out")  # before minutes of rendering, not after
 
     from ..geometry import GeometrySource
 

@@ -10,6 +10,7 @@ frame unless --canonical (first camera, VGGT scale). An existing output file is 
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from pathlib import Path
 
@@ -64,6 +65,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.faces < 100:
         raise DistillError(f"--faces: {args.faces} is too few; pass at least 100")
     from .. import export as ex
+    from ..diskspace import check_free, mesh_bytes, points_bytes
     from ..fsio import clean_leftovers, report_leftovers
     from ..data import load_dataset
     from ..geometry import GeometrySource
@@ -81,6 +83,12 @@ def _run(args: argparse.Namespace) -> int:
                "transforms": [out / "transforms.json"]}
     targets = [p for f in fmts for p in planned[f]]
     ex._check_targets(targets, args.overwrite)  # fail before any work
+    views, (H, W) = len(src.cameras), src.depth.shape[-2:]
+    points = min(args.points, views * H * W)
+    need = {"glb": mesh_bytes(args.faces, args.texture) // 2, "obj": mesh_bytes(args.faces, args.texture) // 2,
+            "ply": points_bytes(points, 0, views), "colmap": points_bytes(0, points, views), "transforms": views << 10}
+    files = dict.fromkeys(str(p.relative_to(out)).split(os.sep)[0] for p in targets)  # points.ply, colmap, ...
+    check_free(out, sum(need[f] for f in fmts), ", ".join(files), "choose another --out")
     for folder in {p.parent for p in targets}:
         report_leftovers(clean_leftovers(folder, [p.name for p in targets if p.parent == folder]), "export")
     t0 = time.perf_counter()

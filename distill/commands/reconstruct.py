@@ -17,6 +17,7 @@ from pathlib import Path
 
 import torch
 
+from ..diskspace import check_free, report_bytes
 from ..errors import DistillError
 from ..fsio import guarded_output
 
@@ -107,6 +108,9 @@ def _run(args: argparse.Namespace) -> int:
         known = read_known_cameras(_camera_file(args))               # a bad camera file fails before any work too
         known = known.select(names, args.input if args.input.is_dir() else args.input.parent)  # matched by path
         known.for_frames(names, [(im.size[1], im.size[0]) for im in frames], args.mode)
+    S = len(frames)                                                  # so does a disk too full for the outputs
+    check_free(args.out, report_bytes(S, max(2, (S - 1) * args.path_steps + 1), args.resolution, args.resolution,
+                                      args.faces, args.texture), "the outputs", "choose another --out")
     is_nvs = pl.has_generative_head(args.weights)                   # a bad weights file fails before any work
     # + the generative head's views, + COLMAP
     progress = pl.Progress(8 + is_nvs + (args.cameras == "colmap"), "reconstruct")

@@ -118,6 +118,7 @@ def run(args: argparse.Namespace) -> int:
     from renderers import GLRenderer, MitsubaRenderer
 
     from ..data import load_mesh
+    from ..diskspace import check_free, dataset_bytes
     from ..fsio import clean_leftovers, guarded_output, report_leftovers
 
     fixed = {"mitsuba": lambda: MitsubaRenderer(spp=args.spp, seed=args.seed), "gl": GLRenderer}.get(args.renderer)
@@ -129,6 +130,9 @@ def run(args: argparse.Namespace) -> int:
         names = [f"scene_{args.seed + i:04d}" for i in range(args.scenes)]
         _check_scene_folders(args.out, names, args.overwrite)
         report_leftovers(clean_leftovers(args.out, names), "render-dataset")
+        todo = [n for n in names if args.overwrite or not (args.out / n / "transforms.json").exists()]
+        check_free(args.out, dataset_bytes(len(todo), args.views, max(h for h, _ in sizes), max(w for _, w in sizes)),
+                   f"{len(todo)} scenes of up to {args.views} views", "choose another --out")
         return _render(args, sizes, min_views, elevation, fov, span, fixed, user_mesh)
 
 

@@ -358,3 +358,31 @@ def test_a_checkpoint_that_cannot_fit_is_refused_before_it_is_written(tmp_path, 
                                             r"needed.*out="):
         save_checkpoint(tmp_path / "checkpoint.pt", {"step": 2, "model": {"w": torch.ones(1 << 20)}})
     assert torch.load(tmp_path / "checkpoint.pt")["step"] == 1 and len(list(tmp_path.iterdir())) == 1
+
+
+def test_demo_on_a_disk_too_small_is_refused_before_the_compute(tmp_path, tmpfs, capsys):
+    disk = tmpfs("disk", "3m")  # a quick demo writes about 10 MB
+    t0 = time.perf_counter()
+    rc = main(["demo", "--quick", "--geometry", "oracle", "--out", str(disk / "demo")])
+    out = capsys.readouterr()
+    assert rc == 2 and len(out.err.strip().splitlines()) == 1 and "[1/" not in out.out, (out.out, out.err)
+    assert "disk is full" in out.err and str(disk / "demo") in out.err and "MB free" in out.err, out.err
+    assert time.perf_counter() - t0 < 10 and list(disk.iterdir()) == []
+
+
+@pytest.mark.parametrize("command", ["reconstruct", "render-dataset", "export"])
+def test_writing_commands_check_free_space_before_the_compute(tmp_path, scene, monkeypatch, capsys, command):
+    out = tmp_path / "out"
+    argv = {"reconstruct": ["reconstruct", str(_photos(tmp_path / "photos")), "--weights", str(WEIGHTS),
+                            "--resolution", "28"],
+            "render-dataset": ["render-dataset", "--scenes", "2", "--views", "3", "--size", "64", "64",
+                               "--renderer", "gl"],
+            "export": ["export", str(scene)]}[command]
+    _full_disk(monkeypatch, 256 << 10)  # 256 KB free: the probe file fits, the outputs do not
+    rc = main([*argv, "--out", str(out)])
+    got = capsys.readouterr()
+    assert "[1/" not in got.out and "scenes written" not in got.out, got.out
+    err = got.err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and "Traceback" not in err, (rc, err)
+    assert str(out) in err and "disk is full: 0.2 MB free" in err and "free space or" in err, err
+    assert not out.exists() or not any(out.iterdir())
