@@ -26,7 +26,9 @@ Conventions (../shared/CONVENTIONS.md), as implemented here:
   The least recently used are released beyond 32 meshes or 512 MiB; those of a Mesh that is gone, on the next call.
 - Many cameras per call: every camera is drawn into its own framebuffer of a ring of 8, so draws queue up in the
   driver and each is read back once, after the next 7 were issued; a camera's pixels are exactly those of a
-  render of it alone.
+  render of it alone. Where the GL has no memory for 8 (large images), the ring is shorter; where it has none for
+  one, or an image exceeds the smallest of GL_MAX_TEXTURE_SIZE, GL_MAX_RENDERBUFFER_SIZE, GL_MAX_VIEWPORT_DIMS and
+  GL_MAX_FRAMEBUFFER_WIDTH / HEIGHT, the render is refused with a RenderInputError naming the size and the limit.
 """
 from __future__ import annotations
 
@@ -66,7 +68,18 @@ class _GL:
                                            libegl="libEGL.so.1")
         self._camera_progs: dict[tuple, moderngl.Program] = {}
         self.uv_prog = self.ctx.program(vertex_shader=UV_VS, fragment_shader=UV_FS)
-        self.max_size = int(self.ctx.info["GL_MAX_TEXTURE_SIZE"])
+        info = self.ctx.info
+        self.max_size = int(info["GL_MAX_TEXTURE_SIZE"])
+        # a camera's framebuffer: its float textures, its depth renderbuffer, the viewport and the framebuffer itself
+        limits = {"GL_MAX_TEXTURE_SIZE": self.max_size,
+                  "GL_MAX_RENDERBUFFER_SIZE": info.get("GL_MAX_RENDERBUFFER_SIZE"),
+                  "GL_MAX_VIEWPORT_DIMS": min(info.get("GL_MAX_VIEWPORT_DIMS") or (self.max_size,)),
+                  "GL_MAX_FRAMEBUFFER_WIDTH": info.get("GL_MAX_FRAMEBUFFER_WIDTH"),
+                  "GL_MAX_FRAMEBUFFER_HEIGHT": info.get("GL_MAX_FRAMEBUFFER_HEIGHT")}
+        limits = {k: int(v) for k, v in limits.items() if v}
+        self.framebuffer_limit = min(limits.values())
+        self.framebuffer_limits = ", ".join(k for k, v in limits.items() if v == self.framebuffer_limit)
+        self.renderer = str(info.get("GL_RENDERER", "unknown"))
         self._fbos: OrderedDict[tuple, list] = OrderedDict()
         self._meshes: OrderedDict[int, _Resident] = OrderedDict()
         self._gl = ctypes.CDLL("libGL.so.1")  # calls moderngl does not wrap, on the current context
@@ -100,11 +113,28 @@ class _GL:
         return self._camera_progs[key]
 
     def framebuffers(self, kind, width: int, height: int, count: int = 1) -> list[moderngl.Framebuffer]:
-        """`count` framebuffers of one kind and size (a ring: the first `count` of those cached for the size)."""
+        """Up to `count` framebuffers of one kind and size (a ring: the first `count` of those cached for the
+        size). Where the GL cannot allocate them all (large images: llvmpipe then reports "framebuffer not
+        complete"), fewer, after the other sizes' rings are released: a ring of one gives the same pixels, with
+        fewer draws queued. Not even one is a RenderInputError naming the size, the memory and the GL's limits."""
         key = (kind, width, height)
         ring = self._fbos.pop(key, [])
         while len(ring) < count:
-            ring.append(self._framebuffer(kind, (width, height)))
+            try:
+                ring.append(self._framebuffer(kind, (width, height)))
+            except moderngl.Error as exc:
+                if ring:
+                    break
+                if self._fbos:  # free the other sizes' framebuffers, then try once more
+                    self.release_framebuffers()
+                    continue
+                texel = 32 if kind == "uv" else 16 + 4 * kind[1] + 4  # float32 targets (+ the depth buffer)
+                raise RenderInputError(
+                    f"{'size' if kind == 'uv' else 'camera'}: a {width}x{height} framebuffer (about "
+                    f"{width * height * texel / 2**20:.0f} MB of render targets) cannot be made on "
+                    f"this GL ({self.renderer}: {str(exc).strip()}); it is within the GL's limit of "
+                    f"{self.framebuffer_limit} pixels a side ({self.framebuffer_limits}) but not in the memory the "
+                    "GL has; render smaller images") from None
         self._fbos[key] = ring
         while len(self._fbos) > _FBO_CACHE_SIZE:
             _, old = self._fbos.popitem(last=False)
@@ -114,16 +144,31 @@ class _GL:
         return [objs[0] for objs in ring[:count]]
 
     def _framebuffer(self, kind, size: tuple[int, int]) -> tuple:
-        if kind != "uv":  # ("camera", components of the second target or 0): (rgb, z > 0 where hit); 24-bit depth test
-            colors = [self.ctx.texture(size, 4, dtype="f4")]
-            if kind[1]:
-                colors.append(self.ctx.texture(size, kind[1], dtype="f4"))
-            depth = self.ctx.depth_renderbuffer(size)
-        else:  # uv: position+mask, normal
-            colors = [self.ctx.texture(size, 4, dtype="f4"), self.ctx.texture(size, 4, dtype="f4")]
-            depth = None
-        fbo = self.ctx.framebuffer(color_attachments=colors, depth_attachment=depth)
-        return (fbo, *colors, *([depth] if depth is not None else []))
+        """(framebuffer, its attachments); nothing is left allocated when the GL cannot make it (moderngl.Error)."""
+        made = []
+        try:
+            if kind != "uv":  # ("camera", components of the second target or 0): (rgb, z > 0 where hit); 24-bit depth
+                made.append(self.ctx.texture(size, 4, dtype="f4"))
+                if kind[1]:
+                    made.append(self.ctx.texture(size, kind[1], dtype="f4"))
+                made.append(self.ctx.depth_renderbuffer(size))
+                colors, depth = made[:-1], made[-1]
+            else:  # uv: position+mask, normal
+                made += [self.ctx.texture(size, 4, dtype="f4"), self.ctx.texture(size, 4, dtype="f4")]
+                colors, depth = made, None
+            fbo = self.ctx.framebuffer(color_attachments=colors, depth_attachment=depth)
+        except moderngl.Error:
+            for o in made:
+                o.release()
+            raise
+        return (fbo, *made)
+
+    def release_framebuffers(self) -> None:
+        """Release every cached framebuffer ring."""
+        while self._fbos:
+            for objs in self._fbos.popitem(last=False)[1]:
+                for o in objs:
+                    o.release()
 
     def resident(self, mesh: Mesh, prog: moderngl.Program, with_texture: bool = True,
                  channel: torch.Tensor | None = None) -> "_Resident":
@@ -434,9 +479,10 @@ class GLRenderer:
         ss = self.supersample
         W, H = camera.width * ss, camera.height * ss
         st = gl_state()
-        if max(W, H) > st.max_size:
-            raise RenderInputError(f"camera: {W}x{H} (x{ss} supersampling) exceeds this GL's limit of "
-                                   f"{st.max_size} pixels a side")
+        if max(W, H) > st.framebuffer_limit:
+            raise RenderInputError(f"camera: {W}x{H} (x{ss} supersampling) exceeds this GL's framebuffer limit of "
+                                   f"{st.framebuffer_limit} pixels a side ({st.framebuffer_limits}); render smaller "
+                                   "images")
         if ss > 1:  # sub-pixel (k, l) of pixel (u, v) is OpenCV pixel (s u + k, s v + l) of a camera s times finer
             K = camera.K.detach().cpu().clone()
             K[:, :2] *= ss
@@ -578,8 +624,9 @@ class GLRenderer:
             raise RenderInputError(f"mesh: expected renderers.Mesh, got {type(mesh).__name__}")
         h, w = _texel_size(size)
         st = gl_state()
-        if max(h, w) > st.max_size:
-            raise RenderInputError(f"size: {h}x{w} exceeds this GL's limit of {st.max_size} texels a side")
+        if max(h, w) > st.framebuffer_limit:
+            raise RenderInputError(f"size: {h}x{w} exceeds this GL's framebuffer limit of {st.framebuffer_limit} "
+                                   f"texels a side ({st.framebuffer_limits})")
         if mesh.uv is None:
             raise RenderInputError(f"{mesh.name}.uv: rasterize_uv needs per-vertex uv; pass uv=[V, 2]")
         with torch.no_grad(), st.ctx:

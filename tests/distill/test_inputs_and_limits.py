@@ -386,3 +386,62 @@ def test_writing_commands_check_free_space_before_the_compute(tmp_path, scene, m
     assert rc == 2 and len(err.splitlines()) == 1 and "Traceback" not in err, (rc, err)
     assert str(out) in err and "disk is full: 0.2 MB free" in err and "free space or" in err, err
     assert not out.exists() or not any(out.iterdir())
+
+
+# ------------------------------------------------------------------------------------------ 10: GL framebuffers
+_LIMITED = """import resource, sys
+from distill.cli import main
+from renderers.gl import gl_state
+gl_state()  # the GL's libraries and threads, before the limit
+vm = next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmSize:")) * 1024
+resource.setrlimit(resource.RLIMIT_AS, (vm + int(sys.argv[1]) * 2**20,) * 2)
+sys.exit(main(sys.argv[2:]))
+"""
+
+
+def test_a_framebuffer_the_gl_cannot_allocate_is_one_line(tmp_path):
+    """render-dataset --size 4000 4000 --renderer gl where the GL has room for the image arrays but not for the
+    framebuffer (800 MB more address space): llvmpipe says `framebuffer not complete`, which showed as a
+    traceback of _moderngl.Error."""
+    r = subprocess.run([sys.executable, "-c", _LIMITED, "800", "render-dataset", "--size", "4000", "4000",
+                        "--views", "1", "--scenes", "1", "--renderer", "gl", "--out", str(tmp_path / "d")],
+                       capture_output=True, text=True, cwd=ROOT, env={**os.environ, "OMP_NUM_THREADS": "1"},
+                       timeout=300)
+    err = [l for l in r.stderr.splitlines() if l.startswith("distill ")]  # not the progress bar's lines
+    assert r.returncode == 2 and len(err) == 1 and "Traceback" not in r.stderr, (r.returncode, r.stderr[-2000:])
+    for needle in ("4000x4000 framebuffer", "cannot be made", "16384 pixels a side", "GL_MAX_RENDERBUFFER_SIZE",
+                   "GL_MAX_VIEWPORT_DIMS", "render smaller images"):
+        assert needle in err[0], (needle, err[0])
+    assert not any((tmp_path / "d").glob("scene_*"))
+
+
+def test_a_camera_over_the_framebuffer_limit_names_the_limits():
+    from renderers import GLRenderer, Material, Mesh, RenderInputError, Scene
+    from renderers.gl import gl_state
+
+    side = gl_state().framebuffer_limit + 1
+    quad = Mesh(torch.tensor([[-1.0, -1, 3], [1, -1, 3], [1, 1, 3]]), torch.tensor([[0, 1, 2]]),
+                material=Material.unlit())
+    cam = Camera(torch.tensor([[side / 2.0, 0, side / 2], [0, 1, 0.5], [0, 0, 1]]), torch.eye(3, 4), side, 1)
+    with pytest.raises(RenderInputError, match=rf"{side}x1 .*framebuffer limit of {side - 1} pixels a side "
+                                               r"\(.*GL_MAX_RENDERBUFFER_SIZE.*GL_MAX_VIEWPORT_DIMS"):
+        GLRenderer().render(Scene([quad]), cam)
+
+
+def test_a_ring_of_framebuffers_the_gl_has_no_room_for_is_shorter(tmp_path):
+    """Room for one 4000x4000 framebuffer of the eight a camera pass asks for: the ring is shorter (the same
+    pixels, fewer draws queued), not an error, and a render still works after it."""
+    code = ("import resource, sys, torch\nfrom renderers import GLRenderer, Camera, Material, Mesh, Scene\n"
+            "from renderers.gl import gl_state\nst = gl_state()\n"
+            "vm = next(int(l.split()[1]) for l in open('/proc/self/status') if l.startswith('VmSize:')) * 1024\n"
+            "resource.setrlimit(resource.RLIMIT_AS, (vm + 500 * 2**20,) * 2)\n"
+            "print(len(st.framebuffers(('camera', 0), 4000, 4000, 8)))\n"
+            "tri = Mesh(torch.tensor([[-1.0, -1, 3], [1, -1, 3], [0, 1, 3]]), torch.tensor([[0, 1, 2]]), "
+            "material=Material.unlit())\n"
+            "cam = Camera(torch.tensor([[16.0, 0, 15.5], [0, 16, 15.5], [0, 0, 1]]), torch.eye(3, 4), 32, 32)\n"
+            "print(int(GLRenderer().render(Scene([tri]), cam).mask.sum()))\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=300,
+                       env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert r.returncode == 0, r.stderr[-2000:]
+    ring, hit = (int(x) for x in r.stdout.split())
+    assert 1 <= ring < 8 and hit > 0
