@@ -14,7 +14,6 @@ import torch
 from PIL import Image
 
 from distill.cli import main
-from distill.errors import DistillError
 from renderers import Camera
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -445,3 +444,16 @@ def test_a_ring_of_framebuffers_the_gl_has_no_room_for_is_shorter(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     ring, hit = (int(x) for x in r.stdout.split())
     assert 1 <= ring < 8 and hit > 0
+
+
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs /dev/full")
+def test_torch_save_onto_a_full_device_raises_the_disk_full_oserror():
+    """Without a file system to fill: /dev/full fails every write with ENOSPC, which torch.save turns into its zip
+    writer's RuntimeError; distill's torch_save raises the OSError itself (what disk_full_as_error reports)."""
+    import errno
+
+    from distill.diskspace import torch_save
+
+    with pytest.raises(OSError) as info:
+        torch_save({"w": torch.zeros(1 << 16)}, Path("/dev/full"))
+    assert info.value.errno == errno.ENOSPC
