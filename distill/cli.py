@@ -13,6 +13,7 @@ COMMANDS = {
     "reconstruct": ("distill.commands.reconstruct", "photos or a video -> VGGT cameras, depth, mesh, exports, report"),
     "render-dataset": ("distill.commands.render_dataset", "render procedural scenes to a nerfstudio-style dataset"),
     "train": ("distill.commands.train", "train VGGTNVS / VGGT from a YAML config (exact --resume, torchrun DDP)"),
+    "train-match": ("distill.commands.train_match", "train the match head (descriptors for the camera solver)"),
     "eval": ("distill.commands.eval", "evaluate novel views on held-out scenes (PSNR, SSIM, consistency, TSED)"),
     "eval-geometry": ("distill.commands.eval_geometry",
                       "evaluate cameras, depth and points on scenes with cameras (RRA/RTA/AUC, AbsRel, Chamfer)"),

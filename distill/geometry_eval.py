@@ -39,6 +39,7 @@ category's sequences) and average the per-scene values for the FoV, depth and po
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -49,7 +50,11 @@ from torch import Tensor
 from .errors import DistillError
 from .geometry import rotation_angle_deg as _rotation_angle_deg
 
-METHODS = ("model", "colmap", "identity", "oracle")
+# "model": the model's cameras as the geometry carries them (solved by distill.camera_solver when a match head is
+# given, else the camera head's); with the solver also its stages: "model · pnp" (before bundle adjustment) and
+# "model · head" (the camera head alone)
+METHODS = ("model", "model · pnp", "model · head", "colmap", "identity", "oracle")
+SOLVER_ROWS = {"model · head": "head", "model · pnp": "pnp", "model": "ba"}
 THRESHOLDS = (5, 15, 30)
 CAMERA_KEYS = tuple(f"{m}{t}" for m in ("rra", "rta", "auc") for t in THRESHOLDS)
 INTRINSIC_KEYS = ("fov_err",)
@@ -261,12 +266,16 @@ class GeometrySettings:
     patch_size: int = 14        # crop to multiples of this without a model (a model gives its own)
     allow_outside: bool = False  # read files a transforms.json names outside its scene folder
     colmap: bool = False        # add COLMAP's cameras as a baseline row (distill.sfm; seconds a scene)
+    cameras: str = "solved"     # the model's cameras: "solved" (needs a match head; else the head's) or "head"
+    intrinsics: str = "model"   # what the solver starts from: the head's K ("model") or the dataset's ("true")
 
 
 @dataclass
 class GeometryTable:
     rows: dict = field(default_factory=dict)       # method -> metric -> mean over scenes (cameras: pooled pairs)
     per_scene: list = field(default_factory=list)  # [{"scene": name, method: {metric: value}}]
+    stages: dict = field(default_factory=dict)     # solver stage -> list of seconds per scene (cumulative)
+    threads: int = 0                               # torch threads the solver ran with
 
     def markdown(self, per_scene: bool = True) -> str:
         """One table: the mean rows ("model", "identity", "oracle"), then, with per_scene, one row per scene and
@@ -282,6 +291,17 @@ class GeometryTable:
         lines += [row(m, self.rows[m]) for m in METHODS if m in self.rows]
         if per_scene:
             lines += [row(f"{m} · {s['scene']}", s[m]) for s in self.per_scene for m in METHODS if m in s]
+        if self.stages:
+            lines += ["", f"camera solver (distill.camera_solver), what accuracy costs in time ({self.threads} torch "
+                          "thread(s); median seconds per scene, cumulative):", "",
+                      "| stage | AUC@30 | RRA@15 | FoV err (°) | seconds |", "|---|---|---|---|---|"]
+            for m, stage in SOLVER_ROWS.items():
+                r = self.rows.get(m)
+                if r is None:
+                    continue
+                sec = float(np.median(self.stages[stage])) if self.stages.get(stage) else 0.0
+                lines.append(f"| {stage} ({m}) | {r['auc30']:.1f} | {r['rra15']:.1f} | "
+                             f"{r['fov_err']:.1f} | {sec:.2f} |")
         if "colmap" in self.rows:
             r = self.rows["colmap"]
             lines += ["", f"colmap registered {r['registered']} of {r['views']} views (a pair with an unregistered "
@@ -359,7 +379,7 @@ def _score(pred: dict, sample: dict, has_depth: bool, max_points: int, seed: int
 
 @torch.no_grad()
 def evaluate_geometry(model, data_path, settings: GeometrySettings | None = None, device: str = "cpu",
-                      progress: bool = True) -> GeometryTable:
+                      progress: bool = True, matcher=None, solver=None) -> GeometryTable:
     """Evaluate cameras, depth and points of `model` (a model.VGGT or model.nvs.VGGTNVS, or None for the
     baselines alone) on every scene under `data_path` (distill render-dataset output, or one scene folder),
     against the "identity" and "oracle" baselines; see the module docstring for the metrics. Each scene's
@@ -380,7 +400,15 @@ def evaluate_geometry(model, data_path, settings: GeometrySettings | None = None
     scenes = load_scenes(Path(data_path), patch, st.max_scenes, st.allow_outside)
     if model is not None:
         model = model.to(device).eval()
-    methods = [m for m in METHODS if (m != "model" or model is not None) and (m != "colmap" or st.colmap)]
+    if st.cameras not in ("solved", "head") or st.intrinsics not in ("model", "true"):
+        raise DistillError(f"cameras={st.cameras!r} / intrinsics={st.intrinsics!r}: use cameras solved or head, "
+                           "intrinsics model or true")
+    solving = model is not None and matcher is not None and st.cameras == "solved"
+    methods = [m for m in METHODS if (not m.startswith("model") or model is not None) and (m != "colmap" or st.colmap)
+               and (m in ("model", "colmap", "identity", "oracle") or solving)]
+    if solving:
+        table_threads = torch.get_num_threads()
+        matcher = matcher.to(device).eval()
     registered: list[int] = []
     table = GeometryTable()
     pairs: dict = {m: ([], []) for m in methods}
@@ -397,6 +425,26 @@ def evaluate_geometry(model, data_path, settings: GeometrySettings | None = None
         preds = {"identity": _identity(sample), "oracle": truth}
         if model is not None:
             preds["model"] = _predict(model, sample["images"], device)
+            if st.intrinsics == "true" and not solving:
+                preds["model"]["K"] = sample["K"].to(F64)
+        if solving:
+            from .camera_solver import solve_cameras
+            from .correspondence import describe
+
+            head = preds["model"]
+            K0 = sample["K"].to(F64) if st.intrinsics == "true" else head["K"]
+            t0 = time.perf_counter()
+            desc = describe(model, matcher, sample["images"].to(device)).cpu()
+            t_desc = time.perf_counter() - t0
+            sol = solve_cameras(desc, head["depth"].float(), K0.float(), head["E"].float(),
+                                float(matcher.temperature.detach()), solver)
+            sec = {x.name: x.seconds for x in sol.stages}
+            table.stages.setdefault("head", []).append(0.0)
+            table.stages.setdefault("pnp", []).append(t_desc + sec["match"] + sec["pnp"])
+            table.stages.setdefault("ba", []).append(t_desc + sum(x.seconds for x in sol.stages))
+            preds["model · head"] = head
+            preds["model · pnp"] = head | {"E": sol.pnp_cam_from_world.to(F64), "K": K0}
+            preds["model"] = head | {"E": sol.cam_from_world.to(F64), "K": sol.K.to(F64)}
         if st.colmap:
             from .sfm import colmap_cameras
 
@@ -425,4 +473,6 @@ def evaluate_geometry(model, data_path, settings: GeometrySettings | None = None
             for s, n in zip(table.per_scene, registered):
                 s["colmap"]["registered"] = n
         table.rows[m] = row
+    if solving:
+        table.threads = table_threads
     return table

@@ -29,6 +29,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--colmap", action="store_true",
                    help="add COLMAP's cameras (SIFT, exhaustive matching, incremental mapping on the same views; "
                         "distill/sfm.py) as a baseline row; views it does not register fail their pairs")
+    p.add_argument("--cameras", choices=("solved", "head"), default="solved",
+                   help="the model's cameras: solved from its match head's correspondences and depth "
+                        "(distill.camera_solver; rows for each stage) or the camera head's (default: solved)")
+    p.add_argument("--intrinsics", choices=("model", "true"), default="model",
+                   help="intrinsics the cameras start from: the camera head's (model) or the dataset's (true)")
+    p.add_argument("--match-weights", type=Path, default=None,
+                   help="folder with match_head.safetensors (default: the weights' folder, else the shipped one)")
     p.add_argument("--views", type=int, default=8, help="the first N views of each scene (all when fewer)")
     p.add_argument("--max-scenes", type=int, default=0, help="0: every scene")
     p.add_argument("--max-points", type=int, default=20000, help="points per cloud for accuracy / completeness")
@@ -65,7 +72,8 @@ def _run(args: argparse.Namespace) -> int:
     if not args.data.exists():
         raise FileNotFoundError(f"--data {args.data}: no such folder; render one with `distill render-dataset`")
     st = GeometrySettings(views=args.views, max_scenes=args.max_scenes, seed=args.seed, max_points=args.max_points,
-                          allow_outside=args.allow_outside, colmap=args.colmap)
+                          allow_outside=args.allow_outside, colmap=args.colmap, cameras=args.cameras,
+                          intrinsics=args.intrinsics)
     model, weights = None, None
     if not args.baselines_only:
         from model.nvs import VGGTNVS
@@ -80,7 +88,14 @@ def _run(args: argparse.Namespace) -> int:
         if not Path(weights).exists():
             raise FileNotFoundError(f"--weights {weights}: no such file or folder")
         model = from_pretrained(VGGTNVS, weights, args.config)
-    table = evaluate_geometry(model, args.data, st, device=args.device)
+    matcher = None
+    if model is not None and args.cameras == "solved":
+        from ..correspondence import find_matcher
+        matcher = find_matcher(model, weights, args.match_weights)
+        if matcher is None:
+            print("eval-geometry: no match head for these weights (match_head.safetensors); the model's cameras are "
+                  "the camera head's", flush=True)
+    table = evaluate_geometry(model, args.data, st, device=args.device, matcher=matcher)
     print(table.markdown())
     if args.out is not None:
         atomic_text(args.out, json.dumps(_finite({"settings": asdict(st), "weights": None if weights is None else

@@ -1,0 +1,685 @@
+"""Cameras solved from the model's own correspondences and depth, not regressed: the camera solver.
+
+Stages (each timed; `SolvedCameras.stages` holds what each cost and how many views it posed):
+
+1. **head**: the camera head's poses and intrinsics (or the intrinsics given), the initialisation and the fallback.
+2. **match**: the match head's descriptors matched between every pair of views (distill.correspondence.match_pair,
+   grid queries where the predicted depth is valid, kept where the cycle check passes).
+3. **pnp**: each view posed by PnP-RANSAC (COLMAP's P3P LO-RANSAC and refinement, pycolmap) against the 3D points
+   that the already posed views' predicted depth lifts (view 0 first, then the view with the most matches to the
+   posed ones); a view with too few inliers keeps the head's pose (named in `fallback`).
+4. **ba**: bundle adjustment (COLMAP's, pycolmap; Cauchy loss) of every pose but the first, every track point and,
+   with `refine_focal`, each view's focal length; observations that reproject worse than `max_error_px` after PnP
+   are left out. The result is brought back to the predicted depth's scale (the median ratio of the predicted to
+   the solved depth of the track points in their query views), so that cameras and depth stay in one frame.
+
+World = the first camera, at the scale of the predicted depth (VGGT's). Pixels are OpenCV's (first centre at 0);
+COLMAP's are offset by 0.5 where they cross. Not differentiable: the solved cameras are constants for what follows.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .correspondence import PairMatches, match_near, match_pair, pixel_grid
+from .errors import DistillError
+
+F64 = torch.float64
+
+
+class SolverError(DistillError):
+    """Input the camera solver cannot use (shapes, a single view, no valid depth)."""
+
+
+@dataclass(frozen=True)
+class SolverSettings:
+    grid_step: int = 4          # query pixels every `grid_step` px of each view (where the depth is valid)
+    coarse: int = 2             # the matcher's exhaustive search on descriptors pooled by this, then full-res
+    both_ways: bool = False     # match every ordered pair (queries in both views); False: pairs i < j only
+    cycle_px: float = 2.0       # a match is kept when matching back lands within this many px of the query
+    min_score: float = 0.5      # ... and its cosine similarity is at least this
+    ransac_px: float = 2.0      # PnP-RANSAC inlier threshold in px (at the images' size)
+    min_inliers: int = 30       # a view with fewer PnP inliers keeps the head's pose
+    bundle_adjust: bool = True  # stage 4
+    refine_focal: bool = True   # BA refines each view's focal length (principal point fixed at the centre)
+    max_error_px: float = 6.0   # observations reprojecting worse after PnP stay out of BA
+    ba_iterations: int = 30
+    bundle: str = "depth"       # "depth": BA anchored in the predicted depth (poses, focals, depth scales);
+    #                             "points": COLMAP's BA of poses, free track points and focals (pycolmap)
+    depth_weight: float = 20.0  # depth-anchored BA: weight of the log depth ratio against one px of reprojection
+    max_observations: int = 8000  # depth-anchored BA on at most this many matches (seeded subsample)
+    focal_sigma: float = 0.1      # depth-anchored BA: the focal prior's scale (log f: 0.1 = 10 %) ...
+    focal_prior_obs: float = 100.0  # ... weighted as this many observations of one px
+    ransac_trials: int = 2000   # PnP-RANSAC's most trials (COLMAP's default 10,000 is minutes over 8 views)
+    max_points: int = 2000      # PnP-RANSAC on at most this many 2D-3D correspondences (a seeded subsample)
+    seed: int = 0
+    guided: tuple[int, ...] = (6, 3)  # guided re-matching rounds after PnP, each a window radius in px (then BA)
+
+    def __post_init__(self) -> None:
+        if self.bundle not in ("depth", "points"):
+            raise SolverError(f"bundle={self.bundle!r}: use 'depth' or 'points'")
+        if self.grid_step < 1 or self.min_inliers < 4 or self.ransac_px <= 0 or self.max_error_px <= 0:
+            raise SolverError("solver settings: grid_step >= 1, min_inliers >= 4, ransac_px and max_error_px > 0")
+
+
+@dataclass
+class Stage:
+    name: str
+    seconds: float
+    posed: int          # views whose pose this stage set (the reference view included)
+
+
+@dataclass
+class SolvedCameras:
+    """K [S, 3, 3], cam_from_world [S, 3, 4] (fp32, world = the first camera, the depth's scale); `source` per view
+    ("reference", "pnp", "ba", or "head" where the solver fell back); `inliers` per view (PnP; 0 for the
+    reference and fallbacks); `reprojection_px`: median reprojection error of the tracks after the last stage;
+    `stages`: the timings; `warnings`: sentences on why the cameras may not be trusted."""
+    K: Tensor
+    cam_from_world: Tensor
+    source: list[str]
+    inliers: list[int]
+    reprojection_px: float
+    stages: list[Stage] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+    tracks: int = 0
+    head_disagreement_deg: float = float("nan")   # median rotation angle between the head's and the solved poses
+    pnp_cam_from_world: Tensor | None = None      # the poses after the PnP stage (before BA), for the stage table
+
+    @property
+    def solved(self) -> int:
+        """Views posed by the solver (not by the head's fallback), the reference view included."""
+        return sum(s != "head" for s in self.source)
+
+    def summary(self) -> str:
+        st = ", ".join(f"{s.name} {s.seconds:.2f} s ({s.posed} posed)" for s in self.stages)
+        return (f"solved {self.solved} of {len(self.source)} views ({st}); median reprojection "
+                f"{self.reprojection_px:.2f} px over {self.tracks} tracks")
+
+
+def _colmap_camera(K: np.ndarray, w: int, h: int, camera_id: int = 0):
+    import pycolmap
+    return pycolmap.Camera(camera_id=camera_id, model="PINHOLE", width=w, height=h,
+                           params=[K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5])
+
+
+def _bilinear(depth: Tensor, xy: Tensor) -> Tensor:
+    """depth [H, W] at sub-pixel xy [N, 2], 0 where any of the four neighbours has no depth (edges of objects)."""
+    h, w = depth.shape
+    x0 = xy[:, 0].floor().long().clamp(0, w - 2)
+    y0 = xy[:, 1].floor().long().clamp(0, h - 2)
+    fx = (xy[:, 0] - x0).clamp(0, 1)
+    fy = (xy[:, 1] - y0).clamp(0, 1)
+    d00, d01 = depth[y0, x0], depth[y0, x0 + 1]
+    d10, d11 = depth[y0 + 1, x0], depth[y0 + 1, x0 + 1]
+    ok = (d00 > 0) & (d01 > 0) & (d10 > 0) & (d11 > 0)
+    # neighbours on both sides of a depth edge would give a point in mid-air
+    lo = torch.minimum(torch.minimum(d00, d01), torch.minimum(d10, d11))
+    hi = torch.maximum(torch.maximum(d00, d01), torch.maximum(d10, d11))
+    ok &= hi < 1.1 * lo
+    d = (d00 * (1 - fx) * (1 - fy) + d01 * fx * (1 - fy) + d10 * (1 - fx) * fy + d11 * fx * fy)
+    return torch.where(ok, d, torch.zeros_like(d))
+
+
+def _lift(xy: Tensor, z: Tensor, K: Tensor, E: Tensor) -> Tensor:
+    """Pixels xy [N, 2] at z-depth z [N] of a camera (K [3, 3], cam_from_world [3, 4]) -> world points [N, 3]."""
+    cam = torch.stack([(xy[:, 0] - K[0, 2]) / K[0, 0] * z, (xy[:, 1] - K[1, 2]) / K[1, 1] * z, z], -1)
+    return (cam - E[:, 3]) @ E[:, :3]
+
+
+def _project(X: Tensor, K: Tensor, E: Tensor) -> tuple[Tensor, Tensor]:
+    c = X @ E[:, :3].T + E[:, 3]
+    z = c[:, 2]
+    zs = torch.where(z.abs() > 1e-12, z, torch.full_like(z, 1e-12))
+    return torch.stack([K[0, 0] * c[:, 0] / zs + K[0, 2], K[1, 1] * c[:, 1] / zs + K[1, 2]], -1), z
+
+
+def match_views(descriptors: Tensor, depth: Tensor, temperature: float, st: SolverSettings) -> dict:
+    """Matches of every pair i < j (every ordered pair with `both_ways`): {(i, j): PairMatches} for grid queries of
+    view i where its depth is valid."""
+    S, _, h, w = descriptors.shape
+    grid = pixel_grid(h, w, st.grid_step)
+    u, v = grid[:, 0].long(), grid[:, 1].long()
+    out = {}
+    for i in range(S):
+        q = grid[depth[i, v, u] > 0]
+        for j in range(S):
+            if i != j and (st.both_ways or i < j):
+                out[(i, j)] = match_pair(descriptors[i], descriptors[j], q, temperature, cycle_px=st.cycle_px,
+                                         min_score=st.min_score, coarse=st.coarse)
+    return out
+
+
+def guided_matches(descriptors: Tensor, depth: Tensor, K: Tensor, E: Tensor, temperature: float, window: int,
+                   st: SolverSettings, views: set[int]) -> dict:
+    """Every ordered pair (i, j) of posed `views` re-matched where the cameras K, E and view i's depth say each
+    grid query lands in j (correspondence.match_near, within `window` px)."""
+    S, _, h, w = descriptors.shape
+    grid = pixel_grid(h, w, st.grid_step)
+    u, v = grid[:, 0].long(), grid[:, 1].long()
+    out = {}
+    for i in sorted(views):
+        z = depth[i, v, u]
+        q = grid[z > 0]
+        X = _lift(q.to(F64), z[z > 0].to(F64), K[i], E[i])
+        for j in sorted(views):
+            if i == j:
+                continue
+            pred, zc = _project(X, K[j], E[j])
+            pred = torch.where((zc > 0)[:, None], pred, torch.full_like(pred, float("nan")))
+            out[(i, j)] = match_near(descriptors[i], descriptors[j], q, pred.float(), temperature, window=window,
+                                     min_score=st.min_score)
+    return out
+
+
+def _pnp(xy: np.ndarray, X: np.ndarray, K: np.ndarray, w: int, h: int, st: SolverSettings, seed: int):
+    import pycolmap
+    if len(xy) < 4:
+        return None
+    if len(xy) > st.max_points:
+        pick = np.random.default_rng(seed).choice(len(xy), st.max_points, replace=False)
+        xy, X = xy[pick], X[pick]
+    opt = pycolmap.AbsolutePoseEstimationOptions()
+    opt.ransac.max_error = st.ransac_px
+    opt.ransac.max_num_trials = st.ransac_trials
+    opt.ransac.random_seed = seed
+    r = pycolmap.estimate_and_refine_absolute_pose(xy + 0.5, X, _colmap_camera(K, w, h), opt)
+    if r is None:
+        return None
+    return r["cam_from_world"].matrix(), int(np.asarray(r["inlier_mask"]).sum())
+
+
+def _correspondences_2d3d(j: int, posed: dict, matches: dict, depth: Tensor, K: Tensor) -> tuple[Tensor, Tensor]:
+    """2D points of view j and the world points they see, from every posed view k: k's queries matched into j
+    (lifted by k's depth at the query) and j's queries matched into k (lifted by k's depth at the match)."""
+    xs, Xs = [], []
+    for k, Ek in posed.items():
+        m = matches.get((k, j))
+        ok = m.visible if m is not None else torch.zeros(0, dtype=torch.bool)
+        if ok.any():
+            q = m.xy_i[ok]
+            z = depth[k, q[:, 1].long(), q[:, 0].long()]
+            xs.append(m.xy_j[ok])
+            Xs.append(_lift(q, z, K[k], Ek))
+        m = matches.get((j, k))
+        ok = m.visible if m is not None else torch.zeros(0, dtype=torch.bool)
+        if ok.any():
+            z = _bilinear(depth[k], m.xy_j[ok])
+            good = z > 0
+            xs.append(m.xy_i[ok][good])
+            Xs.append(_lift(m.xy_j[ok][good], z[good], K[k], Ek))
+    if not xs:
+        return torch.zeros(0, 2, dtype=F64), torch.zeros(0, 3, dtype=F64)
+    return torch.cat(xs).to(F64), torch.cat(Xs).to(F64)
+
+
+def _tracks(matches: dict, depth: Tensor, S: int) -> list[tuple[int, Tensor, list[tuple[int, Tensor]]]]:
+    """One track per query pixel of view i that some other view matches: (i, query xy [N, 2], [(j, xy_j [N, 2] with
+    NaN where j does not see it)])."""
+    out = []
+    for i in range(S):
+        ms = [(j, matches[(i, j)]) for j in range(S) if (i, j) in matches]
+        if not ms:
+            continue
+        q = ms[0][1].xy_i
+        obs = []
+        for j, m in ms:
+            xy = m.xy_j.clone()
+            xy[~m.visible] = float("nan")
+            obs.append((j, xy))
+        out.append((i, q, obs))
+    return out
+
+
+def _bundle_adjust(K: Tensor, E: Tensor, depth: Tensor, tracks, w: int, h: int, st: SolverSettings
+                   ) -> tuple[Tensor, Tensor, float, int, float]:
+    """COLMAP's bundle adjustment of E (all but view 0), the track points and (refine_focal) each focal length.
+    Returns (K, E, median reprojection px after, tracks used, depth-scale ratio applied)."""
+    import pycolmap
+
+    S = E.shape[0]
+    rec = pycolmap.Reconstruction()
+    Kn, En = K.double().numpy(), E.double().numpy()
+    for v in range(S):
+        rec.add_camera_with_trivial_rig(_colmap_camera(Kn[v], w, h, v + 1))
+    obs_per_view: list[list[np.ndarray]] = [[] for _ in range(S)]
+    point_rows = []  # (X, [(view, keypoint index)], anchor view, anchor z)
+    counts = [0] * S
+    for i, q, obs in tracks:
+        z = depth[i, q[:, 1].long(), q[:, 0].long()].to(F64)
+        X = _lift(q.to(F64), z, K[i].to(F64), E[i].to(F64))
+        members = torch.zeros(len(q), S, dtype=torch.bool)
+        pix = torch.full((len(q), S, 2), float("nan"), dtype=F64)
+        pix[:, i] = q.to(F64)
+        members[:, i] = True
+        for j, xy in obs:
+            p, zc = _project(X, K[j].to(F64), E[j].to(F64))
+            err = (p - xy.to(F64)).norm(dim=-1)
+            ok = torch.isfinite(err) & (err < st.max_error_px) & (zc > 0)
+            members[:, j] = ok
+            pix[ok, j] = xy.to(F64)[ok]
+        keep = members.sum(1) >= 2
+        for n in keep.nonzero()[:, 0].tolist():
+            ids = []
+            for v in members[n].nonzero()[:, 0].tolist():
+                obs_per_view[v].append(pix[n, v].numpy())
+                ids.append((v, counts[v]))
+                counts[v] += 1
+            point_rows.append((X[n].numpy(), ids, i, float(z[n])))
+    if not point_rows:
+        return K, E, float("nan"), 0, 1.0
+    for v in range(S):
+        kp = np.asarray(obs_per_view[v], dtype=np.float64).reshape(-1, 2) + 0.5
+        rec.add_image_with_trivial_frame(pycolmap.Image(name=f"{v}", keypoints=kp, camera_id=v + 1, image_id=v + 1),
+                                         pycolmap.Rigid3d(En[v]))
+    for X, ids, _, _ in point_rows:
+        track = pycolmap.Track()
+        for v, k in ids:
+            track.add_element(v + 1, k)
+        rec.add_point3D(X, track, np.zeros(3, np.uint8))
+    opt = pycolmap.BundleAdjustmentOptions()
+    opt.refine_focal_length = st.refine_focal
+    opt.refine_principal_point = False
+    opt.refine_extra_params = False
+    opt.print_summary = False
+    opt.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    opt.ceres.loss_function_scale = 1.0
+    opt.ceres.solver_options.max_num_iterations = st.ba_iterations
+    opt.ceres.solver_options.num_threads = 1
+    cfg = pycolmap.BundleAdjustmentConfig()
+    for v in range(S):
+        cfg.add_image(v + 1)
+    # the first camera fixes 6 of the gauge's 7 degrees of freedom; the scale, left free (LM's damping keeps the
+    # step finite), is set afterwards from the depth. (COLMAP's TWO_CAMS_FROM_WORLD gauge measured worse here:
+    # AUC@30 7.6 against 19.6 on 4 arc scenes, and it lost the focal test.)
+    cfg.set_constant_rig_from_world_pose(rec.image(1).frame_id)
+    if not st.refine_focal:
+        for v in range(S):
+            cfg.set_constant_cam_intrinsics(v + 1)
+    level = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = 3  # Ceres' "linear solver failure" retries are its own business, not the user's
+    try:
+        adjuster = pycolmap.create_default_bundle_adjuster(opt, cfg, rec)
+        adjuster.solve()
+    finally:
+        pycolmap.logging.minloglevel = level
+    E2 = torch.stack([torch.as_tensor(rec.image(v + 1).cam_from_world().matrix(), dtype=F64) for v in range(S)])
+    E4 = torch.eye(4, dtype=F64).repeat(S, 1, 1)
+    E4[:, :3] = E2
+    world_from_ref = torch.linalg.inv(E4[0])
+    E2 = (E4 @ world_from_ref)[:, :3]
+    K2 = K.clone().to(F64)
+    for v in range(S):
+        p = rec.camera(v + 1).params
+        K2[v, 0, 0], K2[v, 1, 1] = float(p[0]), float(p[1])
+    # back to the predicted depth's scale: the solved depth of each point in its query view against the predicted
+    ratios, errs = [], []
+    for (X, ids, i, z), pid in zip(point_rows, sorted(rec.points3D.keys())):
+        P = rec.points3D[pid]
+        Pw = E4[0, :3, :3] @ torch.as_tensor(P.xyz, dtype=F64) + E4[0, :3, 3]      # into the first camera's frame
+        zc = float((E2[i, :, :3] @ Pw + E2[i, :, 3])[2])
+        if zc > 0:
+            ratios.append(z / zc)
+        errs.append(P.error)
+    s = float(np.median(ratios)) if ratios else 1.0
+    s = s if math.isfinite(s) and s > 0 else 1.0
+    E2[:, :, 3] *= s
+    rec.update_point_3d_errors()
+    err = float(np.median([p.error for p in rec.points3D.values()])) if rec.num_points3D() else float("nan")
+    return K2.float(), E2.float(), err, len(point_rows), s
+
+
+def _skew_exp(w: Tensor) -> Tensor:
+    """Rotation matrices [N, 3, 3] of axis-angle vectors w [N, 3] (Rodrigues; exact at 0, differentiable)."""
+    theta = w.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    k = w / theta
+    Kx = torch.zeros(w.shape[0], 3, 3, dtype=w.dtype)
+    Kx[:, 0, 1], Kx[:, 0, 2], Kx[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    Kx = Kx - Kx.transpose(1, 2)
+    th = theta[..., None]
+    small = th < 1e-8
+    sin = torch.where(small, th, torch.sin(th))
+    one_cos = torch.where(small, th * th / 2, 1 - torch.cos(th))
+    eye = torch.eye(3, dtype=w.dtype).expand_as(Kx)
+    return eye + sin * Kx + one_cos * (Kx @ Kx)
+
+
+def _observations(matches: dict, depth: Tensor) -> dict:
+    """Every kept match as one observation: anchor view a, its query pixel q and predicted depth there; observing
+    view b, the matched pixel p and b's predicted depth there (0 where b has none)."""
+    a, b, q, p, za, zb = [], [], [], [], [], []
+    for (i, j), m in matches.items():
+        ok = m.visible
+        if not ok.any():
+            continue
+        qi, pj = m.xy_i[ok].to(F64), m.xy_j[ok].to(F64)
+        a.append(torch.full((len(qi),), i))
+        b.append(torch.full((len(qi),), j))
+        q.append(qi)
+        p.append(pj)
+        za.append(depth[i, qi[:, 1].long(), qi[:, 0].long()].to(F64))
+        zb.append(_bilinear(depth[j], pj.float()).to(F64))
+    if not a:
+        return {}
+    return {"a": torch.cat(a), "b": torch.cat(b), "q": torch.cat(q), "p": torch.cat(p), "za": torch.cat(za),
+            "zb": torch.cat(zb)}
+
+
+class _DepthBA:
+    """The depth-anchored bundle adjustment's model: per view a pose, a focal length and a depth scale; per
+    observation (anchor a, query q, predicted depth za; observer b, matched pixel p, b's depth zb) the residuals
+    [u - p_x, v - p_y, depth_weight * (log z_b - log(s_b zb))] of the anchor pixel lifted by s_a za and projected
+    into b. `jacobian` is analytic, at the current state, for the increments (w, dt, dlog f, dlog s) of each view,
+    applied as R <- exp(w) R, t <- t + dt, f <- f e^df, s <- s e^ds (`step`)."""
+
+    def __init__(self, K: Tensor, E: Tensor, obs: dict, depth_weight: float) -> None:
+        self.a, self.b = obs["a"], obs["b"]
+        self.q, self.p, self.za, self.zb = obs["q"], obs["p"], obs["za"], obs["zb"]
+        self.c = K[:, :2, 2].to(F64)
+        self.f = K[:, 0, 0].to(F64).clone()
+        self.aspect = (K[:, 1, 1] / K[:, 0, 0]).to(F64)
+        self.R, self.t = E[:, :, :3].to(F64).clone(), E[:, :, 3].to(F64).clone()
+        self.s = torch.ones(E.shape[0], dtype=F64)
+        self.wd = depth_weight
+        self.has_zb = self.zb > 0
+
+    def _points(self):
+        a, b = self.a, self.b
+        z = self.za * self.s[a]
+        fa = self.f[a]
+        Xa = torch.stack([(self.q[:, 0] - self.c[a, 0]) / fa * z,
+                          (self.q[:, 1] - self.c[a, 1]) / (fa * self.aspect[a]) * z, z], -1)
+        d = Xa - self.t[a]
+        Xw = (d[:, None, :] @ self.R[a])[:, 0]                              # R_a^T d
+        RbXw = (self.R[b] @ Xw[..., None])[..., 0]
+        Xb = RbXw + self.t[b]
+        return Xa, d, Xw, RbXw, Xb
+
+    def residuals(self, state: dict | None = None) -> Tensor:
+        """[3, n] at the current state (or `state`, a candidate from `step`)."""
+        keep = None
+        if state is not None:
+            keep = (self.R, self.t, self.f, self.s)
+            self.R, self.t, self.f, self.s = state["R"], state["t"], state["f"], state["s"]
+        try:
+            *_, Xb = self._points()
+            b = self.b
+            z = Xb[:, 2].clamp_min(1e-9)
+            u = self.f[b] * Xb[:, 0] / z + self.c[b, 0]
+            v = self.f[b] * self.aspect[b] * Xb[:, 1] / z + self.c[b, 1]
+            rd = torch.where(self.has_zb, torch.log(z) - torch.log((self.zb * self.s[b]).clamp_min(1e-12)),
+                             torch.zeros_like(z))
+            out = torch.stack([u - self.p[:, 0], v - self.p[:, 1], self.wd * rd])
+            return torch.where(Xb[:, 2] > 1e-9, out, torch.full_like(out, 1e6))   # behind the camera: an outlier
+        finally:
+            if keep is not None:
+                self.R, self.t, self.f, self.s = keep
+
+    def jacobian(self) -> Tensor:
+        """[3, n, S * 8]: d residuals / d (w, dt, dlog f, dlog s) of every view, at zero increments."""
+        a, b = self.a, self.b
+        n, S = len(a), len(self.f)
+        Xa, d, Xw, RbXw, Xb = self._points()
+        x, y, z = Xb.unbind(-1)
+        fb, asp = self.f[b], self.aspect[b]
+        zero = torch.zeros_like(z)
+        # d(u, v, log z) / d Xb: [n, 3, 3]
+        P = torch.stack([torch.stack([fb / z, zero, -fb * x / z ** 2], -1),
+                         torch.stack([zero, fb * asp / z, -fb * asp * y / z ** 2], -1),
+                         torch.stack([zero, zero, self.wd / z], -1)], 1)
+        P[:, 2] = torch.where(self.has_zb[:, None], P[:, 2], torch.zeros_like(P[:, 2]))
+
+        def skew(v: Tensor) -> Tensor:
+            o = torch.zeros(v.shape[0], 3, 3, dtype=v.dtype)
+            o[:, 0, 1], o[:, 0, 2], o[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
+            return o - o.transpose(1, 2)
+
+        RbRaT = self.R[b] @ self.R[a].transpose(1, 2)
+        dXb = {  # d Xb / d increment, [n, 3, k]
+            "wb": -skew(RbXw), "tb": torch.eye(3, dtype=F64).expand(n, 3, 3),
+            "wa": RbRaT @ skew(d), "ta": -RbRaT,
+            "fa": (RbRaT @ torch.stack([-Xa[:, 0], -Xa[:, 1], zero], -1)[..., None]),
+            "sa": (RbRaT @ Xa[..., None]),
+        }
+        # the observer's focal length scales its projection; its depth scale its predicted depth
+        dfb = torch.stack([x / z * fb, y / z * fb * asp, zero], -1)
+        dsb = torch.stack([zero, zero, torch.where(self.has_zb, -self.wd * torch.ones_like(z), zero)], -1)
+        Ja = torch.cat([P @ dXb["wa"], P @ dXb["ta"], P @ dXb["fa"], P @ dXb["sa"]], -1)             # [n, 3, 8]
+        Jb = torch.cat([P @ dXb["wb"], P @ dXb["tb"], dfb[..., None], dsb[..., None]], -1)
+        eye = torch.eye(S, dtype=F64)
+        J = eye[a][:, None, :, None] * Ja[:, :, None, :] + eye[b][:, None, :, None] * Jb[:, :, None, :]
+        J = J.reshape(n, 3, S * 8)
+        return J.permute(1, 0, 2)
+
+    def step(self, delta: Tensor) -> dict:
+        """The state after increments delta [S, 8] (not applied)."""
+        return {"R": _skew_exp(delta[:, :3]) @ self.R, "t": self.t + delta[:, 3:6], "f": self.f * delta[:, 6].exp(),
+                "s": self.s * delta[:, 7].exp()}
+
+
+def _depth_bundle_adjust(K: Tensor, E: Tensor, obs: dict, st: SolverSettings, refine: Tensor
+                         ) -> tuple[Tensor, Tensor, float, int]:
+    """Bundle adjustment anchored in the predicted depth: each observation's 3D point is its anchor pixel lifted by
+    the anchor view's depth (times that view's depth scale), so the unknowns are only the views' poses (the first
+    fixed: the world), focal lengths (`refine_focal`) and depth scales (the first fixed at 1: the scale). Residuals:
+    the reprojection in the observing view (px, Huber at `ransac_px`, out beyond `max_error_px`) and, where the
+    observing view has depth, `depth_weight` x the log ratio of the point's z there to its predicted depth (the depth
+    says how far the point is, which pins the focal length against the distance: a free-point BA can trade one for
+    the other). Levenberg-Marquardt on the analytic Jacobian (8 numbers a view: one small dense system).
+    `refine`: [S] bool, the views whose pose may move. Returns (K, E, median reprojection px of the inliers,
+    inliers)."""
+    S = E.shape[0]
+    if len(obs["a"]) > st.max_observations:  # a seeded subsample: the cost is linear in it, the accuracy saturates
+        pick = torch.randperm(len(obs["a"]), generator=torch.Generator().manual_seed(st.seed))[:st.max_observations]
+        obs = {k: v[pick] for k, v in obs.items()}
+    ba = _DepthBA(K, E, obs, st.depth_weight)
+    free = torch.ones(S, 8, dtype=torch.bool)
+    free[0, :6] = False          # the world
+    free[0, 7] = False           # the scale
+    free[~refine, :6] = False
+    if not st.refine_focal:
+        free[:, 6] = False
+    mask = free.reshape(-1)
+    n = len(obs["a"])
+
+    def weights(r: Tensor) -> Tensor:
+        e = torch.sqrt(r[0] ** 2 + r[1] ** 2)
+        w = torch.where(e <= st.ransac_px, torch.ones_like(e), st.ransac_px / e.clamp_min(1e-12))   # Huber
+        return torch.where(e > st.max_error_px, torch.zeros_like(w), w)                             # outliers out
+
+    lam, prev = 1e-3, float("inf")
+    r = ba.residuals()
+    f_init = ba.f.clone()
+    # a prior on each focal length: log(f / f_init) / focal_sigma, weighted as `focal_prior_obs` observations of
+    # one px (small arcs constrain a focal length weakly; outliers then walk it away)
+    per_view = torch.bincount(torch.cat([obs["a"], obs["b"]]), minlength=S).to(F64)
+    prior_w = torch.full((S,), float(st.focal_prior_obs), dtype=F64) * (per_view > 0)
+
+    def prior(f: Tensor) -> Tensor:
+        return torch.log(f / f_init) / st.focal_sigma
+
+    for _ in range(st.ba_iterations):
+        w = weights(r)
+        J = ba.jacobian().reshape(3 * n, S * 8)
+        Jp = torch.zeros(S, S * 8, dtype=F64)
+        Jp[torch.arange(S), torch.arange(S) * 8 + 6] = 1.0 / st.focal_sigma
+        J = torch.cat([J, Jp])[:, mask]
+        ww = torch.cat([w.repeat(3), prior_w])
+        rr = torch.cat([r.reshape(-1), prior(ba.f)])
+        JW = J * ww[:, None]
+        H, g = JW.T @ J, JW.T @ rr
+        base = float((ww * rr * rr).sum())
+        improved = False
+        if _ and base > 0 and (prev - base) < 1e-6 * base:   # converged
+            break
+        prev = base
+        for _try in range(8):
+            delta = torch.zeros(S * 8, dtype=F64)
+            delta[mask] = torch.linalg.solve(H + lam * torch.diag(H.diagonal().clamp_min(1e-9)), -g)
+            cand = ba.step(delta.reshape(S, 8))
+            rc = ba.residuals(cand)
+            rcc = torch.cat([rc.reshape(-1), prior(cand["f"])])
+            if torch.isfinite(rc).all() and float((ww * rcc ** 2).sum()) < base:
+                ba.R, ba.t, ba.f, ba.s = cand["R"], cand["t"], cand["f"], cand["s"]
+                r = rc
+                lam = max(lam / 3, 1e-7)
+                improved = True
+                break
+            lam *= 5
+        if not improved or float(delta.abs().max()) < 1e-8:
+            break
+    E2 = torch.cat([ba.R, ba.t[..., None]], -1)
+    K2 = K.to(F64).clone()
+    K2[:, 0, 0] = ba.f
+    K2[:, 1, 1] = ba.f * ba.aspect
+    e = torch.sqrt(r[0] ** 2 + r[1] ** 2)
+    inl = e <= st.max_error_px
+    return K2, E2, float(e[inl].median()) if inl.any() else float("nan"), int(inl.sum())
+
+
+def _median_reprojection(K: Tensor, E: Tensor, depth: Tensor, tracks) -> float:
+    errs = []
+    for i, q, obs in tracks:
+        z = depth[i, q[:, 1].long(), q[:, 0].long()].to(F64)
+        X = _lift(q.to(F64), z, K[i].to(F64), E[i].to(F64))
+        for j, xy in obs:
+            p, _ = _project(X, K[j].to(F64), E[j].to(F64))
+            e = (p - xy.to(F64)).norm(dim=-1)
+            errs.append(e[torch.isfinite(e)])
+    e = torch.cat(errs) if errs else torch.zeros(0)
+    return float(e.median()) if e.numel() else float("nan")
+
+
+def solve_cameras(descriptors: Tensor, depth: Tensor, K: Tensor, head_cam_from_world: Tensor, temperature: float,
+                  settings: SolverSettings | None = None) -> SolvedCameras:
+    """Solve the cameras of S views from their match descriptors [S, D, H, W], predicted z-depth [S, H, W] (0 = none),
+    intrinsics K [S, 3, 3] (predicted or given, pixels of these images) and the camera head's cam_from_world
+    [S, 3, 4] (initialisation and fallback), with the match head's `temperature`. See the module docstring."""
+    st = settings or SolverSettings()
+    if descriptors.dim() != 4 or depth.dim() != 3:
+        raise SolverError(f"descriptors [S, D, H, W] and depth [S, H, W] expected, got {list(descriptors.shape)} "
+                          f"and {list(depth.shape)}")
+    S, _, h, w = descriptors.shape
+    if depth.shape != (S, h, w) or K.shape != (S, 3, 3) or head_cam_from_world.shape != (S, 3, 4):
+        raise SolverError(f"depth {list(depth.shape)}, K {list(K.shape)} and cameras {list(head_cam_from_world.shape)}"
+                          f" must describe the {S} views of {w}x{h} the descriptors do")
+    if S < 2:
+        raise SolverError("the camera solver needs at least 2 views; one view has no relative pose to solve")
+    depth = torch.nan_to_num(depth.detach().float(), nan=0.0, posinf=0.0, neginf=0.0).clamp_min(0)
+    K = K.detach().to(F64).cpu()
+    E_head = head_cam_from_world.detach().to(F64).cpu()
+    if not torch.isfinite(E_head).all():
+        E_head = torch.eye(3, 4, dtype=F64).repeat(S, 1, 1)
+    # the reference view is the world: the head's poses relative to it
+    E4 = torch.eye(4, dtype=F64).repeat(S, 1, 1)
+    E4[:, :3] = E_head
+    E_head = (E4 @ torch.linalg.inv(E4[0]))[:, :3]
+    stages = [Stage("head", 0.0, S)]
+    t = time.perf_counter()
+    matches = match_views(descriptors.detach().float().cpu(), depth.cpu(), temperature, st)
+    stages.append(Stage("match", time.perf_counter() - t, 0))
+    t = time.perf_counter()
+    posed: dict[int, Tensor] = {0: torch.eye(3, 4, dtype=F64)}
+    source, inliers = ["reference"] + ["head"] * (S - 1), [0] * S
+    todo = set(range(1, S))
+    while todo:
+        count = {j: sum(int(matches[p].visible.sum()) for k in posed for p in ((k, j), (j, k)) if p in matches)
+                 for j in todo}
+        j = max(todo, key=lambda v: (count[v], -v))
+        todo.remove(j)
+        xy, X = _correspondences_2d3d(j, posed, matches, depth, K)
+        r = _pnp(xy.numpy(), X.numpy(), K[j].numpy(), w, h, st, st.seed + j) if len(xy) >= st.min_inliers else None
+        if r is not None and r[1] >= st.min_inliers and np.isfinite(r[0]).all():
+            posed[j] = torch.as_tensor(r[0], dtype=F64)
+            source[j], inliers[j] = "pnp", r[1]
+    E = torch.stack([posed.get(v, E_head[v]) for v in range(S)])
+    E_pnp = E.clone()
+    stages.append(Stage("pnp", time.perf_counter() - t, len(posed)))
+    tracks = _tracks(matches, depth.cpu(), S)
+    reproj = _median_reprojection(K, E, depth, tracks)
+    n_tracks = 0
+    rounds = st.guided if st.bundle_adjust and len(posed) >= 2 else ()
+    for r_i, window in enumerate(rounds or ((None,) if st.bundle_adjust and len(posed) >= 2 else ())):
+        t = time.perf_counter()
+        if window is not None:
+            matches = guided_matches(descriptors.detach().float().cpu(), depth.cpu(), K, E, temperature, window, st,
+                                     set(posed))
+            tracks = _tracks(matches, depth.cpu(), S)
+            stages.append(Stage(f"guided {window} px", time.perf_counter() - t, 0))
+            t = time.perf_counter()
+        if st.bundle == "depth":
+            obs = _observations(matches, depth)
+            refine = torch.tensor([v in posed for v in range(S)])
+            Kb, Eb, err, n_tracks = (_depth_bundle_adjust(K, E, obs, st, refine) if obs else
+                                     (K, E, float("nan"), 0))
+        else:
+            Kb, Eb, err, n_tracks, _ = _bundle_adjust(K, E, depth, tracks, w, h, st)
+        ok = math.isfinite(err) and torch.isfinite(Eb).all() and torch.isfinite(Kb).all() and (Kb[:, 0, 0] > 0).all()
+        if ok:
+            K, E, reproj = Kb.to(F64), Eb.to(F64), err
+            for v in posed:
+                if v:
+                    source[v] = "ba"
+            # a fallback view stays the head's (BA refined it from tracks it may not have: keep what BA gave only
+            # for views PnP had posed)
+            E = torch.stack([E[v] if source[v] != "head" else E_head[v] for v in range(S)])
+        stages.append(Stage("ba", time.perf_counter() - t, len(posed) if ok else 0))
+        if not ok:
+            break
+    warnings = []
+    fallback = [v for v in range(S) if source[v] == "head"]
+    if fallback:
+        warnings.append(f"the solver could not pose view(s) {', '.join(map(str, fallback))} from the matches (fewer "
+                        f"than {st.min_inliers} PnP inliers): they keep the camera head's pose, which may be wrong")
+    if math.isfinite(reproj) and reproj > 2 * st.ransac_px:
+        warnings.append(f"the solved cameras reproject the tracks with a median error of {reproj:.1f} px: the matches "
+                        "or the depth disagree between views")
+    return SolvedCameras(K.float(), E.float(), source, inliers, reproj, stages, warnings, n_tracks,
+                         pnp_cam_from_world=E_pnp.float())
+
+
+# ----------------------------------------------------------------------------- geometry with solved cameras
+
+CAMERA_SOURCES = ("solved", "head")  # what the geometry built from VGGT outputs carries: the solver's or the head's
+
+
+def solve_geometry(model, matcher, src, *, K=None, settings: SolverSettings | None = None):
+    """A GeometrySource from VGGT outputs (`src`, `GeometrySource.from_vggt`) given the solved cameras: the match
+    head's descriptors of src.images, the predicted depth, the intrinsics `K` [S, 3, 3] (pixels of src's images;
+    None: the head's) and the head's poses as initialisation. Returns (source, SolvedCameras). Views the solver
+    could not pose keep the head's pose (SolvedCameras.source says which); with fewer than 2 views the head's
+    cameras are returned unchanged with a SolvedCameras of the head alone."""
+    from renderers import Camera
+
+    from .correspondence import describe
+    from .geometry import GeometrySource, unproject
+
+    S = len(src)
+    Kin = (src.cameras.K if K is None else torch.as_tensor(K)).detach().float().cpu()
+    if S < 2:
+        sol = SolvedCameras(Kin, src.cameras.cam_from_world.detach().float().cpu(), ["reference"], [0], float("nan"),
+                            [Stage("head", 0.0, 1)], ["one view: nothing to solve, the head's camera is used"])
+        return src, sol
+    images = src.images.permute(0, 3, 1, 2).contiguous()
+    t = time.perf_counter()
+    desc = describe(model, matcher, images)
+    t_desc = time.perf_counter() - t
+    sol = solve_cameras(desc, src.depth, Kin, src.cameras.cam_from_world, float(matcher.temperature.detach()),
+                        settings)
+    sol.stages.insert(1, Stage("descriptors", t_desc, 0))
+    cams = Camera(sol.K, sol.cam_from_world, src.cameras.width, src.cameras.height)
+    out = GeometrySource(src.images, cams, src.depth, src.confidence, unproject(src.depth, cams),
+                         torch.eye(4), src.kind)
+    # the head against the solver: a large disagreement means one of them is wrong (the trust warning says so)
+    from .geometry import rotation_angle_deg
+    solved = [v for v in range(S) if sol.source[v] not in ("head", "reference")]
+    if solved:
+        E_head = src.cameras.cam_from_world.detach().double()
+        ang = rotation_angle_deg(E_head[solved, :, :3] @ E_head[0, :, :3].T, sol.cam_from_world[solved, :, :3].double())
+        sol.head_disagreement_deg = float(ang.median())
+    return out, sol

@@ -1,0 +1,426 @@
+"""Dense correspondences the model learns, from the exact ones rendered depth and cameras give for free.
+
+- `exact_matches`: where view j sees the surface point under a pixel of view i (its depth lifted, projected into
+  j, kept where j's own depth agrees): the supervision and the truth of the evaluation.
+- `match_loss`: InfoNCE of a query pixel's descriptor against every pixel of the other view (the true pixel, or
+  its bilinear neighbours, is the positive), plus a sub-pixel term on the soft-argmax in a small window.
+- `match_pair`: a query's best pixel in the other view, refined to sub-pixel by the soft-argmax around it, with
+  a cycle check (matching back lands within `cycle_px` of the query) as the visibility decision.
+- `load_matcher` / `describe`: the shipped match head and the descriptors of a batch of views.
+- `evaluate_matches`: TAP-Vid's δ (the share of tracks within 1, 2, 4, 8 px) and visibility accuracy on held-out
+  pairs, beside SIFT (pycolmap) on the same pairs.
+
+Pixels are OpenCV's: (x, y) with the first pixel's centre at (0, 0). Descriptors are [S, D, H, W], unit length.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from .errors import DistillError
+
+F64 = torch.float64
+MATCH_WEIGHTS = "match_head.safetensors"
+MATCH_CONFIG = "match_head.json"
+
+
+class MatchError(DistillError):
+    """Bad input to the correspondence functions (shapes, sizes, missing weights)."""
+
+
+# ----------------------------------------------------------------------------- exact correspondences
+
+def _nearest(depth: Tensor, xy: Tensor) -> Tensor:
+    """depth [H, W] at the pixels nearest xy [N, 2] (clamped to the image)."""
+    h, w = depth.shape
+    u = xy[:, 0].round().long().clamp(0, w - 1)
+    v = xy[:, 1].round().long().clamp(0, h - 1)
+    return depth[v, u]
+
+
+def exact_matches(depth_i: Tensor, depth_j: Tensor, K_i: Tensor, K_j: Tensor, E_i: Tensor, E_j: Tensor,
+                  xy_i: Tensor, tolerance: float = 0.03) -> tuple[Tensor, Tensor]:
+    """Where view j sees what pixels `xy_i` [N, 2] of view i see: (xy_j [N, 2], visible [N] bool).
+
+    depth_* [H, W] z-depth (0 = none), K_* [3, 3], E_* cam_from_world [3, 4] in one world. A pixel is visible in j
+    when it has depth in i, lands in front of camera j and inside its image, and j's depth at the nearest pixel
+    agrees with the projected z within `tolerance` (relative): occluded and off-image points are not visible.
+    Not differentiable (supervision and evaluation)."""
+    xy = xy_i.to(F64)
+    z = _nearest(depth_i.to(F64), xy)
+    Ki, Kj, Ei, Ej = (t.to(F64) for t in (K_i, K_j, E_i, E_j))
+    cam_i = torch.stack([(xy[:, 0] - Ki[0, 2]) / Ki[0, 0] * z, (xy[:, 1] - Ki[1, 2]) / Ki[1, 1] * z, z], -1)
+    world = (cam_i - Ei[:, 3]) @ Ei[:, :3]
+    cam_j = world @ Ej[:, :3].T + Ej[:, 3]
+    zj = cam_j[:, 2]
+    safe = torch.where(zj > 1e-9, zj, torch.ones_like(zj))
+    xy_j = torch.stack([Kj[0, 0] * cam_j[:, 0] / safe + Kj[0, 2], Kj[1, 1] * cam_j[:, 1] / safe + Kj[1, 2]], -1)
+    h, w = depth_j.shape
+    inside = (xy_j[:, 0] > -0.5) & (xy_j[:, 0] < w - 0.5) & (xy_j[:, 1] > -0.5) & (xy_j[:, 1] < h - 0.5)
+    dj = _nearest(depth_j.to(F64), xy_j.nan_to_num(0.0))
+    visible = (z > 0) & (zj > 1e-9) & inside & (dj > 0) & ((dj - zj).abs() < tolerance * zj)
+    return xy_j.to(torch.float32), visible
+
+
+def pixel_grid(h: int, w: int, step: int, device=None) -> Tensor:
+    """Pixel centres on a regular grid every `step` px, offset by step // 2: [N, 2] (x, y), float32."""
+    ys = torch.arange(step // 2, h, step, device=device)
+    xs = torch.arange(step // 2, w, step, device=device)
+    gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+    return torch.stack([gx, gy], -1).reshape(-1, 2).float()
+
+
+# ----------------------------------------------------------------------------- the loss
+
+def _window_offsets(radius: int, device) -> Tensor:
+    r = torch.arange(-radius, radius + 1, device=device)
+    oy, ox = torch.meshgrid(r, r, indexing="ij")
+    return torch.stack([ox, oy], -1).reshape(-1, 2)  # [(2r+1)^2, 2]
+
+
+def _soft_refine(logits_fn, centre: Tensor, h: int, w: int, radius: int) -> Tensor:
+    """Soft-argmax of logits over a (2r+1)^2 window around integer `centre` [N, 2]: xy [N, 2] float.
+    `logits_fn(idx [N, K]) -> [N, K]` gives the logits at flat pixel indices (windows clamped to the image)."""
+    off = _window_offsets(radius, centre.device)
+    pos = centre[:, None, :] + off[None]                                  # [N, K, 2]
+    pos = torch.stack([pos[..., 0].clamp(0, w - 1), pos[..., 1].clamp(0, h - 1)], -1)
+    idx = pos[..., 1] * w + pos[..., 0]
+    p = torch.softmax(logits_fn(idx), dim=-1)
+    return (p[..., None] * pos.float()).sum(1)
+
+
+def match_loss(desc_i: Tensor, desc_j: Tensor, xy_i: Tensor, xy_j: Tensor, temperature: Tensor,
+               radius: int = 2) -> tuple[Tensor, dict]:
+    """InfoNCE + sub-pixel loss of queries at integer pixels `xy_i` [N, 2] of view i whose true positions in view j
+    are `xy_j` [N, 2] (all visible). desc_* [D, H, W] unit descriptors; temperature a scalar tensor.
+
+    The positive of the InfoNCE is the true position spread over its four nearest pixels by bilinear weights
+    (a soft label: the true point is rarely a pixel centre); the sub-pixel term is the mean L1 distance in pixels
+    between the soft-argmax in a (2 radius + 1)^2 window around the true position's nearest pixel and the true
+    position, which teaches the descriptors the sharpness the refinement needs. Returns (loss, stats) with
+    stats the two terms (detached floats)."""
+    d, h, w = desc_j.shape
+    q = desc_i[:, xy_i[:, 1].long(), xy_i[:, 0].long()].T / temperature    # [N, D], scaled once
+    flat_t = desc_j.reshape(d, h * w).T                                   # [HW, D]
+    # only the normaliser needs every pixel; the positives' and the window's logits are computed at their pixels
+    # (a gather from the [N, HW] logits would cost a dense [N, HW] scatter in backward)
+    log_norm = torch.logsumexp(q @ flat_t.T, dim=-1)                       # [N]
+
+    def logits_at(idx: Tensor) -> Tensor:                                  # idx [N, K] flat -> [N, K]
+        return (flat_t[idx] * q[:, None, :]).sum(-1)
+
+    x0 = xy_j[:, 0].floor().clamp(0, w - 1)
+    y0 = xy_j[:, 1].floor().clamp(0, h - 1)
+    fx, fy = (xy_j[:, 0] - x0).clamp(0, 1), (xy_j[:, 1] - y0).clamp(0, 1)
+    x1, y1 = (x0 + 1).clamp(max=w - 1), (y0 + 1).clamp(max=h - 1)
+    corners = torch.stack([y0 * w + x0, y0 * w + x1, y1 * w + x0, y1 * w + x1], -1).long()   # [N, 4]
+    weights = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], -1)
+    nce = (log_norm - (weights * logits_at(corners)).sum(-1)).mean()
+    centre = xy_j.round().long()
+    centre = torch.stack([centre[:, 0].clamp(0, w - 1), centre[:, 1].clamp(0, h - 1)], -1)
+    refined = _soft_refine(logits_at, centre, h, w, radius)
+    sub = (refined - xy_j).abs().sum(-1).mean()
+    return nce + 0.1 * sub, {"nce": float(nce.detach()), "subpixel_px": float(sub.detach())}
+
+
+# ----------------------------------------------------------------------------- matching
+
+@dataclass
+class PairMatches:
+    """Matches of queries xy_i [N, 2] of view i: xy_j [N, 2] (sub-pixel), score [N] (cosine similarity of the
+    best pixel), cycle [N] (distance in px from the query to where matching back from xy_j lands), and
+    `visible` [N] bool: cycle <= cycle_px and score >= min_score (the matcher's visibility decision)."""
+    xy_i: Tensor
+    xy_j: Tensor
+    score: Tensor
+    cycle: Tensor
+    visible: Tensor
+
+
+def _best(q: Tensor, flat: Tensor, chunk: int = 512) -> tuple[Tensor, Tensor]:
+    """Best flat index and its similarity for each row of q [N, D] against flat [D, HW], in chunks of queries."""
+    idx, score = [], []
+    for s in range(0, q.shape[0], chunk):
+        sim = q[s:s + chunk] @ flat
+        v, i = sim.max(-1)
+        idx.append(i)
+        score.append(v)
+    if not idx:
+        return torch.zeros(0, dtype=torch.long, device=q.device), torch.zeros(0, device=q.device)
+    return torch.cat(idx), torch.cat(score)
+
+
+def _pooled(desc: Tensor, factor: int) -> Tensor:
+    """Descriptors [D, H, W] averaged over factor x factor cells and renormalised: [D, H', W'] (ceil)."""
+    if factor == 1:
+        return desc
+    return F.normalize(F.avg_pool2d(desc[None], factor, factor, ceil_mode=True)[0], dim=0, eps=1e-6)
+
+
+def _search(q: Tensor, desc: Tensor, coarse: int, radius: int) -> tuple[Tensor, Tensor]:
+    """Best pixel of desc [D, H, W] for each query descriptor q [N, D]: exhaustive over the map pooled by `coarse`,
+    then over the full-resolution pixels of a (2 radius + 1)^2 window around the winning cell's centre (radius
+    >= coarse // 2 covers the cell). Returns (xy [N, 2] long, similarity [N])."""
+    d, h, w = desc.shape
+    pooled = _pooled(desc, coarse)
+    pw = pooled.shape[-1]
+    cell, _ = _best(q, pooled.reshape(d, -1))
+    if coarse == 1:
+        xy = torch.stack([cell % w, cell // w], -1)
+        return xy, (q * desc[:, xy[:, 1], xy[:, 0]].T).sum(-1)
+    centre = torch.stack([(cell % pw) * coarse + coarse // 2, (cell // pw) * coarse + coarse // 2], -1)
+    off = _window_offsets(radius, q.device)
+    pos = centre[:, None, :] + off[None]
+    pos = torch.stack([pos[..., 0].clamp(0, w - 1), pos[..., 1].clamp(0, h - 1)], -1)   # [N, K, 2]
+    flat_t = desc.reshape(d, -1).T
+    sim = (flat_t[pos[..., 1] * w + pos[..., 0]] * q[:, None, :]).sum(-1)               # [N, K]
+    v, k = sim.max(-1)
+    return pos[torch.arange(len(q)), k], v
+
+
+@torch.no_grad()
+def match_pair(desc_i: Tensor, desc_j: Tensor, xy_i: Tensor, temperature: float, *, radius: int = 2,
+               cycle_px: float = 2.0, min_score: float = 0.5, coarse: int = 1) -> PairMatches:
+    """Match integer query pixels xy_i [N, 2] of view i into view j (descriptors [D, H, W] each, unit length): the
+    most similar pixel of j, refined by the soft-argmax of similarity / temperature in a (2 radius + 1)^2 window,
+    then matched back to i for the cycle check. `coarse` > 1 searches the map averaged over coarse x coarse cells
+    first, then the full-resolution pixels around the best cell (coarse^2 times less work for the exhaustive
+    part). float32."""
+    d, h, w = desc_j.shape
+    if desc_i.shape[0] != d:
+        raise MatchError(f"descriptors: {desc_i.shape[0]} and {d} channels; pass descriptors of one head")
+    xy_i = xy_i.long()
+    q = desc_i[:, xy_i[:, 1], xy_i[:, 0]].T.contiguous()
+    flat_j = desc_j.reshape(d, -1)
+    centre, score = _search(q, desc_j, coarse, max(radius, coarse))
+    xy_j = _soft_refine(lambda idx: (q[:, None, :] * flat_j.T[idx]).sum(-1) / temperature, centre, h, w, radius)
+    back_q = desc_j[:, centre[:, 1], centre[:, 0]].T.contiguous()
+    back_xy, _ = _search(back_q, desc_i, coarse, max(radius, coarse))
+    cycle = (back_xy.float() - xy_i.float()).norm(dim=-1)
+    visible = (cycle <= cycle_px) & (score >= min_score)
+    return PairMatches(xy_i.float(), xy_j, score, cycle, visible)
+
+
+@torch.no_grad()
+def match_near(desc_i: Tensor, desc_j: Tensor, xy_i: Tensor, predicted: Tensor, temperature: float, *,
+               window: int = 6, radius: int = 2, min_score: float = 0.5) -> PairMatches:
+    """Guided matching: each query pixel xy_i [N, 2] of view i searched in view j only within `window` px of
+    `predicted` [N, 2] (where the current cameras and depth say it lands; NaN: no prediction), refined by the
+    soft-argmax as match_pair does. `visible`: a prediction inside the image, a best similarity >= min_score and a
+    best pixel not on the window's border (a peak, not a slope leaving the window). `cycle` holds the distance
+    from the prediction."""
+    d, h, w = desc_j.shape
+    xy_i = xy_i.long()
+    q = desc_i[:, xy_i[:, 1], xy_i[:, 0]].T.contiguous()
+    ok = torch.isfinite(predicted).all(-1)
+    pr = torch.where(ok[:, None], predicted, torch.zeros_like(predicted))
+    ok &= (pr[:, 0] >= 0) & (pr[:, 0] <= w - 1) & (pr[:, 1] >= 0) & (pr[:, 1] <= h - 1)
+    centre = pr.round().long()
+    off = _window_offsets(window, q.device)
+    pos = centre[:, None, :] + off[None]
+    inside = (pos[..., 0] >= 0) & (pos[..., 0] < w) & (pos[..., 1] >= 0) & (pos[..., 1] < h)
+    pos = torch.stack([pos[..., 0].clamp(0, w - 1), pos[..., 1].clamp(0, h - 1)], -1)
+    flat_t = desc_j.reshape(d, -1).T
+    sim = (flat_t[pos[..., 1] * w + pos[..., 0]] * q[:, None, :]).sum(-1)
+    sim = torch.where(inside, sim, torch.full_like(sim, -2.0))
+    score, k = sim.max(-1)
+    best = pos[torch.arange(len(q)), k]
+    border = (off[k].abs().amax(-1) >= window)
+    xy_j = _soft_refine(lambda idx: (q[:, None, :] * flat_t[idx]).sum(-1) / temperature, best, h, w, radius)
+    visible = ok & ~border & (score >= min_score)
+    return PairMatches(xy_i.float(), xy_j, score, (xy_j - pr).norm(dim=-1), visible)
+
+
+# ----------------------------------------------------------------------------- weights and descriptors
+
+def default_match_weights() -> Path | None:
+    """The shipped match head (beside the shipped model), or None when none is shipped."""
+    from .weights import ASSETS
+
+    for d in sorted(ASSETS.iterdir()) if ASSETS.is_dir() else []:
+        if (d / MATCH_WEIGHTS).is_file():
+            return d
+    return None
+
+
+def load_matcher(folder, model_config, device="cpu"):
+    """The match head saved in `folder` (match_head.safetensors + match_head.json) for a model of
+    `model_config` (a model.config.VGGTConfig); float32 in eval mode."""
+    import json
+
+    from safetensors.torch import load_file
+
+    from model.match_head import MatchHead
+
+    folder = Path(folder)
+    wp, cp = folder / MATCH_WEIGHTS, folder / MATCH_CONFIG
+    if not wp.is_file() or not cp.is_file():
+        raise MatchError(f"{folder}: holds no match head ({MATCH_WEIGHTS} and {MATCH_CONFIG}); train one with "
+                         "`distill train-match` or pass the folder that holds it")
+    spec = json.loads(cp.read_text())
+    head = MatchHead(model_config, dim=int(spec["dim"]), local=int(spec["local"]))
+    state = {k: v.float() for k, v in load_file(str(wp)).items()}
+    try:
+        head.load_state_dict(state)
+    except RuntimeError as exc:
+        raise MatchError(f"{wp}: does not fit this model's config ({str(exc).splitlines()[0]}); pass the match "
+                         "head trained with this model") from None
+    return head.to(device).eval()
+
+
+def find_matcher(model, weights, given=None, device="cpu"):
+    """The match head for `model` loaded from `weights`: the folder `given`, else the weights' own folder when it
+    holds one, else the shipped head when `weights` are the shipped weights; None when there is none."""
+    from .weights import shipped_weights
+
+    if given is not None:
+        return load_matcher(given, model.config, device)
+    folder = Path(weights) if Path(weights).is_dir() else Path(weights).parent
+    if (folder / MATCH_WEIGHTS).is_file():
+        return load_matcher(folder, model.config, device)
+    shipped = shipped_weights()
+    if shipped is not None and Path(shipped[0]).resolve() == Path(weights).resolve():
+        d = default_match_weights()
+        if d is not None:
+            return load_matcher(d, model.config, device)
+    return None
+
+
+def save_matcher(head, folder) -> Path:
+    """Write `head` to folder/match_head.safetensors (float16) + match_head.json, atomically."""
+    import json
+
+    from safetensors.torch import save_file
+
+    from .fsio import atomic_text, atomic_write
+
+    folder = Path(folder)
+    state = {k: v.detach().to("cpu", torch.float16).contiguous() for k, v in head.state_dict().items()}
+    atomic_write(folder / MATCH_WEIGHTS, lambda p: save_file(state, str(p)))
+    atomic_text(folder / MATCH_CONFIG, json.dumps({"dim": head.dim, "local": head.local_channels}, indent=2) + "\n")
+    return folder
+
+
+def aggregator_layers(model, images: Tensor) -> list:
+    """The aggregator's layers of images [B, S, 3, H, W] as the match head reads them (the model's DPT layers)."""
+    keep = set(model.config.dpt_layers)
+    return model.aggregator(images, keep=keep)
+
+
+def describe(model, head, images: Tensor) -> Tensor:
+    """Descriptors [S, D, H, W] of images [S, 3, H, W] in [0, 1] (no gradients)."""
+    with torch.no_grad():
+        x = images[None].to(next(head.parameters()).device)
+        layers = aggregator_layers(model, x)
+        return head(layers, x, model.aggregator.patch_start_idx)[0]
+
+
+# ----------------------------------------------------------------------------- evaluation
+
+DELTAS = (1, 2, 4, 8)
+
+
+def _sift_pairs(images: Tensor, seed: int) -> dict:
+    """SIFT keypoints and mutual-nearest matches with the ratio test (pycolmap's extractor, kornia-free),
+    for every ordered pair (i < j): {(i, j): (xy_i [M, 2], xy_j [M, 2])} in OpenCV pixels."""
+    import numpy as np
+    import pycolmap
+
+    opts = pycolmap.FeatureExtractionOptions()
+    opts.sift.max_num_features = 2048
+    feats = []
+    for img in images:
+        gray = (img.permute(1, 2, 0).numpy() @ np.array([0.299, 0.587, 0.114])).astype(np.float32)
+        ex = pycolmap.Sift(opts.sift) if hasattr(pycolmap, "Sift") else None
+        kp, desc = ex.extract(gray)
+        feats.append((torch.as_tensor(kp[:, :2] - 0.5, dtype=torch.float32), torch.as_tensor(desc, dtype=torch.float32)))
+    out = {}
+    for i in range(len(feats)):
+        for j in range(i + 1, len(feats)):
+            (ki, di), (kj, dj) = feats[i], feats[j]
+            if len(ki) < 2 or len(kj) < 2:
+                out[(i, j)] = (torch.zeros(0, 2), torch.zeros(0, 2))
+                continue
+            di, dj = F.normalize(di, dim=-1), F.normalize(dj, dim=-1)
+            dist = torch.cdist(di, dj)
+            two, nn_ = dist.topk(2, dim=1, largest=False)
+            back = dist.argmin(0)
+            ok = (two[:, 0] < 0.8 * two[:, 1]) & (back[nn_[:, 0]] == torch.arange(len(ki)))
+            out[(i, j)] = (ki[ok], kj[nn_[ok, 0]])
+    return out
+
+
+@dataclass
+class MatchTable:
+    rows: dict           # method -> {"d1".."d8": %, "vis_acc": %, "queries": n, ...}
+    pairs: int
+
+    def markdown(self) -> str:
+        head = "| method | " + " | ".join(f"< {d} px" for d in DELTAS) + " | visibility acc. | points scored |"
+        lines = [head, "|---" * (len(DELTAS) + 3) + "|"]
+        for m, r in self.rows.items():
+            cells = [f"{r[f'd{d}']:.1f}" for d in DELTAS]
+            vis = f"{r['vis_acc']:.1f}" if math.isfinite(r.get("vis_acc", float("nan"))) else "-"
+            lines.append(f"| {m} | " + " | ".join(cells) + f" | {vis} | {r['points']} |")
+        return "\n".join(lines)
+
+
+@torch.no_grad()
+def evaluate_matches(model, head, data_path, *, views: int = 8, step: int = 4, max_scenes: int = 0,
+                     sift: bool = True, progress: bool = True, seed: int = 0) -> MatchTable:
+    """δ (share of queries within 1, 2, 4, 8 px of the truth) over every ordered pair (i, j) of the first `views`
+    views of each scene, for grid queries (every `step` px) of view i visible in view j; visibility accuracy of the
+    cycle check over every grid query with depth. SIFT (`sift`) is scored on the same pairs: the share of its
+    mutual ratio-test matches (i < j) whose keypoint in i has a visible truth in j within δ of it."""
+    from tqdm import tqdm
+
+    from .data.sampling import load_scenes, make_sample
+
+    scenes = load_scenes(Path(data_path), model.config.patch_size, max_scenes)
+    err_m, vis_pred, vis_true, err_s = [], [], [], []
+    n_pairs = 0
+    for si, scene in enumerate(tqdm(scenes, desc="eval-matches", unit="scene", disable=not progress)):
+        S = min(views, scene.images.shape[0])
+        s = make_sample(scene, list(range(S)), S)
+        desc = describe(model, head, s["images"])
+        h, w = desc.shape[-2:]
+        grid = pixel_grid(h, w, step)
+        t = float(head.temperature)
+        for i in range(S):
+            has = _nearest(s["depth"][i], grid) > 0
+            q = grid[has]
+            for j in range(S):
+                if i == j:
+                    continue
+                xy_true, vis = exact_matches(s["depth"][i], s["depth"][j], s["K"][i], s["K"][j],
+                                             s["cam_from_world"][i], s["cam_from_world"][j], q)
+                m = match_pair(desc[i], desc[j], q, t)
+                err_m.append((m.xy_j - xy_true).norm(dim=-1)[vis])
+                vis_pred.append(m.visible)
+                vis_true.append(vis)
+                n_pairs += 1
+        if sift:
+            for (i, j), (ki, kj) in _sift_pairs(s["images"], seed + si).items():
+                if len(ki) == 0:
+                    continue
+                xy_true, vis = exact_matches(s["depth"][i], s["depth"][j], s["K"][i], s["K"][j],
+                                             s["cam_from_world"][i], s["cam_from_world"][j], ki)
+                e = (kj - xy_true).norm(dim=-1)
+                err_s.append(torch.where(vis, e, torch.full_like(e, float("inf"))))
+    rows = {}
+    e = torch.cat(err_m) if err_m else torch.zeros(0)
+    vp, vt = torch.cat(vis_pred), torch.cat(vis_true)
+    rows["learned descriptors (grid queries visible in both views)"] = {
+        **{f"d{d}": 100 * float((e <= d).float().mean()) if e.numel() else float("nan") for d in DELTAS},
+        "vis_acc": 100 * float((vp == vt).float().mean()), "points": int(e.numel())}
+    if sift:
+        es = torch.cat(err_s) if err_s else torch.zeros(0)
+        rows["SIFT (its own matches; share correct)"] = {
+            **{f"d{d}": 100 * float((es <= d).float().mean()) if es.numel() else float("nan") for d in DELTAS},
+            "vis_acc": float("nan"), "points": int(es.numel())}
+    return MatchTable(rows, n_pairs)

@@ -1,0 +1,159 @@
+"""Training the match head (model.match_head) on exact correspondences of rendered scenes, the model frozen.
+
+Each step draws a scene and `views` of its views (seeded), runs the frozen aggregator, computes the head's
+descriptors and, for `pairs` ordered view pairs, the InfoNCE + sub-pixel loss (distill.correspondence.match_loss)
+of `queries` pixels drawn among those of view i that view j sees (distill.correspondence.exact_matches). The run
+folder holds checkpoint.pt (head, optimiser, step, random state: `resume` continues exactly), the head as it
+ships (match_head.safetensors + .json, float16) and log.jsonl (one line per `log_every` steps, with the held-out
+δ2 when `eval_data` is set).
+"""
+from __future__ import annotations
+
+import json
+import math
+import random
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+
+from .correspondence import evaluate_matches, exact_matches, match_loss, save_matcher
+from .errors import DistillError
+
+
+@dataclass
+class MatchTrainSettings:
+    data: list[str] = field(default_factory=list)   # dataset folders (render-dataset outputs)
+    weights: str = ""                               # the frozen model ("" = the shipped one)
+    out: str = "runs/match"
+    steps: int = 4000
+    lr: float = 1e-3
+    views: int = 4
+    pairs: int = 6
+    queries: int = 256
+    dim: int = 32
+    local: int = 24
+    seed: int = 0
+    save_every: int = 250
+    log_every: int = 50
+    eval_data: str = ""                             # a held-out split scored every save (first eval_scenes)
+    eval_scenes: int = 2
+    max_scenes: int = 0                             # per data folder; 0 = all
+
+
+def _lr(step: int, total: int, base: float, warmup: int = 100) -> float:
+    if step < warmup:
+        return base * (step + 1) / warmup
+    p = (step - warmup) / max(1, total - warmup)
+    return base * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(1.0, p))))
+
+
+def train_matcher(st: MatchTrainSettings, resume: bool = False, progress: bool = True) -> Path:
+    """Train (or with `resume` continue) a match head into st.out; returns the run folder."""
+    from model.match_head import MatchHead
+    from model.nvs import VGGTNVS
+
+    from .data.sampling import load_scenes, make_sample
+    from .weights import from_pretrained, shipped_weights
+
+    if not st.data:
+        raise DistillError("--data: pass at least one dataset folder (distill render-dataset output)")
+    if st.views < 2 or st.pairs < 1 or st.queries < 1:
+        raise DistillError("--views must be >= 2, --pairs and --queries >= 1")
+    out = Path(st.out)
+    ck = out / "checkpoint.pt"
+    if resume and not ck.is_file():
+        raise DistillError(f"{out}: no checkpoint.pt to resume; start without --resume")
+    if not resume and ck.is_file():
+        raise DistillError(f"{out}: holds a run; pass --resume to continue it or choose another --out")
+    weights = Path(st.weights) if st.weights else shipped_weights()[0]
+    model = from_pretrained(VGGTNVS, weights).eval()
+    for p in model.parameters():
+        p.requires_grad_(False)
+    torch.manual_seed(st.seed)
+    head = MatchHead(model.config, dim=st.dim, local=st.local)
+    opt = torch.optim.AdamW(head.parameters(), lr=st.lr, weight_decay=1e-4)
+    rng = random.Random(st.seed)
+    step = 0
+    if resume:
+        state = torch.load(ck, map_location="cpu", weights_only=False)
+        head.load_state_dict(state["head"])
+        opt.load_state_dict(state["opt"])
+        step = state["step"]
+        rng.setstate(state["rng"])
+        torch.set_rng_state(state["torch_rng"])
+    scenes = [s for d in st.data for s in load_scenes(d, model.config.patch_size, st.max_scenes)
+              if s.depth is not None and s.images.shape[0] >= st.views]
+    if not scenes:
+        raise DistillError(f"--data {st.data}: no scene with depth and at least {st.views} views")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "settings.json").write_text(json.dumps(asdict(st), indent=2) + "\n")
+    log = (out / "log.jsonl").open("a")
+    t0 = time.perf_counter()
+    window: list[dict] = []
+    while step < st.steps:
+        scene = scenes[rng.randrange(len(scenes))]
+        views = rng.sample(range(scene.images.shape[0]), st.views)
+        s = make_sample(scene, views, st.views)
+        x = s["images"][None]
+        with torch.no_grad():
+            layers = model.aggregator(x, keep=set(model.config.dpt_layers))
+        desc = head(layers, x, model.aggregator.patch_start_idx)[0]                  # [S, D, H, W]
+        h, w = desc.shape[-2:]
+        losses, stats = [], []
+        pair_list = [(i, j) for i in range(st.views) for j in range(st.views) if i != j]
+        for i, j in rng.sample(pair_list, min(st.pairs, len(pair_list))):
+            valid = s["depth"][i] > 0
+            yx = valid.nonzero()
+            if yx.shape[0] == 0:
+                continue
+            xy_i = yx.flip(-1).float()
+            xy_j, vis = exact_matches(s["depth"][i], s["depth"][j], s["K"][i], s["K"][j], s["cam_from_world"][i],
+                                      s["cam_from_world"][j], xy_i)
+            idx = vis.nonzero()[:, 0]
+            if idx.numel() < 8:
+                continue
+            g = torch.Generator().manual_seed(rng.randrange(1 << 30))
+            pick = idx[torch.randperm(idx.numel(), generator=g)[:st.queries]]
+            loss, stat = match_loss(desc[i], desc[j], xy_i[pick], xy_j[pick], head.temperature)
+            losses.append(loss)
+            stats.append(stat)
+        if not losses:
+            continue
+        for gr in opt.param_groups:
+            gr["lr"] = _lr(step, st.steps, st.lr)
+        loss = torch.stack(losses).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(head.parameters(), 1.0)
+        opt.step()
+        step += 1
+        window.append({"loss": float(loss.detach()), **{k: sum(d[k] for d in stats) / len(stats) for k in stats[0]}})
+        if step % st.log_every == 0 or step == st.steps:
+            rec = {"step": step, "minutes": (time.perf_counter() - t0) / 60,
+                   **{k: sum(d[k] for d in window) / len(window) for k in window[0]},
+                   "temperature": float(head.temperature.detach())}
+            window = []
+            if st.eval_data and (step % st.save_every == 0 or step == st.steps):
+                head.eval()
+                tab = evaluate_matches(model, head, st.eval_data, max_scenes=st.eval_scenes, sift=False,
+                                       progress=False)
+                head.train()
+                r = next(iter(tab.rows.values()))
+                rec |= {"eval_d1": r["d1"], "eval_d2": r["d2"], "eval_d4": r["d4"], "eval_vis_acc": r["vis_acc"]}
+            log.write(json.dumps(rec) + "\n")
+            log.flush()
+            if progress:
+                print("train-match: " + " ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}"
+                                                 for k, v in rec.items()), file=sys.stderr, flush=True)
+        if step % st.save_every == 0 or step == st.steps:
+            state = {"head": head.state_dict(), "opt": opt.state_dict(), "step": step, "rng": rng.getstate(),
+                     "torch_rng": torch.get_rng_state()}
+            tmp = ck.with_name(ck.name + ".distill-tmp")
+            torch.save(state, tmp)
+            tmp.replace(ck)
+            save_matcher(head, out)
+    log.close()
+    return out

@@ -1,0 +1,185 @@
+"""Exact correspondences, the matcher and the camera solver, on rendered views whose truth is known.
+
+The solver is tested apart from any training: "ideal" descriptors are random Fourier features of each pixel's true
+world point, so the most similar pixel of another view is the one that sees the nearest surface point. With them
+the solver must recover the true cameras; with wrong intrinsics, bundle adjustment must bring the focal back."""
+import math
+
+import pytest
+import torch
+
+from distill.camera_solver import SolverError, SolverSettings, solve_cameras
+from distill.correspondence import exact_matches, match_loss, match_pair, pixel_grid
+from distill.geometry import unproject
+from distill.geometry_eval import pose_metrics, relative_pose_errors
+
+SIZE = 112
+
+
+@pytest.fixture(scope="module")
+def views():
+    from renderers import Camera, GLRenderer
+
+    from distill._synthetic import box_over_ground
+
+    scene = box_over_ground(texture_size=128)
+    # a 40-degree arc: the first five of 36 views on a circle
+    cams = Camera.orbit(36, 4.5, elevation_deg=35.0, target=(0.0, 0.0, 0.5), fov_x_deg=55.0, width=SIZE,
+                        height=SIZE)[[0, 1, 2, 3, 4]]
+    res = GLRenderer(supersample=1).render(scene, cams)
+    depth = torch.where(res.mask, res.depth, torch.zeros_like(res.depth))
+    return cams, depth
+
+
+def _ideal_descriptors(cams, depth, dim=64, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    B = torch.randn(3, dim // 2, generator=g) * 6.0
+    X = unproject(depth, cams)                                            # [S, H, W, 3]
+    phase = X @ B
+    d = torch.cat([phase.sin(), phase.cos()], -1)
+    d = torch.nn.functional.normalize(d, dim=-1)
+    d = torch.where((depth > 0)[..., None], d, torch.zeros_like(d))
+    return d.permute(0, 3, 1, 2).contiguous()
+
+
+def test_exact_matches_project_the_same_world_point_and_hide_what_is_occluded(views):
+    cams, depth = views
+    grid = pixel_grid(SIZE, SIZE, 4)
+    xy_j, vis = exact_matches(depth[0], depth[2], cams.K[0], cams.K[2], cams.cam_from_world[0],
+                              cams.cam_from_world[2], grid)
+    assert 0.2 < vis.float().mean() < 1.0
+    X = unproject(depth, cams)
+    u, v = grid[:, 0].long(), grid[:, 1].long()
+    Xi = X[0, v, u][vis]
+    # the world point under the matched pixel of view 2 is the same point (to the pixel's footprint)
+    uj, vj = xy_j[vis, 0].round().long(), xy_j[vis, 1].round().long()
+    Xj = X[2, vj, uj]
+    dist = (Xi - Xj).norm(dim=-1)
+    assert float(dist.median()) < 0.02
+    # swapping the roles gives the inverse map
+    back, vis_b = exact_matches(depth[2], depth[0], cams.K[2], cams.K[0], cams.cam_from_world[2],
+                                cams.cam_from_world[0], xy_j[vis].round())
+    assert float((back[vis_b] - grid[vis][vis_b]).norm(dim=-1).median()) < 1.0
+
+
+def test_match_pair_recovers_a_known_shift_to_subpixel():
+    g = torch.Generator().manual_seed(1)
+    d = torch.nn.functional.normalize(torch.randn(16, 40, 50, generator=g), dim=0)
+    d = torch.nn.functional.avg_pool2d(d[None], 3, 1, 1)[0]               # smooth: a soft-argmax has a slope
+    d = torch.nn.functional.normalize(d, dim=0)
+    shifted = torch.roll(d, shifts=(3, 5), dims=(1, 2))                   # j(x + 5, y + 3) = i(x, y)
+    q = pixel_grid(40, 50, 5)
+    q = q[(q[:, 0] < 44) & (q[:, 1] < 36) & (q[:, 0] > 2) & (q[:, 1] > 2)]
+    m = match_pair(d, shifted, q, temperature=0.05)
+    err = (m.xy_j - (q + torch.tensor([5.0, 3.0]))).norm(dim=-1)
+    assert float(err.max()) < 0.5
+    assert bool(m.visible.all())
+
+
+def test_match_loss_is_lower_for_the_true_match_and_has_gradients():
+    g = torch.Generator().manual_seed(2)
+    d = torch.nn.functional.normalize(torch.randn(8, 20, 20, generator=g), dim=0).requires_grad_(True)
+    q = pixel_grid(20, 20, 4)
+    t = torch.tensor(0.1)
+    right, _ = match_loss(d, d, q, q, t)
+    wrong, _ = match_loss(d, d, q, (q + 3).clamp(max=19), t)
+    assert float(right.detach()) < float(wrong.detach())
+    right.backward()
+    assert torch.isfinite(d.grad).all() and float(d.grad.abs().sum()) > 0
+
+
+def _auc30(E, E_true):
+    r, t = relative_pose_errors(E.double(), E_true.double())
+    return pose_metrics(r, t)["auc30"], float(r.max())
+
+
+def test_solver_recovers_the_cameras_from_ideal_descriptors(views):
+    cams, depth = views
+    desc = _ideal_descriptors(cams, depth)
+    E_true = cams.cam_from_world
+    rel = torch.cat([E_true, torch.tensor([[[0, 0, 0, 1.0]]]).expand(5, 1, 4)], 1)
+    rel = (rel @ torch.linalg.inv(rel[0]))[:, :3]
+    head = torch.eye(3, 4).repeat(5, 1, 1)                               # a head that knows nothing
+    sol = solve_cameras(desc, depth, cams.K, head, temperature=0.05, settings=SolverSettings(refine_focal=False))
+    assert sol.source[0] == "reference" and sol.solved == 5, sol.source
+    auc, worst = _auc30(sol.cam_from_world, rel)
+    assert auc > 90 and worst < 2.0, (auc, worst)
+    # the frame is the first camera's at the depth's scale: the camera centres match the truth's
+    c_sol = -(sol.cam_from_world[:, :, :3].transpose(1, 2) @ sol.cam_from_world[:, :, 3:])[..., 0]
+    c_true = -(rel[:, :, :3].transpose(1, 2) @ rel[:, :, 3:])[..., 0]
+    assert float((c_sol - c_true).norm(dim=-1).max()) < 0.05 * float(c_true.norm(dim=-1).max())
+    assert [s.name for s in sol.stages] == ["head", "match", "pnp", "guided 6 px", "ba", "guided 3 px", "ba"]
+
+
+def test_bundle_adjustment_brings_a_wrong_focal_back(views):
+    cams, depth = views
+    desc = _ideal_descriptors(cams, depth)
+    K_wrong = cams.K.clone()
+    K_wrong[:, 0, 0] *= 1.15
+    K_wrong[:, 1, 1] *= 1.15
+    head = torch.eye(3, 4).repeat(5, 1, 1)
+    sol = solve_cameras(desc, depth, K_wrong, head, temperature=0.05)
+    f_err = (sol.K[:, 0, 0] / cams.K[:, 0, 0] - 1).abs()
+    assert float(f_err.max()) < 0.06, f_err        # from 15 % off
+    no_ba = solve_cameras(desc, depth, K_wrong, head, temperature=0.05, settings=SolverSettings(bundle_adjust=False))
+    rel = torch.cat([cams.cam_from_world, torch.tensor([[[0, 0, 0, 1.0]]]).expand(5, 1, 4)], 1)
+    rel = (rel @ torch.linalg.inv(rel[0]))[:, :3]
+    assert _auc30(sol.cam_from_world, rel)[1] <= _auc30(no_ba.cam_from_world, rel)[1] + 0.1
+
+
+def test_solver_bad_input_is_refused_or_falls_back_by_name(views):
+    cams, depth = views
+    desc = _ideal_descriptors(cams, depth)
+    head = torch.eye(3, 4).repeat(5, 1, 1)
+    with pytest.raises(SolverError, match="at least 2 views"):
+        solve_cameras(desc[:1], depth[:1], cams.K[:1], head[:1], 0.05)
+    with pytest.raises(SolverError, match="must describe"):
+        solve_cameras(desc, depth[:3], cams.K, head, 0.05)
+    # all-black frames: no depth-backed match anywhere, every view but the reference falls back to the head
+    black = torch.zeros_like(desc)
+    sol = solve_cameras(black, torch.zeros_like(depth), cams.K, head, 0.05)
+    assert sol.source == ["reference"] + ["head"] * 4 and torch.isfinite(sol.cam_from_world).all()
+    assert sol.warnings and "keep the camera head's pose" in sol.warnings[0]
+    # a view that shares nothing with the others: its descriptors are noise
+    g = torch.Generator().manual_seed(3)
+    odd = desc.clone()
+    odd[4] = torch.nn.functional.normalize(torch.randn(odd[4].shape, generator=g), dim=0)
+    sol = solve_cameras(odd, depth, cams.K, head, 0.05)
+    assert sol.source[4] == "head" and all(s != "head" for s in sol.source[:4]), sol.source
+    assert torch.isfinite(sol.cam_from_world).all()
+    # two identical views: the second is solved at the first one's pose
+    same = solve_cameras(desc[[0, 0]], depth[[0, 0]], cams.K[[0, 0]], head[:2], 0.05)
+    assert same.solved == 2 and torch.isfinite(same.cam_from_world).all()
+    assert float(same.cam_from_world[1, :, 3].norm()) < 0.05 and math.isclose(
+        float(torch.linalg.det(same.cam_from_world[1, :, :3])), 1.0, abs_tol=1e-3)
+
+
+def test_depth_ba_jacobian_agrees_with_central_differences():
+    from distill.camera_solver import _DepthBA
+
+    g = torch.Generator().manual_seed(4)
+    S, n = 3, 40
+    K = torch.tensor([[60.0, 0, 31.5], [0, 63.0, 31.5], [0, 0, 1]], dtype=torch.float64).repeat(S, 1, 1)
+    K[1, 0, 0], K[1, 1, 1] = 55.0, 57.0
+    R = torch.linalg.qr(torch.eye(3, dtype=torch.float64) + 0.1 * torch.randn(S, 3, 3, generator=g,
+                                                                              dtype=torch.float64))[0]
+    R = R * torch.sign(torch.linalg.det(R))[:, None, None]
+    E = torch.cat([R, 0.3 * torch.randn(S, 3, 1, generator=g, dtype=torch.float64)], -1)
+    obs = {"a": torch.randint(0, S, (n,), generator=g), "q": 64 * torch.rand(n, 2, generator=g, dtype=torch.float64),
+           "p": 64 * torch.rand(n, 2, generator=g, dtype=torch.float64),
+           "za": 3 + torch.rand(n, generator=g, dtype=torch.float64),
+           "zb": torch.where(torch.rand(n, generator=g) > 0.3, 3 + torch.rand(n, generator=g, dtype=torch.float64),
+                             torch.zeros(n, dtype=torch.float64))}
+    obs["b"] = (obs["a"] + torch.randint(1, S, (n,), generator=g)) % S
+    ba = _DepthBA(K, E, obs, depth_weight=7.0)
+    ba.s = torch.tensor([1.0, 1.1, 0.9], dtype=torch.float64)
+    J = ba.jacobian().reshape(3 * n, S * 8)
+    h = 1e-6
+    num = torch.zeros_like(J)
+    for k in range(S * 8):
+        d = torch.zeros(S * 8, dtype=torch.float64)
+        d[k] = h
+        plus = ba.residuals(ba.step(d.reshape(S, 8))).reshape(-1)
+        minus = ba.residuals(ba.step(-d.reshape(S, 8))).reshape(-1)
+        num[:, k] = (plus - minus) / (2 * h)
+    assert torch.allclose(J, num, rtol=1e-5, atol=1e-6), float((J - num).abs().max())
