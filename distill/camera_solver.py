@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from .correspondence import PairMatches, match_near, match_pair, pixel_grid
@@ -38,7 +39,9 @@ class SolverError(DistillError):
 
 @dataclass(frozen=True)
 class SolverSettings:
-    grid_step: int = 4          # query pixels every `grid_step` px of each view (where the depth is valid)
+    grid_step: int = 0          # query pixels every `grid_step` px of each view (where the depth is valid);
+    #                             0: about `queries` a view (every 4 px at 126², 6 at 168², 16 at 518 x 392)
+    queries: int = 1000
     coarse: int = 2             # the matcher's exhaustive search on descriptors pooled by this, then full-res
     both_ways: bool = False     # match every ordered pair (queries in both views); False: pairs i < j only
     cycle_px: float = 2.0       # a match is kept when matching back lands within this many px of the query
@@ -63,8 +66,13 @@ class SolverSettings:
     def __post_init__(self) -> None:
         if self.bundle not in ("depth", "points"):
             raise SolverError(f"bundle={self.bundle!r}: use 'depth' or 'points'")
-        if self.grid_step < 1 or self.min_inliers < 4 or self.ransac_px <= 0 or self.max_error_px <= 0:
-            raise SolverError("solver settings: grid_step >= 1, min_inliers >= 4, ransac_px and max_error_px > 0")
+        if self.grid_step < 0 or self.queries < 16 or self.min_inliers < 4 or self.ransac_px <= 0 or self.max_error_px <= 0:
+            raise SolverError("solver settings: grid_step >= 0, queries >= 16, min_inliers >= 4, ransac_px and "
+                              "max_error_px > 0")
+
+    def step_for(self, h: int, w: int) -> int:
+        """The query grid's step for images of h x w."""
+        return self.grid_step or max(3, round(math.sqrt(h * w / self.queries)))
 
 
 @dataclass
@@ -143,7 +151,7 @@ def match_views(descriptors: Tensor, depth: Tensor, temperature: float, st: Solv
     """Matches of every pair i < j (every ordered pair with `both_ways`): {(i, j): PairMatches} for grid queries of
     view i where its depth is valid."""
     S, _, h, w = descriptors.shape
-    grid = pixel_grid(h, w, st.grid_step)
+    grid = pixel_grid(h, w, st.step_for(h, w))
     u, v = grid[:, 0].long(), grid[:, 1].long()
     out = {}
     for i in range(S):
@@ -160,7 +168,7 @@ def guided_matches(descriptors: Tensor, depth: Tensor, K: Tensor, E: Tensor, tem
     """Every ordered pair (i, j) of posed `views` re-matched where the cameras K, E and view i's depth say each
     grid query lands in j (correspondence.match_near, within `window` px)."""
     S, _, h, w = descriptors.shape
-    grid = pixel_grid(h, w, st.grid_step)
+    grid = pixel_grid(h, w, st.step_for(h, w))
     u, v = grid[:, 0].long(), grid[:, 1].long()
     out = {}
     for i in sorted(views):
@@ -462,8 +470,8 @@ class _DepthBA:
                 "s": self.s * delta[:, 7].exp()}
 
 
-def _depth_bundle_adjust(K: Tensor, E: Tensor, obs: dict, st: SolverSettings, refine: Tensor
-                         ) -> tuple[Tensor, Tensor, float, int]:
+def _depth_bundle_adjust(K: Tensor, E: Tensor, obs: dict, st: SolverSettings, refine: Tensor,
+                         free: Tensor | None = None, scales: list | None = None) -> tuple[Tensor, Tensor, float, int]:
     """Bundle adjustment anchored in the predicted depth: each observation's 3D point is its anchor pixel lifted by
     the anchor view's depth (times that view's depth scale), so the unknowns are only the views' poses (the first
     fixed: the world), focal lengths (`refine_focal`) and depth scales (the first fixed at 1: the scale). Residuals:
@@ -478,12 +486,13 @@ def _depth_bundle_adjust(K: Tensor, E: Tensor, obs: dict, st: SolverSettings, re
         pick = torch.randperm(len(obs["a"]), generator=torch.Generator().manual_seed(st.seed))[:st.max_observations]
         obs = {k: v[pick] for k, v in obs.items()}
     ba = _DepthBA(K, E, obs, st.depth_weight)
-    free = torch.ones(S, 8, dtype=torch.bool)
-    free[0, :6] = False          # the world
-    free[0, 7] = False           # the scale
-    free[~refine, :6] = False
-    if not st.refine_focal:
-        free[:, 6] = False
+    if free is None:
+        free = torch.ones(S, 8, dtype=torch.bool)
+        free[0, :6] = False          # the world
+        free[0, 7] = False           # the scale
+        free[~refine, :6] = False
+        if not st.refine_focal:
+            free[:, 6] = False
     mask = free.reshape(-1)
     n = len(obs["a"])
 
@@ -533,6 +542,8 @@ def _depth_bundle_adjust(K: Tensor, E: Tensor, obs: dict, st: SolverSettings, re
             lam *= 5
         if not improved or float(delta.abs().max()) < 1e-8:
             break
+    if scales is not None:
+        scales[:] = ba.s.tolist()
     E2 = torch.cat([ba.R, ba.t[..., None]], -1)
     K2 = K.to(F64).clone()
     K2[:, 0, 0] = ba.f
@@ -643,7 +654,79 @@ def solve_cameras(descriptors: Tensor, depth: Tensor, K: Tensor, head_cam_from_w
                          pnp_cam_from_world=E_pnp.float())
 
 
+def trust_warnings(sol: SolvedCameras, *, min_share: float = 0.25, max_disagreement_deg: float = 20.0) -> list[str]:
+    """Why the solved cameras may not be trusted, one sentence each: the solver's own (views it could not pose, a
+    large reprojection error), views posed on few inliers (under `min_share` of the view's matches), and a
+    camera head that disagrees with the solver by more than `max_disagreement_deg` (median rotation): one of the
+    two is wrong."""
+    out = list(sol.warnings)
+    weak = [v for v, (src, k) in enumerate(zip(sol.source, sol.inliers)) if src in ("pnp", "ba") and 0 < k < 60]
+    if weak:
+        out.append(f"view(s) {', '.join(map(str, weak))} were posed on fewer than 60 matching points: their cameras "
+                   "rest on little evidence")
+    if math.isfinite(sol.head_disagreement_deg) and sol.head_disagreement_deg > max_disagreement_deg:
+        out.append(f"the camera head and the solver disagree by {sol.head_disagreement_deg:.0f} deg (median rotation): "
+                   "one of them is wrong; check the views overlap and are of one scene")
+    return out
+
+
 # ----------------------------------------------------------------------------- geometry with solved cameras
+
+def depth_scale_for(depth: Tensor, cameras) -> float:
+    """The one factor s that puts VGGT's up-to-scale depth [S, H, W] (0 = none) into known `cameras`
+    (renderers.Camera) in VGGT's canonical frame (the first camera the world, the valid points at a mean distance of
+    1 from it, as GeometrySource.oracle normalises): the s at which the depth's points, lifted by the cameras, have
+    that mean distance (bisection in log s; the mean distance grows with s). Measured against criteria that look
+    for agreement between views: depth agreement is biased to large s (the baseline vanishes against the depth),
+    colour agreement missed the true scale by 3-4x on the demo's 90-degree-apart views; VGGT's depth itself is
+    trained to this normalisation (true / predicted median 0.84-0.97 on the demo scene)."""
+    from .geometry import unproject
+
+    valid = depth > 0
+    if not valid.any():
+        return 1.0
+
+    def mean_dist(s: float) -> float:
+        return float(unproject(depth.double() * s, cameras)[valid].norm(dim=-1).mean())
+
+    lo, hi = math.log(1e-3), math.log(1e3)
+    for _ in range(40):
+        mid = (lo + hi) / 2
+        if mean_dist(math.exp(mid)) < 1.0:
+            lo = mid
+        else:
+            hi = mid
+    return math.exp((lo + hi) / 2)
+
+
+def fit_depth_to_cameras(descriptors: Tensor, depth: Tensor, cameras, temperature: float,
+                         settings: SolverSettings | None = None) -> Tensor:
+    """Per-view factors [S] that put VGGT's up-to-scale depth [S, H, W] into known `cameras` (renderers.Camera):
+    the depth first scaled by depth_scale_for (VGGT's normalisation), then the match head's correspondences
+    (guided by the cameras and that depth, window `settings.guided[0]` px) and the depth-anchored bundle
+    adjustment with the poses and focal lengths held and only the views' depth scales free: the scales under
+    which the matched pixels land where the cameras say. Falls back to the one normalisation factor where too
+    few matches remain."""
+    st = settings or SolverSettings()
+    S = depth.shape[0]
+    k0 = depth_scale_for(depth, cameras)
+    if S < 2:
+        return torch.full((S,), k0)
+    K, E = cameras.K.detach().to(F64), cameras.cam_from_world.detach().to(F64)
+    d0 = depth.float() * k0
+    window = st.guided[0] if st.guided else 6
+    matches = guided_matches(descriptors.detach().float().cpu(), d0.cpu(), K, E, temperature, window, st,
+                             set(range(S)))
+    obs = _observations(matches, d0.cpu())
+    if not obs or len(obs["a"]) < st.min_inliers:
+        return torch.full((S,), k0)
+    free = torch.zeros(S, 8, dtype=torch.bool)
+    free[:, 7] = True
+    scales: list = []
+    _depth_bundle_adjust(K, E, obs, st, torch.zeros(S, dtype=torch.bool), free=free, scales=scales)
+    out = torch.tensor(scales, dtype=torch.float32) * k0
+    return torch.where(torch.isfinite(out) & (out > 0), out, torch.full_like(out, k0))
+
 
 CAMERA_SOURCES = ("solved", "head")  # what the geometry built from VGGT outputs carries: the solver's or the head's
 

@@ -221,16 +221,26 @@ def match_near(desc_i: Tensor, desc_j: Tensor, xy_i: Tensor, predicted: Tensor, 
     pr = torch.where(ok[:, None], predicted, torch.zeros_like(predicted))
     ok &= (pr[:, 0] >= 0) & (pr[:, 0] <= w - 1) & (pr[:, 1] >= 0) & (pr[:, 1] <= h - 1)
     centre = pr.round().long()
-    off = _window_offsets(window, q.device)
-    pos = centre[:, None, :] + off[None]
-    inside = (pos[..., 0] >= 0) & (pos[..., 0] < w) & (pos[..., 1] >= 0) & (pos[..., 1] < h)
-    pos = torch.stack([pos[..., 0].clamp(0, w - 1), pos[..., 1].clamp(0, h - 1)], -1)
     flat_t = desc_j.reshape(d, -1).T
-    sim = (flat_t[pos[..., 1] * w + pos[..., 0]] * q[:, None, :]).sum(-1)
-    sim = torch.where(inside, sim, torch.full_like(sim, -2.0))
-    score, k = sim.max(-1)
-    best = pos[torch.arange(len(q)), k]
-    border = (off[k].abs().amax(-1) >= window)
+
+    def search(centre: Tensor, off: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        pos = centre[:, None, :] + off[None]
+        inside = (pos[..., 0] >= 0) & (pos[..., 0] < w) & (pos[..., 1] >= 0) & (pos[..., 1] < h)
+        pos = torch.stack([pos[..., 0].clamp(0, w - 1), pos[..., 1].clamp(0, h - 1)], -1)
+        sim = (flat_t[pos[..., 1] * w + pos[..., 0]] * q[:, None, :]).sum(-1)
+        sim = torch.where(inside, sim, torch.full_like(sim, -2.0))
+        score, k = sim.max(-1)
+        return pos[torch.arange(len(q)), k], score, k
+
+    # every second pixel of the window, then every pixel around the best of those (a third of the work at 6 px)
+    stride = 2 if window >= 4 else 1
+    coarse_off = _window_offsets(window // stride, q.device) * stride
+    best, _, k = search(centre, coarse_off)
+    border = coarse_off[k].abs().amax(-1) >= (window // stride) * stride
+    if stride > 1:
+        best, score, _ = search(best, _window_offsets(stride - 1, q.device))
+    else:
+        _, score, _ = search(best, _window_offsets(0, q.device))
     xy_j = _soft_refine(lambda idx: (q[:, None, :] * flat_t[idx]).sum(-1) / temperature, best, h, w, radius)
     visible = ok & ~border & (score >= min_score)
     return PairMatches(xy_i.float(), xy_j, score, (xy_j - pr).norm(dim=-1), visible)
@@ -273,22 +283,30 @@ def load_matcher(folder, model_config, device="cpu"):
     return head.to(device).eval()
 
 
-def find_matcher(model, weights, given=None, device="cpu"):
-    """The match head for `model` loaded from `weights`: the folder `given`, else the weights' own folder when it
-    holds one, else the shipped head when `weights` are the shipped weights; None when there is none."""
+def _matcher_folder(weights, given=None) -> Path | None:
     from .weights import shipped_weights
 
     if given is not None:
-        return load_matcher(given, model.config, device)
+        return Path(given)
     folder = Path(weights) if Path(weights).is_dir() else Path(weights).parent
     if (folder / MATCH_WEIGHTS).is_file():
-        return load_matcher(folder, model.config, device)
+        return folder
     shipped = shipped_weights()
     if shipped is not None and Path(shipped[0]).resolve() == Path(weights).resolve():
-        d = default_match_weights()
-        if d is not None:
-            return load_matcher(d, model.config, device)
+        return default_match_weights()
     return None
+
+
+def has_matcher(weights, given=None) -> bool:
+    """Whether find_matcher will find a match head for `weights` (without loading anything)."""
+    return _matcher_folder(weights, given) is not None
+
+
+def find_matcher(model, weights, given=None, device="cpu"):
+    """The match head for `model` loaded from `weights`: the folder `given`, else the weights' own folder when it
+    holds one, else the shipped head when `weights` are the shipped weights; None when there is none."""
+    folder = _matcher_folder(weights, given)
+    return None if folder is None else load_matcher(folder, model.config, device)
 
 
 def save_matcher(head, folder) -> Path:
@@ -326,17 +344,17 @@ DELTAS = (1, 2, 4, 8)
 
 
 def _sift_pairs(images: Tensor, seed: int) -> dict:
-    """SIFT keypoints and mutual-nearest matches with the ratio test (pycolmap's extractor, kornia-free),
+    """SIFT keypoints (pycolmap's extractor, on the CPU) and mutual nearest matches with Lowe's ratio test (0.8),
     for every ordered pair (i < j): {(i, j): (xy_i [M, 2], xy_j [M, 2])} in OpenCV pixels."""
     import numpy as np
     import pycolmap
 
     opts = pycolmap.FeatureExtractionOptions()
     opts.sift.max_num_features = 2048
+    ex = pycolmap.Sift(opts, device=pycolmap.Device.cpu)
     feats = []
     for img in images:
-        gray = (img.permute(1, 2, 0).numpy() @ np.array([0.299, 0.587, 0.114])).astype(np.float32)
-        ex = pycolmap.Sift(opts.sift) if hasattr(pycolmap, "Sift") else None
+        gray = np.ascontiguousarray(img.permute(1, 2, 0).numpy() @ np.array([0.299, 0.587, 0.114]), np.float32)
         kp, desc = ex.extract(gray)
         feats.append((torch.as_tensor(kp[:, :2] - 0.5, dtype=torch.float32), torch.as_tensor(desc, dtype=torch.float32)))
     out = {}

@@ -52,6 +52,8 @@ class EvalSettings:
     target_views: int = 4
     path_steps: int = 3           # cameras per source pair along the TSED path
     geometry: str = "predicted"   # the teacher's geometry: 'predicted' (the model's) or 'oracle'
+    cameras: str = "solved"       # predicted geometry's cameras: 'solved' (distill.camera_solver, with a match
+    #                               head) or 'head' (the camera head's)
     seed: int = 0
     max_scenes: int = 0
     tsed_min_matches: int = 10
@@ -166,7 +168,8 @@ def tsed(images: Tensor, K: Tensor, cam_from_world: Tensor, min_matches: int = 1
     return ok / (len(feats) - 1)
 
 
-def _nearest_warp(batch: dict, out: dict, target_K: Tensor, target_E: Tensor, geometry: str) -> Tensor:
+def _nearest_warp(batch: dict, out: dict, target_K: Tensor, target_E: Tensor, geometry: str,
+                  cameras: tuple[Tensor, Tensor] | None = None) -> Tensor:
     """The source view nearest each target (camera centres), its depth as a mesh, rendered there: [T, 3, H, W]."""
     from renderers import Camera
 
@@ -178,6 +181,8 @@ def _nearest_warp(batch: dict, out: dict, target_K: Tensor, target_E: Tensor, ge
     if geometry == "predicted":
         src = GeometrySource.from_vggt({k: out[k] for k in ("pose_enc", "depth", "depth_conf")}, images[None])
         depth, cams, conf = src.depth, src.cameras, src.confidence
+        if cameras is not None:  # the solved cameras (K [S, 3, 3], cam_from_world [S, 3, 4])
+            cams = Camera(cameras[0].float().cpu(), cameras[1].float().cpu(), W, H)
     else:
         depth, conf = batch["depth"][0].float().cpu(), None
         cams = Camera(batch["K"][0].float().cpu(), batch["cam_from_world"][0].float().cpu(), W, H)
@@ -209,8 +214,10 @@ def _true_depth_warp(batch: dict) -> Tensor:
 
 @torch.no_grad()
 def evaluate(model, data_path, settings: EvalSettings | None = None, device: str = "cpu",
-             progress: bool = True) -> EvalTable:
+             progress: bool = True, matcher=None) -> EvalTable:
     """Evaluate `model` (a model.nvs.VGGTNVS) on every scene under `data_path` (distill render-dataset output).
+    matcher: the match head; with geometry "predicted" and cameras "solved" the model's cameras are solved from its
+    correspondences and depth (distill.camera_solver) instead of the camera head's.
     progress: a bar of the scenes on stderr, under it one of the current scene's steps (and notes on stderr)."""
     from tqdm import tqdm
 
@@ -223,6 +230,8 @@ def evaluate(model, data_path, settings: EvalSettings | None = None, device: str
     st = settings or EvalSettings()
     if st.geometry not in ("predicted", "oracle"):
         raise DistillError(f"geometry: expected 'predicted' or 'oracle', got {st.geometry!r}")
+    if st.cameras not in ("solved", "head"):
+        raise DistillError(f"cameras: expected 'solved' or 'head', got {st.cameras!r}")
     scenes = load_scenes(Path(data_path), model.config.patch_size, st.max_scenes, st.allow_outside)
     need = st.source_views + st.target_views
     short = [s.name for s in scenes if s.images.shape[0] < need]
@@ -262,6 +271,7 @@ def evaluate(model, data_path, settings: EvalSettings | None = None, device: str
         tK_, tE_ = tK[None].to(device), tE[None].to(device)
         # the geometry: the dataset's (oracle) or the model's own from a pass over the sources alone (with targets
         # the joint attention changes the source outputs); teacher, reprojection input and warp share it
+        solved_cams = None
         if st.geometry == "oracle":
             known, given_depth = (batch["K"], batch["cam_from_world"]), batch["depth"]
             rep = reproject(batch["images"], batch["depth"], batch["K"], batch["cam_from_world"], tK_, tE_)
@@ -270,7 +280,17 @@ def evaluate(model, data_path, settings: EvalSettings | None = None, device: str
             geo = model(batch["images"], heads={"camera", "depth"})
             E_p, K_p = decode_pose(geo["pose_enc"].float(), (H, W))
             known, given_depth = (K_p, E_p), geo["depth"][..., 0].float()
-            rep = reproject_outputs(geo, batch["images"], tK_, tE_)
+            if matcher is not None and st.cameras == "solved":
+                from .camera_solver import solve_cameras
+                from .correspondence import describe
+                desc = describe(model, matcher, batch["images"][0])
+                sol = solve_cameras(desc.cpu(), given_depth[0].cpu(), K_p[0].cpu(), E_p[0].cpu(),
+                                    float(matcher.temperature.detach()))
+                known = (sol.K[None].to(device), sol.cam_from_world[None].to(device))
+                solved_cams = (sol.K, sol.cam_from_world)
+                rep = reproject(batch["images"], given_depth, known[0], known[1], tK_, tE_)
+            else:
+                rep = reproject_outputs(geo, batch["images"], tK_, tE_)
         kwargs = {"target_reprojection": rep.to(device).model_input(), "source_depth": given_depth} \
             if conditioned else {}
         # a rays-only nvs_warp model warps by the data's cameras with oracle geometry and by its own otherwise
@@ -286,7 +306,7 @@ def evaluate(model, data_path, settings: EvalSettings | None = None, device: str
         if "rgb_generated" in out:
             methods.append(("generator_only", out["rgb_generated"][0].float().cpu()))
         t_rgb, t_valid = rep.rgb[0].float().cpu(), rep.valid[0].cpu()
-        warp = _nearest_warp(batch, geo, tK, tE, st.geometry)
+        warp = _nearest_warp(batch, geo, tK, tE, st.geometry, solved_cams)
         steps.update()
         gt = batch["target_images"][0].float().cpu()
         objects = object_masks(scene, views[st.source_views:]) if _is_procedural(Path(data_path), scene.name) \

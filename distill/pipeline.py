@@ -233,10 +233,14 @@ def generate_views(model, images: torch.Tensor, path, chunk: int = 8, source_cam
     return torch.cat(out)
 
 
-def warn_untrusted(src, command: str) -> list[str]:
-    """GeometrySource.trust_warnings, each printed as one line on stderr; the caller shows them in the report
-    (headline and notes) and goes on: what the user asked for is still made."""
+def warn_untrusted(src, command: str, solved=None) -> list[str]:
+    """GeometrySource.trust_warnings (and, with the camera solver's `solved`, its trust_warnings), each printed as
+    one line on stderr; the caller shows them in the report (headline and notes) and goes on: what the user asked
+    for is still made."""
     found = src.trust_warnings()
+    if solved is not None:
+        from .camera_solver import trust_warnings
+        found += trust_warnings(solved)
     for w in found:
         print(f"{command}: warning: untrusted geometry: {w}", file=sys.stderr, flush=True)
     return found
@@ -291,10 +295,14 @@ def path_through(cameras, steps: int, loop: bool = False):
 # ----------------------------------------------------------------------------- predict geometry
 
 def photo_geometry(model, frames: Sequence, names: Sequence[str], progress: Progress, *, weights: Path,
-                   device: torch.device, mode: str = "crop", resolution: int = 518, known=None):
+                   device: torch.device, mode: str = "crop", resolution: int = 518, known=None, matcher=None,
+                   intrinsics=None, paths: Sequence[Path | None] | None = None, solver=None):
     """VGGT on photos: (GeometrySource, images [S, 3, H, W] fed to the model, a note on the given cameras or None,
-    rows of how far the predicted cameras were from them or None). known: distill.known_cameras cameras of the
-    frames (matched by name); the source is then moved into them."""
+    rows of how far the predicted cameras were from them or None, the camera solver's SolvedCameras or None).
+    known: distill.known_cameras cameras of the frames (matched by name); the source is then moved into them.
+    Without them, a `matcher` (the match head) gives cameras solved from its correspondences and the predicted
+    depth (distill.camera_solver; the camera head's where it cannot), from `intrinsics` when given (a
+    distill.intrinsics spec: a focal length, a K file or "exif", of the photos at `paths`)."""
     from model import preprocess_images
 
     from .geometry import GeometrySource
@@ -303,6 +311,12 @@ def photo_geometry(model, frames: Sequence, names: Sequence[str], progress: Prog
         images = preprocess_images(frames, mode=mode)            # [S, 3, H, W]; mixed sizes padded
         padded = tuple(images.shape[-2:])
         images = downscale(images, resolution)
+        K_given = None
+        if intrinsics is not None:
+            from .intrinsics import frames_intrinsics
+            K_given = frames_intrinsics(intrinsics, paths or [None] * len(frames),
+                                        [(im.size[1], im.size[0]) for im in frames], mode, padded,
+                                        tuple(images.shape[-2:]))
     with progress.stage(f"VGGT on {images.shape[0]} frames of {images.shape[3]}x{images.shape[2]} ({device})"):
         out = predict(model, images.to(device))
         check_prediction(out, weights, cameras_given=known is not None)
@@ -311,9 +325,30 @@ def photo_geometry(model, frames: Sequence, names: Sequence[str], progress: Prog
             out["pose_enc"][..., 7:] = out["pose_enc"][..., 7:].clamp(0.05, 3.0)
         src = GeometrySource.from_vggt(out, images)
     if known is None:
-        return src, images, None, None
+        solved = None
+        if matcher is not None and len(frames) > 1:
+            from .camera_solver import solve_geometry
+            with progress.stage(f"solving {len(frames)} cameras from the match head's correspondences and the depth"):
+                src, solved = solve_geometry(model, matcher, src, K=K_given, settings=solver)
+        elif K_given is not None:
+            from renderers import Camera
+            src = GeometrySource(src.images, Camera(K_given, src.cameras.cam_from_world, src.cameras.width,
+                                                    src.cameras.height), src.depth, src.confidence, src.points,
+                                 src.canonical_from_world, src.kind)
+        return src, images, None, None, solved
     src, note, rows = use_known_cameras(src, known, names, frames, mode, padded)
-    return src, images, note, rows
+    return src, images, note, rows, None
+
+
+def solved_note(solved) -> str:
+    """One sentence for the console and the report: which cameras the geometry carries and what each stage posed."""
+    S = len(solved.source)
+    head = [v for v in range(S) if solved.source[v] == "head"]
+    stages = ", ".join(f"{x.name} {x.seconds:.2f} s" for x in solved.stages if x.name != "head")
+    return (f"Cameras: solved from the match head's correspondences and the predicted depth (distill.camera_solver): "
+            f"{solved.solved} of {S} views posed by the solver"
+            + (f", view(s) {', '.join(map(str, head))} keep the camera head's pose" if head else "")
+            + f"; median reprojection {solved.reprojection_px:.2f} px over {solved.tracks} matches; {stages}.")
 
 
 # ----------------------------------------------------------------------------- a procedural scene (distill demo)

@@ -21,6 +21,7 @@ import torch
 
 from .correspondence import evaluate_matches, exact_matches, match_loss, save_matcher
 from .errors import DistillError
+from .fsio import MARKER, atomic_text, atomic_write, check_output, is_ours, not_ours, output_lock
 
 
 @dataclass
@@ -65,9 +66,11 @@ def train_matcher(st: MatchTrainSettings, resume: bool = False, progress: bool =
     out = Path(st.out)
     ck = out / "checkpoint.pt"
     if resume and not ck.is_file():
-        raise DistillError(f"{out}: no checkpoint.pt to resume; start without --resume")
-    if not resume and ck.is_file():
-        raise DistillError(f"{out}: holds a run; pass --resume to continue it or choose another --out")
+        raise DistillError(f"--out {out}: no checkpoint.pt to resume; start without --resume")
+    if resume and not is_ours(out):
+        raise not_ours(out, "--out")
+    if not resume:  # a new run goes into a new folder: nothing of the user's is ever overwritten
+        check_output(out, st.data, overwrite=False, folder=True)
     weights = Path(st.weights) if st.weights else shipped_weights()[0]
     model = from_pretrained(VGGTNVS, weights).eval()
     for p in model.parameters():
@@ -88,8 +91,17 @@ def train_matcher(st: MatchTrainSettings, resume: bool = False, progress: bool =
               if s.depth is not None and s.images.shape[0] >= st.views]
     if not scenes:
         raise DistillError(f"--data {st.data}: no scene with depth and at least {st.views} views")
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "settings.json").write_text(json.dumps(asdict(st), indent=2) + "\n")
+    with output_lock(out):
+        if not resume:
+            out.mkdir(parents=True)
+            (out / MARKER).write_text("written by distill train-match\n")
+        atomic_text(out / "settings.json", json.dumps(asdict(st), indent=2) + "\n")
+        return _loop(st, model, head, opt, rng, step, scenes, out, ck, progress)
+
+
+def _loop(st, model, head, opt, rng, step, scenes, out: Path, ck: Path, progress: bool) -> Path:
+    from .data.sampling import make_sample
+
     log = (out / "log.jsonl").open("a")
     t0 = time.perf_counter()
     window: list[dict] = []
@@ -151,9 +163,7 @@ def train_matcher(st: MatchTrainSettings, resume: bool = False, progress: bool =
         if step % st.save_every == 0 or step == st.steps:
             state = {"head": head.state_dict(), "opt": opt.state_dict(), "step": step, "rng": rng.getstate(),
                      "torch_rng": torch.get_rng_state()}
-            tmp = ck.with_name(ck.name + ".distill-tmp")
-            torch.save(state, tmp)
-            tmp.replace(ck)
+            atomic_write(ck, lambda p: torch.save(state, p))
             save_matcher(head, out)
     log.close()
     return out

@@ -7,10 +7,13 @@ Examples:
   distill demo --overwrite                       # what `make demo` runs
   distill demo --geometry oracle --seed 3 --size 196 --frames 36 --out out/demo3
   distill demo --quick --out /tmp/demo           # small sizes, a few seconds of rendering (tests)
-Geometry: `auto` takes the scene's true depth (the oracle) and, when tiny VGGTNVS weights are shipped
-(distill/assets/weights/tiny_nvs, trained on the CPU: see its README), generates the novel views with them
-(their warp by the true source cameras); `model` also takes cameras and depth from the weights' VGGT heads.
-Without a generative head the novel views are the teacher's reprojection of the baked mesh, labelled as such.
+Geometry (--geometry): `model` is the model's own: its predicted depth and the cameras solved from its match
+head's correspondences (distill.camera_solver; the camera head's where no match head is shipped); `depth` is the
+model's predicted depth in the rig's known cameras (the one scale that makes the views' depths agree,
+distill.camera_solver.depth_scale_for); `oracle` is the scene's truth. `auto` (the default) is `depth` while the
+solved cameras miss the camera targets of the weights' README, and becomes `model` once they meet them; the
+oracle is never the default. Without a generative head the novel views are the teacher's reprojection of the
+baked mesh, labelled as such.
 """
 from __future__ import annotations
 
@@ -28,10 +31,17 @@ from ..weights import shipped_weights
 from .reconstruct import add_common, resolve_device
 
 
+# what --geometry auto means while the shipped match head's solved cameras miss the camera targets (issue 24 §5:
+# then "model"); the weights' README holds the table that decides it
+AUTO_GEOMETRY = "depth"
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default out/demo)")
-    p.add_argument("--geometry", choices=("auto", "model", "oracle"), default="auto",
-                   help="auto: the shipped tiny model when its weights exist, else the oracle")
+    p.add_argument("--geometry", choices=("auto", "model", "depth", "oracle"), default="auto",
+                   help="model: the model's depth and solved cameras; depth: the model's depth in the rig's known "
+                        "cameras; oracle: the truth; auto (default): depth until the solved cameras meet the "
+                        "weights' camera targets, then model")
     p.add_argument("--weights", type=Path, default=None,
                    help="model weights (folder with config.json, or a file with --config); default: shipped ones")
     p.add_argument("--config", default=None, help="model config name for a weights file without config.json")
@@ -77,17 +87,18 @@ def _run(args: argparse.Namespace) -> int:
     if weights is None and args.geometry != "oracle" and (shipped := shipped_weights()) is not None:
         weights, config = shipped[0], config or shipped[1]
     geometry = args.geometry
-    if geometry == "model" and weights is None:
-        raise DistillError("--geometry model: no weights shipped under distill/assets/weights/ yet; pass --weights "
-                           "PATH or use --geometry oracle")
-    generate = geometry == "model" or (geometry == "auto" and weights is not None)
+    if geometry in ("model", "depth") and weights is None:
+        raise DistillError(f"--geometry {geometry}: no weights shipped under distill/assets/weights/ yet; pass "
+                           "--weights PATH or use --geometry oracle")
+    generate = geometry in ("model", "depth") or (geometry == "auto" and weights is not None)
     if geometry == "auto":
-        geometry = "oracle"
-    why = ("" if geometry == "model" or args.geometry == "oracle" else
-           "the shipped tiny weights cannot pose views (distill eval-geometry: camera AUC@30 about 2), so geometry is "
-           "the oracle (ground-truth depth and cameras: the generative head is given their reprojection and warps "
-           "by them)" if weights is not None else
-           "no shipped tiny weights under distill/assets/weights/, so geometry is the oracle (ground-truth depth)")
+        geometry = AUTO_GEOMETRY if weights is not None else "oracle"
+    why = ("" if args.geometry != "auto" else
+           "the model's predicted depth in the rig's known cameras: the cameras solved from the shipped match head "
+           "do not yet meet the camera targets (distill eval-geometry; the weights' README), so the rig's cameras "
+           "pose the views" if geometry == "depth" else
+           "no shipped tiny weights under distill/assets/weights/, so geometry is the oracle (ground-truth depth)"
+           if geometry == "oracle" else "")
     size = s["size"] or (126 if generate else 168)
     check_free(args.out, report_bytes(s["views"], s["frames"], size, size, s["faces"], s["texture"], s["truth"]),
                "the demo's outputs", "choose another --out")  # before minutes of rendering, not after
@@ -96,7 +107,9 @@ def _run(args: argparse.Namespace) -> int:
 
     is_nvs = generate and pl.has_generative_head(weights)  # a bad weights file fails before any rendering
     # + loading weights, + VGGT prediction, + the generative head's views
-    progress = pl.Progress(8 + generate + (geometry == "model") + is_nvs, "demo")
+    from ..correspondence import has_matcher
+    solving = geometry == "model" and has_matcher(weights)
+    progress = pl.Progress(8 + generate + (geometry in ("model", "depth")) + is_nvs + solving, "demo")
     if why:
         print(f"demo: {why}", flush=True)
     model = None
@@ -108,14 +121,42 @@ def _run(args: argparse.Namespace) -> int:
     proc, rplan, truth_src, path = sv.scene, sv.plan, sv.truth, sv.path
     images = sv.rgb.permute(0, 3, 1, 2).contiguous()
     generated = None
-    if geometry == "model":
+    solved = None
+    if geometry in ("model", "depth"):
         with progress.stage(f"VGGT ({type(model).__name__}) on {s['views']} views ({device})"):
             pred = pl.predict(model, images.to(device))
-            pl.check_prediction(pred, weights)
+            pl.check_prediction(pred, weights, cameras_given=geometry == "depth")
             src = GeometrySource.from_vggt(pred, images)
-        path = pl.rescale_path(path, truth_src, src)
-        if is_nvs:
-            generated = lambda: pl.generate_views(model, images.to(device), path, geometry=src)  # noqa: E731
+        if geometry == "model":
+            if solving:
+                from ..camera_solver import solve_geometry
+                from ..correspondence import find_matcher
+                with progress.stage(f"solving {s['views']} cameras from the match head's correspondences"):
+                    src, solved = solve_geometry(model, find_matcher(model, weights, device=device), src)
+                print(f"demo: {pl.solved_note(solved)}", flush=True)
+            path = pl.rescale_path(path, truth_src, src)
+            if is_nvs:
+                generated = lambda: pl.generate_views(model, images.to(device), path, geometry=src)  # noqa: E731
+        else:  # the model's depth, brought to the scale of the rig's cameras (in the truth's canonical frame)
+            from ..camera_solver import depth_scale_for, fit_depth_to_cameras
+            from ..correspondence import describe, find_matcher
+            from ..geometry import unproject
+            matcher = find_matcher(model, weights, device=device)
+            if matcher is not None:
+                desc = describe(model, matcher, images.to(device)).cpu()
+                k = fit_depth_to_cameras(desc, src.depth, truth_src.cameras, float(matcher.temperature.detach()))
+                how = "per-view scales fitted to the match head's correspondences under the rig's cameras"
+            else:
+                k = torch.full((len(src),), depth_scale_for(src.depth, truth_src.cameras))
+                how = "scaled to the rig frame's unit mean point distance, VGGT's normalisation"
+            depth = src.depth * k[:, None, None]
+            src = GeometrySource(src.images, truth_src.cameras, depth, src.confidence,
+                                 unproject(depth, truth_src.cameras), torch.eye(4), "vggt")
+            print(f"demo: geometry: the model's depth in the rig's known cameras ({how}: "
+                  + ", ".join(f"{float(x):.3g}" for x in k) + ")", flush=True)
+            if is_nvs:
+                generated = lambda: pl.generate_views(model, images.to(device), path,  # noqa: E731
+                                                      source_cameras=src.cameras, geometry=src)
     else:
         src = truth_src
         if generate and is_nvs:  # the generative head at the true canonical cameras
@@ -128,8 +169,13 @@ def _run(args: argparse.Namespace) -> int:
     target = truth_src.canonical_from_world @ torch.cat([proc.center, torch.ones(1)])
     if geometry == "model":
         target = target * pl.frame_scale(truth_src, src)
-    notes = [f"Geometry: oracle — {why}." if why else f"Geometry: {geometry}."]
-    distrust = pl.warn_untrusted(src, "demo") if geometry == "model" else []
+    label = {"model": "the model's own (predicted depth, solved cameras)" if solved is not None else
+             "the model's own (predicted depth, the camera head's cameras)",
+             "depth": "the model's predicted depth in the rig's known cameras", "oracle": "oracle (the truth)"}
+    notes = [f"Geometry: {label[geometry]}" + (f" — {why}." if why else ".")]
+    if solved is not None:
+        notes.append(pl.solved_note(solved))
+    distrust = pl.warn_untrusted(src, "demo", solved) if geometry in ("model", "depth") else []
     notes[:0] = [f"Untrusted geometry: {w}." for w in distrust]
     if generated is None:
         notes.append("Novel views: the teacher's reprojection of the baked mesh (no generative-head weights "
@@ -137,7 +183,8 @@ def _run(args: argparse.Namespace) -> int:
     result = pl.reconstruct(
         args.out, src, [f"{i:04d}.png" for i in range(s["views"])], path, progress,
         pl.OutputSettings(faces=s["faces"], texture=s["texture"], seed=args.seed,
-                          conf_percentile=10.0 if geometry == "model" else 0.0, poisson_depth=s["poisson_depth"]),
+                          conf_percentile=10.0 if geometry in ("model", "depth") else 0.0,
+                          poisson_depth=s["poisson_depth"]),
         generated=generated, truth=(idx, truth),
         truth_caption="Mitsuba renders of the true scene (not seen by any step)",
         title=f"vggt-distill demo: procedural scene {args.seed} ({', '.join(proc.shapes)})",

@@ -19,6 +19,7 @@ with predicted, the model's own (from the source views alone).
 from __future__ import annotations
 
 import argparse
+import sys
 import json
 from dataclasses import asdict
 from pathlib import Path
@@ -37,6 +38,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--geometry", choices=("predicted", "oracle"), default="predicted",
                    help="the teacher's geometry (and the cameras of an nvs_warp model's warp): the model's "
                         "prediction or the dataset's depth and cameras")
+    p.add_argument("--cameras", choices=("solved", "head"), default="solved",
+                   help="with --geometry predicted: cameras solved from the match head's correspondences and the "
+                        "depth (default; the camera head's when the weights have no match head) or the head's")
+    p.add_argument("--match-weights", type=Path, default=None,
+                   help="folder with match_head.safetensors (default: the weights' folder, else the shipped head)")
     p.add_argument("--max-scenes", type=int, default=0)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
@@ -74,9 +80,18 @@ def _run(args: argparse.Namespace) -> int:
     model = from_pretrained(VGGTNVS, weights, args.config)
     st = EvalSettings(args.source_views, args.target_views, geometry=args.geometry, seed=args.seed,
                       max_scenes=args.max_scenes, lpips_weights=args.lpips_weights,
-                      allow_outside=args.allow_outside)
-    table = evaluate(model, args.data, st, device=args.device)
+                      allow_outside=args.allow_outside, cameras=args.cameras)
+    matcher = None
+    if args.geometry == "predicted" and args.cameras == "solved":
+        from ..correspondence import find_matcher
+        matcher = find_matcher(model, weights, args.match_weights)
+    table = evaluate(model, args.data, st, device=args.device, matcher=matcher)
     print(table.markdown())
+    if args.geometry == "predicted":
+        print("\ncameras: " + ("solved from the match head's correspondences and the predicted depth "
+                               "(distill.camera_solver)" if matcher is not None else
+                               "the camera head's" + (" (no match head for these weights)" if args.cameras == "solved"
+                                                      else "")))
     if args.out is not None:
         atomic_text(args.out, json.dumps({"settings": asdict(st), "weights": str(weights), "table": table.rows,
                                           "per_scene": table.per_scene}, indent=1))

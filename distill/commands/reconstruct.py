@@ -42,13 +42,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--faces", type=int, default=30_000, help="face budget of the mesh")
     p.add_argument("--texture", type=int, default=1024, help="texture size (texels a side)")
     p.add_argument("--path-steps", type=int, default=6, help="novel views between consecutive predicted cameras")
-    p.add_argument("--cameras", default=None, metavar="FILE|colmap",
-                   help="known cameras of the frames: a transforms.json or a COLMAP model folder (text or binary), "
+    p.add_argument("--cameras", default="solved", metavar="solved|head|colmap|FILE",
+                   help="where the cameras come from (default: solved): 'solved' from the match head's "
+                        "correspondences and the predicted depth (distill/camera_solver.py; the camera head's where "
+                        "the solver cannot pose a view, or when the weights have no match head), 'head' the camera "
+                        "head's alone; or known cameras of the frames: a transforms.json or a COLMAP model folder (text or binary), "
                         "matched by file name (and by folder where several images share it); the predicted depth "
                         "is brought to their frame and scale, and fusion, bake, teacher and warp use them (the "
                         "report says how far the predicted ones were). 'colmap' runs COLMAP on the frames "
                         "themselves (pycolmap: SIFT, exhaustive matching, incremental mapping; distill/sfm.py) and "
-                        "uses the frames it poses, dropping the others (a folder named colmap: pass ./colmap/)")
+                        "uses the frames it poses, dropping the others (a folder named colmap, solved or head: pass "
+                        "./NAME/)")
+    p.add_argument("--intrinsics", default="model", metavar="model|exif|FOCAL|FILE",
+                   help="intrinsics the solver starts from (default: model, the camera head's): 'exif' (each "
+                        "photo's EXIF focal length and sensor size), a focal length in pixels of the original "
+                        "photos, or a file with a 3x3 K (one for all, or one per frame); not with known --cameras")
+    p.add_argument("--match-weights", type=Path, default=None,
+                   help="folder with match_head.safetensors (default: the weights' folder, else the shipped head)")
     add_common(p)
 
 
@@ -74,9 +84,12 @@ def resolve_device(name: str) -> torch.device:
     return dev
 
 
+CAMERA_WORDS = (None, "solved", "head", "colmap")
+
+
 def _camera_file(args: argparse.Namespace) -> Path | None:
-    """--cameras as a path (None when absent or the keyword colmap)."""
-    return None if args.cameras in (None, "colmap") else Path(args.cameras)
+    """--cameras as a path (None when absent or a keyword)."""
+    return None if args.cameras in CAMERA_WORDS else Path(args.cameras)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -103,7 +116,14 @@ def _run(args: argparse.Namespace) -> int:
     torch.manual_seed(args.seed)
     frames, names = pl.read_frames(args.input, args.max_frames)      # bad input fails before any work
     known, dropped = None, []
-    if args.cameras not in (None, "colmap"):
+    from ..intrinsics import parse_spec
+    intrinsics = parse_spec(args.intrinsics)
+    if intrinsics == "true":
+        raise DistillError("--intrinsics true: photos carry no true K; pass exif, a focal length or a K file")
+    if intrinsics is not None and args.cameras not in ("solved", "head", None):
+        raise DistillError(f"--intrinsics {args.intrinsics} with --cameras {args.cameras}: known cameras carry their "
+                           "own intrinsics; give one of the two")
+    if args.cameras not in CAMERA_WORDS:
         from ..known_cameras import read_known_cameras
         known = read_known_cameras(_camera_file(args))               # a bad camera file fails before any work too
         known = known.select(names, args.input if args.input.is_dir() else args.input.parent)  # matched by path
@@ -113,7 +133,9 @@ def _run(args: argparse.Namespace) -> int:
                                       args.faces, args.texture), "the outputs", "choose another --out")
     is_nvs = pl.has_generative_head(args.weights)                   # a bad weights file fails before any work
     # + the generative head's views, + COLMAP
-    progress = pl.Progress(8 + is_nvs + (args.cameras == "colmap"), "reconstruct")
+    from ..correspondence import has_matcher
+    solving = args.cameras in ("solved", None) and len(frames) > 1 and has_matcher(args.weights, args.match_weights)
+    progress = pl.Progress(8 + is_nvs + (args.cameras == "colmap") + solving, "reconstruct")
     if args.cameras == "colmap":
         from ..sfm import colmap_known_cameras
         with progress.stage(f"COLMAP on {len(frames)} frames"):
@@ -126,9 +148,23 @@ def _run(args: argparse.Namespace) -> int:
     sizes = sorted({im.size for im in frames})
     with progress.stage(f"loading weights {args.weights}"):
         model, _ = pl.load_model(args.weights, args.config, device, args.chunk, is_nvs)
-    src, images, camera_note, camera_rows = pl.photo_geometry(
+    matcher = None
+    if solving or args.cameras in ("solved", None):
+        from ..correspondence import find_matcher
+        matcher = find_matcher(model, args.weights, args.match_weights, device)
+        if matcher is None:
+            print("reconstruct: these weights have no match head (match_head.safetensors): the cameras are the "
+                  "camera head's", flush=True)
+    paths = [args.input / n for n in names] if args.input.is_dir() else None
+    src, images, camera_note, camera_rows, solved = pl.photo_geometry(
         model, frames, names, progress, weights=args.weights, device=device, mode=args.mode,
-        resolution=args.resolution, known=known)
+        resolution=args.resolution, known=known, matcher=matcher, intrinsics=intrinsics, paths=paths)
+    if solved is not None:
+        camera_note = pl.solved_note(solved)
+    elif known is None:
+        camera_note = ("Cameras: the camera head's" + (" (no match head for these weights)" if matcher is None and
+                                                         args.cameras != "head" else "")
+                       + (f", with the intrinsics given ({args.intrinsics})" if intrinsics is not None else "") + ".")
     path = pl.path_through(src.cameras, args.path_steps)
     generated = ((lambda: pl.generate_views(model, images.to(device), path, args.chunk, geometry=src))
                  if is_nvs else None)
@@ -142,11 +178,15 @@ def _run(args: argparse.Namespace) -> int:
     if camera_note:
         notes.append(camera_note)
         print(f"reconstruct: {camera_note}", flush=True)
-    distrust = pl.warn_untrusted(src, "reconstruct")
+    distrust = pl.warn_untrusted(src, "reconstruct", solved)
     notes[:0] = [f"Untrusted geometry: {w}." for w in distrust]
     context = dict(input=str(args.input), weights=str(args.weights), device=str(device), seed=args.seed,
                    input_sizes=[list(s) for s in sizes], frames=names,
-                   cameras="given" if known is not None else "predicted")
+                   cameras="given" if known is not None else "solved" if solved is not None else "head")
+    if solved is not None:
+        context.update(camera_solver={"views_solved": solved.solved, "source_per_view": solved.source,
+                                      "pnp_inliers": solved.inliers, "reprojection_px": solved.reprojection_px,
+                                      "stages_seconds": {x.name: x.seconds for x in solved.stages}})
     tables = []
     if known is not None:
         context.update(cameras_file=("colmap (run on the frames; distill/sfm.py)" if args.cameras == "colmap"

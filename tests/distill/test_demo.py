@@ -228,7 +228,9 @@ def test_demo_writes_every_output(demo):
     assert m["geometry"] in ("oracle", "vggt") and m["quick"] is True
     assert m["plan"]["backend"] == "mitsuba", m["plan"]  # an area light: the planner cannot pick GL
     assert m["novel_views_source"] in ("teacher_reprojection", "vggtnvs")
-    assert m["reprojection_psnr_db_mean"] > 20, m["source_views"]
+    # the default geometry is the model's depth in the rig's cameras: its bake agrees with its own views less well
+    # than the truth's would, but far above a random texture
+    assert m["reprojection_psnr_db_mean"] > (20 if m["geometry"] == "oracle" else 12), m["source_views"]
     assert len(m["novel_vs_ground_truth"]) == 2
     import imageio.v3 as iio
     import trimesh
@@ -239,6 +241,8 @@ def test_demo_writes_every_output(demo):
     assert_steady_counter(r.stdout, "demo")
     if m["geometry"] == "oracle":
         assert "oracle" in r.stdout
+    else:  # the oracle is never the default; what the default is is said
+        assert "the model's depth in the rig's known cameras" in r.stdout
 
 
 def assert_steady_counter(stdout: str, command: str) -> None:

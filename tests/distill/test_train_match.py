@@ -1,0 +1,67 @@
+"""distill train-match: the match head trains on exact correspondences, resumes exactly, never writes into a
+folder it did not make; the shipped head is found beside the shipped weights and evaluated by TAP-Vid's δ."""
+import json
+
+import pytest
+import torch
+
+from distill.cli import main
+from distill.data import write_scene_dataset
+from renderers import Camera
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    from renderers import GLRenderer
+
+    from distill._synthetic import box_over_ground
+
+    root = tmp_path_factory.mktemp("match") / "ds"
+    cams = Camera.orbit(36, 4.5, elevation_deg=35.0, target=(0.0, 0.0, 0.5), fov_x_deg=55.0, width=56,
+                        height=56)[[0, 1, 2, 3]]
+    res = GLRenderer().render(box_over_ground(texture_size=64), cams)
+    write_scene_dataset(root / "scene_0000", res.rgb, cams, res.depth, res.mask)
+    return root
+
+
+def test_train_match_trains_resumes_and_refuses_a_foreign_folder(dataset, tmp_path, capsys):
+    out = tmp_path / "run"
+    args = ["train-match", "--data", str(dataset), "--out", str(out), "--views", "2", "--pairs", "1",
+            "--queries", "32", "--log-every", "1", "--save-every", "2", "--no-progress"]
+    assert main(args + ["--steps", "2"]) == 0
+    log = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log] == [1, 2] and all(r["loss"] > 0 for r in log)
+    assert (out / "match_head.safetensors").is_file() and (out / "match_head.json").is_file()
+    assert main(args + ["--steps", "4", "--resume"]) == 0
+    assert [json.loads(x)["step"] for x in (out / "log.jsonl").read_text().splitlines()] == [1, 2, 3, 4]
+    # resumed == trained in one go (the same draws, the same updates)
+    one = tmp_path / "one"
+    assert main([a if a != str(out) else str(one) for a in args] + ["--steps", "4"]) == 0
+    from safetensors.torch import load_file
+    a, b = load_file(str(out / "match_head.safetensors")), load_file(str(one / "match_head.safetensors"))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    capsys.readouterr()
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "settings.json").write_text("my notes")
+    assert main(args[:4] + [str(mine)] + args[5:] + ["--steps", "1"]) == 2
+    assert (mine / "settings.json").read_text() == "my notes"
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+def test_the_shipped_match_head_is_found_and_scores_its_tracks(dataset):
+    from model.nvs import VGGTNVS
+
+    from distill.correspondence import evaluate_matches, find_matcher
+    from distill.weights import from_pretrained, shipped_weights
+
+    weights = shipped_weights()[0]
+    model = from_pretrained(VGGTNVS, weights)
+    head = find_matcher(model, weights)
+    assert head is not None and 0.001 < float(head.temperature.detach()) < 1.0
+    tab = evaluate_matches(model, head, dataset, views=4, step=4, sift=True, progress=False)
+    learned, sift = tab.rows.values()
+    assert tab.pairs == 12 and learned["points"] > 100
+    assert 0 <= learned["d1"] <= learned["d2"] <= learned["d4"] <= learned["d8"] <= 100
+    assert 0 <= learned["vis_acc"] <= 100 and "< 2 px" in tab.markdown()
+    assert sift["points"] >= 0
