@@ -43,7 +43,9 @@ class SolverSettings:
     #                             0: about `queries` a view (every 4 px at 126², 6 at 168², 16 at 518 x 392)
     queries: int = 1000
     coarse: int = 2             # the matcher's exhaustive search on descriptors pooled by this, then full-res
-    both_ways: bool = False     # match every ordered pair (queries in both views); False: pairs i < j only
+    both_ways: bool = True      # match every ordered pair (queries in both views); False: pairs i < j only
+    #                             (measured on 12 validation scenes: AUC@30 29.5 / 38.6 / 22.0 against 28.7 / 33.6 /
+    #                             16.2 one way, for 1.5x the time)
     cycle_px: float = 2.0       # a match is kept when matching back lands within this many px of the query
     min_score: float = 0.5      # ... and its cosine similarity is at least this
     ransac_px: float = 2.0      # PnP-RANSAC inlier threshold in px (at the images' size)
@@ -61,7 +63,10 @@ class SolverSettings:
     ransac_trials: int = 2000   # PnP-RANSAC's most trials (COLMAP's default 10,000 is minutes over 8 views)
     max_points: int = 2000      # PnP-RANSAC on at most this many 2D-3D correspondences (a seeded subsample)
     seed: int = 0
-    guided: tuple[int, ...] = (6, 3)  # guided re-matching rounds after PnP, each a window radius in px (then BA)
+    # guided re-matching rounds after PnP, each a window radius in px followed by BA; off: with the learned matches
+    # it locks in the PnP poses' errors (AUC@30 18.9 / 25.8 / 11.7 with (6, 3) against 28.7 / 33.6 / 16.2 without,
+    # on the validation scenes), though with exact matches it helps (78.8 against 67.8 on the varied split)
+    guided: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         if self.bundle not in ("depth", "points"):
@@ -97,6 +102,7 @@ class SolvedCameras:
     warnings: list[str] = field(default_factory=list)
     tracks: int = 0
     head_disagreement_deg: float = float("nan")   # median rotation angle between the head's and the solved poses
+    head_translation_disagreement_deg: float = float("nan")  # median pair translation-direction angle between them
     pnp_cam_from_world: Tensor | None = None      # the poses after the PnP stage (before BA), for the stage table
 
     @property
@@ -664,9 +670,11 @@ def trust_warnings(sol: SolvedCameras, *, min_share: float = 0.25, max_disagreem
     if weak:
         out.append(f"view(s) {', '.join(map(str, weak))} were posed on fewer than 60 matching points: their cameras "
                    "rest on little evidence")
-    if math.isfinite(sol.head_disagreement_deg) and sol.head_disagreement_deg > max_disagreement_deg:
-        out.append(f"the camera head and the solver disagree by {sol.head_disagreement_deg:.0f} deg (median rotation): "
-                   "one of them is wrong; check the views overlap and are of one scene")
+    rot, trans = sol.head_disagreement_deg, sol.head_translation_disagreement_deg
+    if (math.isfinite(rot) and rot > max_disagreement_deg) or (math.isfinite(trans) and trans > 1.5 * max_disagreement_deg):
+        out.append(f"the camera head and the solver disagree (median rotation {rot:.0f} deg, translation direction "
+                   f"{trans:.0f} deg between pairs): one of them is wrong; the solved cameras are used, check that the "
+                   "views overlap and are of one scene, or give --cameras / --intrinsics")
     return out
 
 
@@ -765,4 +773,7 @@ def solve_geometry(model, matcher, src, *, K=None, settings: SolverSettings | No
         E_head = src.cameras.cam_from_world.detach().double()
         ang = rotation_angle_deg(E_head[solved, :, :3] @ E_head[0, :, :3].T, sol.cam_from_world[solved, :, :3].double())
         sol.head_disagreement_deg = float(ang.median())
+        from .geometry_eval import relative_pose_errors
+        _, trans = relative_pose_errors(E_head, sol.cam_from_world.double())
+        sol.head_translation_disagreement_deg = float(trans.median())
     return out, sol

@@ -8,6 +8,7 @@ Examples:
   distill bench images --megapixels 1 12 48
   distill bench speedup --frames 8
   distill bench fd
+  distill bench solver --data data/eval_noise_arc30
 """
 from __future__ import annotations
 
@@ -24,6 +25,7 @@ BENCHES = {
     "images": "distill.bench.images",
     "fd": "distill.bench.fd",
     "speedup": "distill.bench.speedup",
+    "solver": "distill.bench.solver",
 }
 
 

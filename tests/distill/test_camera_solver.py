@@ -100,7 +100,8 @@ def test_solver_recovers_the_cameras_from_ideal_descriptors(views):
     rel = torch.cat([E_true, torch.tensor([[[0, 0, 0, 1.0]]]).expand(5, 1, 4)], 1)
     rel = (rel @ torch.linalg.inv(rel[0]))[:, :3]
     head = torch.eye(3, 4).repeat(5, 1, 1)                               # a head that knows nothing
-    sol = solve_cameras(desc, depth, cams.K, head, temperature=0.05, settings=SolverSettings(refine_focal=False))
+    sol = solve_cameras(desc, depth, cams.K, head, temperature=0.05,
+                        settings=SolverSettings(refine_focal=False, guided=(6, 3)))
     assert sol.source[0] == "reference" and sol.solved == 5, sol.source
     auc, worst = _auc30(sol.cam_from_world, rel)
     assert auc > 90 and worst < 2.0, (auc, worst)
@@ -118,7 +119,7 @@ def test_bundle_adjustment_brings_a_wrong_focal_back(views):
     K_wrong[:, 0, 0] *= 1.15
     K_wrong[:, 1, 1] *= 1.15
     head = torch.eye(3, 4).repeat(5, 1, 1)
-    sol = solve_cameras(desc, depth, K_wrong, head, temperature=0.05)
+    sol = solve_cameras(desc, depth, K_wrong, head, temperature=0.05, settings=SolverSettings(guided=(6, 3)))
     f_err = (sol.K[:, 0, 0] / cams.K[:, 0, 0] - 1).abs()
     assert float(f_err.max()) < 0.06, f_err        # from 15 % off
     no_ba = solve_cameras(desc, depth, K_wrong, head, temperature=0.05, settings=SolverSettings(bundle_adjust=False))
@@ -183,3 +184,19 @@ def test_depth_ba_jacobian_agrees_with_central_differences():
         minus = ba.residuals(ba.step(-d.reshape(S, 8))).reshape(-1)
         num[:, k] = (plus - minus) / (2 * h)
     assert torch.allclose(J, num, rtol=1e-5, atol=1e-6), float((J - num).abs().max())
+
+
+def test_trust_warnings_name_fallbacks_and_a_disagreeing_head():
+    from distill.camera_solver import SolvedCameras, trust_warnings
+
+    sol = SolvedCameras(torch.eye(3).repeat(3, 1, 1), torch.eye(3, 4).repeat(3, 1, 1), ["reference", "ba", "head"],
+                        [0, 40, 0], 0.8, warnings=["the solver could not pose view(s) 2"])
+    sol.head_disagreement_deg, sol.head_translation_disagreement_deg = 3.0, 70.0
+    w = trust_warnings(sol)
+    assert any("could not pose view(s) 2" in x for x in w)
+    assert any("view(s) 1 were posed on fewer than 60" in x for x in w)
+    assert any("disagree" in x and "translation direction 70 deg" in x for x in w)
+    sol = SolvedCameras(torch.eye(3).repeat(2, 1, 1), torch.eye(3, 4).repeat(2, 1, 1), ["reference", "ba"], [0, 500],
+                        0.5)
+    sol.head_disagreement_deg, sol.head_translation_disagreement_deg = 2.0, 5.0
+    assert trust_warnings(sol) == []

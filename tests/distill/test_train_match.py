@@ -65,3 +65,11 @@ def test_the_shipped_match_head_is_found_and_scores_its_tracks(dataset):
     assert 0 <= learned["d1"] <= learned["d2"] <= learned["d4"] <= learned["d8"] <= 100
     assert 0 <= learned["vis_acc"] <= 100 and "< 2 px" in tab.markdown()
     assert sift["points"] >= 0
+
+
+def test_bench_solver_prints_each_stage_and_the_cameras(dataset, capsys):
+    assert main(["bench", "solver", "--data", str(dataset), "--scenes", "1", "--views", "4", "--repeats", "1"]) == 0
+    out = capsys.readouterr().out
+    for row in ("| descriptors |", "| match |", "| pnp |", "| solver (match .. ba) |", "| head |", "| solved |"):
+        assert row in out, out
+    assert "torch thread(s)" in out
