@@ -351,7 +351,12 @@ def _sift_pairs(images: Tensor, seed: int) -> dict:
 
     opts = pycolmap.FeatureExtractionOptions()
     opts.sift.max_num_features = 2048
-    ex = pycolmap.Sift(opts, device=pycolmap.Device.cpu)
+    level = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = 3  # COLMAP's "creating SIFT extractor" lines are not this tool's output
+    try:
+        ex = pycolmap.Sift(opts, device=pycolmap.Device.cpu)
+    finally:
+        pycolmap.logging.minloglevel = level
     feats = []
     for img in images:
         gray = np.ascontiguousarray(img.permute(1, 2, 0).numpy() @ np.array([0.299, 0.587, 0.114]), np.float32)
