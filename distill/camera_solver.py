@@ -159,13 +159,15 @@ def match_views(descriptors: Tensor, depth: Tensor, temperature: float, st: Solv
     S, _, h, w = descriptors.shape
     grid = pixel_grid(h, w, st.step_for(h, w))
     u, v = grid[:, 0].long(), grid[:, 1].long()
+    from .correspondence import _pooled
+    pooled = [_pooled(descriptors[k], st.coarse) for k in range(S)]      # once a view, not once a pair
     out = {}
     for i in range(S):
         q = grid[depth[i, v, u] > 0]
         for j in range(S):
             if i != j and (st.both_ways or i < j):
                 out[(i, j)] = match_pair(descriptors[i], descriptors[j], q, temperature, cycle_px=st.cycle_px,
-                                         min_score=st.min_score, coarse=st.coarse)
+                                         min_score=st.min_score, coarse=st.coarse, pooled=(pooled[i], pooled[j]))
     return out
 
 

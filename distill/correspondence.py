@@ -162,12 +162,12 @@ def _pooled(desc: Tensor, factor: int) -> Tensor:
     return F.normalize(F.avg_pool2d(desc[None], factor, factor, ceil_mode=True)[0], dim=0, eps=1e-6)
 
 
-def _search(q: Tensor, desc: Tensor, coarse: int, radius: int) -> tuple[Tensor, Tensor]:
-    """Best pixel of desc [D, H, W] for each query descriptor q [N, D]: exhaustive over the map pooled by `coarse`,
-    then over the full-resolution pixels of a (2 radius + 1)^2 window around the winning cell's centre (radius
-    >= coarse // 2 covers the cell). Returns (xy [N, 2] long, similarity [N])."""
+def _search(q: Tensor, desc: Tensor, coarse: int, radius: int, pooled: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """Best pixel of desc [D, H, W] for each query descriptor q [N, D]: exhaustive over the map pooled by `coarse`
+    (`pooled`, when the caller has it), then over the full-resolution pixels of a (2 radius + 1)^2 window around
+    the winning cell's centre (radius >= coarse // 2 covers the cell). Returns (xy [N, 2] long, similarity [N])."""
     d, h, w = desc.shape
-    pooled = _pooled(desc, coarse)
+    pooled = _pooled(desc, coarse) if pooled is None else pooled
     pw = pooled.shape[-1]
     cell, _ = _best(q, pooled.reshape(d, -1))
     if coarse == 1:
@@ -185,22 +185,24 @@ def _search(q: Tensor, desc: Tensor, coarse: int, radius: int) -> tuple[Tensor, 
 
 @torch.no_grad()
 def match_pair(desc_i: Tensor, desc_j: Tensor, xy_i: Tensor, temperature: float, *, radius: int = 2,
-               cycle_px: float = 2.0, min_score: float = 0.5, coarse: int = 1) -> PairMatches:
+               cycle_px: float = 2.0, min_score: float = 0.5, coarse: int = 1,
+               pooled: tuple[Tensor, Tensor] | None = None) -> PairMatches:
     """Match integer query pixels xy_i [N, 2] of view i into view j (descriptors [D, H, W] each, unit length): the
     most similar pixel of j, refined by the soft-argmax of similarity / temperature in a (2 radius + 1)^2 window,
     then matched back to i for the cycle check. `coarse` > 1 searches the map averaged over coarse x coarse cells
     first, then the full-resolution pixels around the best cell (coarse^2 times less work for the exhaustive
-    part). float32."""
+    part; `pooled`: the two maps already pooled, (i's, j's)). float32."""
     d, h, w = desc_j.shape
     if desc_i.shape[0] != d:
         raise MatchError(f"descriptors: {desc_i.shape[0]} and {d} channels; pass descriptors of one head")
     xy_i = xy_i.long()
     q = desc_i[:, xy_i[:, 1], xy_i[:, 0]].T.contiguous()
     flat_j = desc_j.reshape(d, -1)
-    centre, score = _search(q, desc_j, coarse, max(radius, coarse))
+    pi, pj = pooled if pooled is not None else (None, None)
+    centre, score = _search(q, desc_j, coarse, max(radius, coarse), pj)
     xy_j = _soft_refine(lambda idx: (q[:, None, :] * flat_j.T[idx]).sum(-1) / temperature, centre, h, w, radius)
     back_q = desc_j[:, centre[:, 1], centre[:, 0]].T.contiguous()
-    back_xy, _ = _search(back_q, desc_i, coarse, max(radius, coarse))
+    back_xy, _ = _search(back_q, desc_i, coarse, max(radius, coarse), pi)
     cycle = (back_xy.float() - xy_i.float()).norm(dim=-1)
     visible = (cycle <= cycle_px) & (score >= min_score)
     return PairMatches(xy_i.float(), xy_j, score, cycle, visible)

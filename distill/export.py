@@ -405,7 +405,7 @@ def write_colmap(folder, cameras: Camera, names: Sequence[str] | None = None, po
         rec.add_point3D(p, track, c)
     rec.update_point_3d_errors()
     d.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=".colmap.", dir=d))
+    tmp = Path(tempfile.mkdtemp(prefix=fsio.tmp_prefix(d / "colmap"), dir=d))  # swept if a run is killed here
     try:
         rec.write_text(str(tmp))
         rec.write_binary(str(tmp))

@@ -93,7 +93,9 @@ class VGGT(nn.Module):
         for name, write in (("model.safetensors", lambda f: save_file(tensors, f)),
                             ("config.json", lambda f: Path(f).write_text(json.dumps(self.config.to_dict(),
                                                                                      indent=2)))):
-            fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{name}.")
+            # named as distill.fsio names temporaries (".NAME.distill-tmp-PID-TOKEN"): a killed run's leftover is
+            # recognised and swept by `distill train`, and nothing else is
+            fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{name}.distill-tmp-{os.getpid()}-")
             os.close(fd)
             try:
                 write(tmp)

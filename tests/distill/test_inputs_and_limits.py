@@ -284,23 +284,6 @@ def test_reconstruct_matches_the_photos_folder_to_the_camera_file(tmp_path, caps
 
 
 # ------------------------------------------------------------------------------------------ 9, 12: full disks
-@pytest.fixture
-def tmpfs(tmp_path):
-    """mount(name, size): a real tmpfs of `size` at tmp_path / name (needs root; skipped otherwise)."""
-    mounted = []
-
-    def mount(name, size):
-        d = tmp_path / name
-        d.mkdir()
-        cmd = ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(d)]
-        if os.geteuid() != 0 or subprocess.run(cmd, capture_output=True).returncode != 0:
-            pytest.skip("needs permission to mount a file system (root)")
-        mounted.append(d)
-        return d
-
-    yield mount
-    for d in reversed(mounted):
-        subprocess.run(["umount", "-l", str(d)], capture_output=True)
 
 
 def _train_config(tmp_path: Path, scene: Path) -> Path:
@@ -325,7 +308,7 @@ def test_training_onto_a_full_disk_is_one_line_and_keeps_the_last_checkpoint(tmp
     """A 50 MB disk holds the step-3 checkpoint (33 MB) but not a second one beside it."""
     from distill.train import load_checkpoint
 
-    disk = tmpfs("disk", "50m")
+    disk = tmpfs("disk", "size=50m")
     rc = main(["train", str(_train_config(tmp_path, scene)), f"out={disk / 'run'}", "steps=6", "--no-progress"])
     _one_line(capsys, rc, str(disk / "run" / "checkpoint.pt"), "disk is full", "free space")
     assert load_checkpoint(disk / "run" / "checkpoint.pt")["step"] == 3
@@ -339,7 +322,7 @@ def test_a_checkpoint_the_disk_fills_during_is_one_line(tmp_path, tmpfs, monkeyp
     from distill.diskspace import DiskFullError
     from distill.train import load_checkpoint, save_checkpoint
 
-    disk = tmpfs("disk", "6m")
+    disk = tmpfs("disk", "size=6m")
     save_checkpoint(disk / "checkpoint.pt", {"step": 1, "model": {"w": torch.zeros(1 << 20)}})   # 4 MB
     _full_disk(monkeypatch, 1 << 40)  # the check before the write sees room enough
     with pytest.raises(DiskFullError, match=r"checkpoint.pt: the disk is full.*the previous checkpoint is intact"):
@@ -360,7 +343,7 @@ def test_a_checkpoint_that_cannot_fit_is_refused_before_it_is_written(tmp_path, 
 
 
 def test_demo_on_a_disk_too_small_is_refused_before_the_compute(tmp_path, tmpfs, capsys):
-    disk = tmpfs("disk", "3m")  # a quick demo writes about 10 MB
+    disk = tmpfs("disk", "size=3m")  # a quick demo writes about 10 MB
     t0 = time.perf_counter()
     rc = main(["demo", "--quick", "--geometry", "oracle", "--out", str(disk / "demo")])
     out = capsys.readouterr()
