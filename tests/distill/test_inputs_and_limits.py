@@ -15,17 +15,10 @@ from PIL import Image
 
 from distill.cli import main
 from renderers import Camera
+from test_faults import _one_line  # noqa: E402 - the one-line refusal check, shared
 
 ROOT = Path(__file__).resolve().parents[2]
 WEIGHTS = ROOT / "distill" / "assets" / "weights" / "tiny_nvs"
-
-
-def _one_line(capsys, rc, *needles) -> str:
-    err = capsys.readouterr().err.strip()
-    assert rc == 2 and len(err.splitlines()) == 1 and "Traceback" not in err, (rc, err)
-    for n in needles:
-        assert n.lower() in err.lower(), (n, err)
-    return err
 
 
 def _photos(folder: Path, names=("0.png", "1.png"), size=(64, 48)) -> Path:
