@@ -765,6 +765,10 @@ def solve_geometry(model, matcher, src, *, K=None, settings: SolverSettings | No
     sol = solve_cameras(desc, src.depth, Kin, src.cameras.cam_from_world, float(matcher.temperature.detach()),
                         settings)
     sol.stages.insert(1, Stage("descriptors", t_desc, 0))
+    flat = [v for v in range(S) if float(images[v].std()) < 0.01]
+    if flat:  # all-black (or uniform) frames: the descriptors still match (by position), but say nothing of the scene
+        sol.warnings.append(f"frame(s) {', '.join(map(str, flat))} carry no texture (pixel spread under 1 %): the "
+                            "matches and so the solved cameras there mean nothing")
     cams = Camera(sol.K, sol.cam_from_world, src.cameras.width, src.cameras.height)
     out = GeometrySource(src.images, cams, src.depth, src.confidence, unproject(src.depth, cams),
                          torch.eye(4), src.kind)

@@ -73,3 +73,24 @@ def test_bench_solver_prints_each_stage_and_the_cameras(dataset, capsys):
     for row in ("| descriptors |", "| match |", "| pnp |", "| solver (match .. ba) |", "| head |", "| solved |"):
         assert row in out, out
     assert "torch thread(s)" in out
+
+
+def test_solve_geometry_on_black_frames_warns_and_never_gives_nan_cameras():
+    from model.nvs import VGGTNVS
+
+    from distill import pipeline as pl
+    from distill.camera_solver import solve_geometry, trust_warnings
+    from distill.correspondence import find_matcher
+    from distill.geometry import GeometrySource
+    from distill.weights import from_pretrained, shipped_weights
+
+    weights = shipped_weights()[0]
+    model = from_pretrained(VGGTNVS, weights)
+    images = torch.zeros(3, 3, 56, 56)
+    src = GeometrySource.from_vggt(pl.predict(model, images), images)
+    out, sol = solve_geometry(model, find_matcher(model, weights), src)
+    assert torch.isfinite(out.cameras.cam_from_world).all() and torch.isfinite(out.cameras.K).all()
+    assert any("carry no texture" in w for w in trust_warnings(sol))
+    one, sol1 = solve_geometry(model, find_matcher(model, weights), GeometrySource.from_vggt(
+        pl.predict(model, images[:1]), images[:1]))
+    assert sol1.source == ["reference"] and "one view" in sol1.warnings[0]
