@@ -10,7 +10,6 @@ ships (match_head.safetensors + .json, float16) and log.jsonl (one line per `log
 from __future__ import annotations
 
 import json
-import math
 import random
 import sys
 import time
@@ -22,6 +21,10 @@ import torch
 from .correspondence import evaluate_matches, exact_matches, match_loss, save_matcher
 from .errors import DistillError
 from .fsio import MARKER, atomic_text, atomic_write, check_output, is_ours, not_ours, output_lock
+from .train import lr_factor
+
+
+WARMUP_STEPS, MIN_LR_RATIO = 100, 0.05  # the learning rate: distill.train's warmup and cosine, to 5 % of lr
 
 
 @dataclass
@@ -42,13 +45,6 @@ class MatchTrainSettings:
     eval_data: str = ""                             # a held-out split scored every save (first eval_scenes)
     eval_scenes: int = 2
     max_scenes: int = 0                             # per data folder; 0 = all
-
-
-def _lr(step: int, total: int, base: float, warmup: int = 100) -> float:
-    if step < warmup:
-        return base * (step + 1) / warmup
-    p = (step - warmup) / max(1, total - warmup)
-    return base * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(1.0, p))))
 
 
 def train_matcher(st: MatchTrainSettings, resume: bool = False, progress: bool = True) -> Path:
@@ -135,7 +131,7 @@ def _loop(st, model, head, opt, rng, step, scenes, out: Path, ck: Path, progress
         if not losses:
             continue
         for gr in opt.param_groups:
-            gr["lr"] = _lr(step, st.steps, st.lr)
+            gr["lr"] = st.lr * lr_factor(step, st.steps, WARMUP_STEPS, MIN_LR_RATIO)
         loss = torch.stack(losses).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
