@@ -3,8 +3,9 @@
 Stages (each timed; `SolvedCameras.stages` holds what each cost and how many views it posed):
 
 1. **head**: the camera head's poses and intrinsics (or the intrinsics given), the initialisation and the fallback.
-2. **match**: the match head's descriptors matched between every pair of views (distill.correspondence.match_pair,
-   grid queries where the predicted depth is valid, kept where the cycle check passes).
+2. **match**: the match head's descriptors matched between every pair of views
+   (distill.correspondence.match_views_batched, coarse to fine; grid queries where the predicted depth is valid,
+   kept where the cycle check passes).
 3. **pnp**: each view posed by PnP-RANSAC (COLMAP's P3P LO-RANSAC and refinement, pycolmap) against the 3D points
    that the already posed views' predicted depth lifts (view 0 first, then the view with the most matches to the
    posed ones); a view with too few inliers keeps the head's pose (named in `fallback`).
@@ -27,7 +28,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .correspondence import PairMatches, match_near, match_pair, pixel_grid
+from .correspondence import PairMatches, match_near, match_pair, match_views_batched, pixel_grid
 from .errors import DistillError
 
 F64 = torch.float64
@@ -42,7 +43,12 @@ class SolverSettings:
     grid_step: int = 0          # query pixels every `grid_step` px of each view (where the depth is valid);
     #                             0: about `queries` a view (every 4 px at 126², 6 at 168², 16 at 518 x 392)
     queries: int = 1000
-    coarse: int = 2             # the matcher's exhaustive search on descriptors pooled by this, then full-res
+    # the matcher's exhaustive search runs on descriptors pooled by `coarse`, then over the full-resolution pixels
+    # of the winning cell and `margin` around it. Measured on 36 validation scenes (data/val_* and data/tune_*):
+    # AUC@30 32.2 at (4, 1) against 32.5 at (2, 1), 31.0 at (4, 2) and 31.7 at (3, 1), all within the scene-to-scene
+    # spread, for a match stage of 0.75 s against 2.4 s (8 views of 126², one thread)
+    coarse: int = 4
+    margin: int = 1
     both_ways: bool = True      # match every ordered pair (queries in both views); False: pairs i < j only
     #                             (measured on 12 validation scenes: AUC@30 29.5 / 38.6 / 22.0 against 28.7 / 33.6 /
     #                             16.2 one way, for 1.5x the time)
@@ -78,6 +84,8 @@ class SolverSettings:
         if self.grid_step < 0 or self.queries < 16 or self.min_inliers < 4 or self.ransac_px <= 0 or self.max_error_px <= 0:
             raise SolverError("solver settings: grid_step >= 0, queries >= 16, min_inliers >= 4, ransac_px and "
                               "max_error_px > 0")
+        if self.coarse < 1 or self.margin < 0:
+            raise SolverError(f"solver settings: coarse >= 1 and margin >= 0 (got {self.coarse}, {self.margin})")
 
     def step_for(self, h: int, w: int) -> int:
         """The query grid's step for images of h x w."""
@@ -163,20 +171,18 @@ def _project(X: Tensor, K: Tensor, E: Tensor) -> tuple[Tensor, Tensor]:
 
 def match_views(descriptors: Tensor, depth: Tensor, temperature: float, st: SolverSettings) -> dict:
     """Matches of every pair i < j (every ordered pair with `both_ways`): {(i, j): PairMatches} for grid queries of
-    view i where its depth is valid."""
+    view i where its depth is valid (correspondence.match_views_batched; match_pair's exhaustive search when
+    `coarse` is 1)."""
     S, _, h, w = descriptors.shape
     grid = pixel_grid(h, w, st.step_for(h, w))
     u, v = grid[:, 0].long(), grid[:, 1].long()
-    from .correspondence import _pooled
-    pooled = [_pooled(descriptors[k], st.coarse) for k in range(S)]      # once a view, not once a pair
-    out = {}
-    for i in range(S):
-        q = grid[depth[i, v, u] > 0]
-        for j in range(S):
-            if i != j and (st.both_ways or i < j):
-                out[(i, j)] = match_pair(descriptors[i], descriptors[j], q, temperature, cycle_px=st.cycle_px,
-                                         min_score=st.min_score, coarse=st.coarse, pooled=(pooled[i], pooled[j]))
-    return out
+    queries = [grid[depth[i, v, u] > 0] for i in range(S)]
+    pairs = [(i, j) for i in range(S) for j in range(S) if i != j and (st.both_ways or i < j)]
+    if st.coarse == 1:
+        return {(i, j): match_pair(descriptors[i], descriptors[j], queries[i], temperature, cycle_px=st.cycle_px,
+                                   min_score=st.min_score) for i, j in pairs}
+    return match_views_batched(descriptors, queries, pairs, temperature, cycle_px=st.cycle_px,
+                               min_score=st.min_score, coarse=st.coarse, margin=st.margin)
 
 
 def guided_matches(descriptors: Tensor, depth: Tensor, K: Tensor, E: Tensor, temperature: float, window: int,

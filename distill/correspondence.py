@@ -208,6 +208,117 @@ def match_pair(desc_i: Tensor, desc_j: Tensor, xy_i: Tensor, temperature: float,
     return PairMatches(xy_i.float(), xy_j, score, cycle, visible)
 
 
+def _cell_offsets(coarse: int, margin: int, device) -> Tensor:
+    """Full-resolution offsets from a pooled cell's first pixel that cover the cell and `margin` pixels around it:
+    [(coarse + 2 margin)^2, 2] (x, y). The margin catches a best pixel near the cell's border whose neighbour across
+    it scores higher."""
+    r = torch.arange(-margin, coarse + margin, device=device)
+    oy, ox = torch.meshgrid(r, r, indexing="ij")
+    return torch.stack([ox, oy], -1).reshape(-1, 2)
+
+
+def _argmax_last(x: Tensor, block: int = 32) -> Tensor:
+    """x.argmax(-1) in two levels: the best block of `block` entries by their maxima, then the best entry inside it
+    (the first maximum, as argmax gives). On the CPU torch's amax is vectorised and argmax is not: 2-3x faster
+    over a thousand entries."""
+    *lead, n = x.shape
+    if n <= 2 * block:
+        return x.argmax(-1)
+    pad = (-n) % block
+    if pad:
+        x = F.pad(x, (0, pad), value=float("-inf"))
+    blocks = x.reshape(-1, (n + pad) // block, block)
+    top = blocks.amax(-1).argmax(-1)
+    inner = blocks[torch.arange(blocks.shape[0], device=x.device), top].argmax(-1)
+    return (top * block + inner).view(*lead)
+
+
+def _cell_blocks(desc: Tensor, coarse: int, margin: int) -> Tensor:
+    """Every pooled cell's full-resolution pixels with `margin` pixels around, as one contiguous block a cell:
+    desc [S, D, H, W] -> [S * P, D, K] with P = ceil(H / coarse) * ceil(W / coarse) cells, K = (coarse + 2 margin)^2
+    in _cell_offsets' order (D before K: a query's product with a block is then one row times a matrix, which
+    torch.bmm runs 3x faster than a matrix times a column); pixels outside the image repeat the nearest edge
+    pixel (as clamping does)."""
+    S, d, h, w = desc.shape
+    ph, pw = -(-h // coarse), -(-w // coarse)
+    padded = F.pad(desc, (margin, pw * coarse + margin - w, margin, ph * coarse + margin - h), mode="replicate")
+    k = coarse + 2 * margin
+    cols = F.unfold(padded, k, stride=coarse)                                 # [S, D * K, P]
+    return cols.view(S, d, k * k, ph * pw).permute(0, 3, 1, 2).reshape(S * ph * pw, d, k * k).contiguous()
+
+
+def _search_maps(q: Tensor, pooled: Tensor, blocks: Tensor, maps: Tensor, h: int, w: int, coarse: int,
+                 margin: int, budget: int = 1 << 18) -> tuple[Tensor, Tensor]:
+    """Best pixel of each map in `maps` [M] for every query q [N, D]: exhaustive over the maps pooled by `coarse`
+    (pooled [S, D, P]), then over the full-resolution pixels of the winning cell and `margin` pixels around it
+    (blocks [S * P, D, K] from _cell_blocks). Work goes in chunks of about `budget` similarities, which stay in
+    the cache. Returns (xy [N, M, 2] long, similarity [N, M])."""
+    n, m, d = q.shape[0], len(maps), q.shape[1]
+    p, k = pooled.shape[-1], blocks.shape[2]
+    pw = -(-w // coarse)
+    target = pooled[maps].permute(1, 0, 2).reshape(d, m * p)
+    step = max(1, budget // (m * p))
+    cell = torch.cat([_argmax_last((q[s:s + step] @ target).view(-1, m, p)) for s in range(0, n, step)]
+                     ) if n else torch.zeros(0, m, dtype=torch.long)     # [N, M]
+    rows = ((maps * p)[None, :] + cell).reshape(-1)                       # block index of each (query, map)
+    qm = q.repeat_interleave(m, dim=0)[:, None, :]                        # [N * M, 1, D]
+    step = max(1, budget // k)
+    sims = [torch.bmm(qm[s:s + step], blocks.index_select(0, rows[s:s + step]))[:, 0]
+            for s in range(0, n * m, step)]
+    v, best = (torch.cat(sims) if sims else torch.zeros(0, k)).max(-1)
+    off = _cell_offsets(coarse, margin, q.device)[best]                   # [N * M, 2]
+    cell = cell.reshape(-1)
+    xy = torch.stack([((cell % pw) * coarse + off[:, 0]).clamp(0, w - 1),
+                      ((cell // pw) * coarse + off[:, 1]).clamp(0, h - 1)], -1)
+    return xy.view(n, m, 2), v.view(n, m)
+
+
+@torch.no_grad()
+def match_views_batched(descriptors: Tensor, queries: list[Tensor], pairs: list[tuple[int, int]],
+                        temperature: float, *, radius: int = 2, cycle_px: float = 2.0, min_score: float = 0.5,
+                        coarse: int = 4, margin: int = 1) -> dict[tuple[int, int], PairMatches]:
+    """match_pair's matching for many pairs of S views at once: descriptors [S, D, H, W] (unit length), `queries`
+    [N_i, 2] integer pixels of each view, `pairs` the ordered pairs (i, j) to match i's queries into. The search is
+    coarse to fine: every query against the `coarse`-pooled maps of all its target views in one product, then the
+    full-resolution pixels of the winning cell and a one-pixel margin, the soft-argmax, and the cycle check (every
+    match's pixel searched back in i, batched over the views that match into i). `coarse` >= 2."""
+    if coarse < 2:
+        raise MatchError(f"match_views_batched: coarse must be >= 2 (got {coarse}); match_pair searches exhaustively")
+    S, d, h, w = descriptors.shape
+    desc = descriptors.float()
+    pooled = F.normalize(F.avg_pool2d(desc, coarse, coarse, ceil_mode=True), dim=1, eps=1e-6).flatten(2)  # [S, D, P]
+    flat = desc.permute(0, 2, 3, 1).reshape(S * h * w, d).contiguous()                                 # [S*HW, D]
+    blocks = _cell_blocks(desc, coarse, margin)                                                                # [S*P, D, K]
+    targets: dict[int, list[int]] = {}
+    for i, j in pairs:
+        targets.setdefault(i, []).append(j)
+    fwd = {}
+    for i, js in targets.items():
+        xy_i = queries[i].long()
+        q = desc[i][:, xy_i[:, 1], xy_i[:, 0]].T.contiguous()
+        maps = torch.tensor(js)
+        centre, score = _search_maps(q, pooled, blocks, maps, h, w, coarse, margin)    # [N, M, 2], [N, M]
+        for k, j in enumerate(js):
+            c = centre[:, k]
+            fl = flat[j * h * w:(j + 1) * h * w]
+            xy_j = _soft_refine(lambda idx: (fl[idx] * q[:, None, :]).sum(-1) / temperature, c, h, w, radius)
+            fwd[(i, j)] = (xy_i, c, score[:, k], xy_j)
+    # the cycle check: every match's pixel in j searched back in i, one product per view i
+    out = {}
+    for i in {p[0] for p in pairs}:
+        keys = [p for p in pairs if p[0] == i]
+        back_q = torch.cat([flat[j * h * w + fwd[(i, j)][1][:, 1] * w + fwd[(i, j)][1][:, 0]] for _, j in keys])
+        back, _ = _search_maps(back_q, pooled, blocks, torch.tensor([i]), h, w, coarse, margin)
+        start = 0
+        for key in keys:
+            xy_i, c, score, xy_j = fwd[key]
+            n = len(xy_i)
+            cycle = (back[start:start + n, 0].float() - xy_i.float()).norm(dim=-1)
+            start += n
+            out[key] = PairMatches(xy_i.float(), xy_j, score, cycle, (cycle <= cycle_px) & (score >= min_score))
+    return out
+
+
 @torch.no_grad()
 def match_near(desc_i: Tensor, desc_j: Tensor, xy_i: Tensor, predicted: Tensor, temperature: float, *,
                window: int = 6, radius: int = 2, min_score: float = 0.5) -> PairMatches:

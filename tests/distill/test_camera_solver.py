@@ -200,3 +200,73 @@ def test_trust_warnings_name_fallbacks_and_a_disagreeing_head():
                         0.5)
     sol.head_disagreement_deg, sol.head_translation_disagreement_deg = 2.0, 5.0
     assert trust_warnings(sol) == []
+
+
+def _reference_search(q, desc, coarse, margin):
+    """The batched matcher's search written plainly, one query at a time: the best pooled cell, then the best
+    full-resolution pixel of that cell and `margin` pixels around it (clamped to the image)."""
+    d, h, w = desc.shape
+    pooled = torch.nn.functional.normalize(torch.nn.functional.avg_pool2d(desc[None], coarse, coarse,
+                                                                          ceil_mode=True)[0], dim=0, eps=1e-6)
+    pw = pooled.shape[-1]
+    out = []
+    for x in q:
+        cell = int((x @ pooled.reshape(d, -1)).argmax())
+        cx, cy = (cell % pw) * coarse, (cell // pw) * coarse
+        best, arg = -9.0, None
+        for dy in range(-margin, coarse + margin):
+            for dx in range(-margin, coarse + margin):
+                u, v = min(max(cx + dx, 0), w - 1), min(max(cy + dy, 0), h - 1)
+                s = float(x @ desc[:, v, u])
+                if s > best:
+                    best, arg = s, (u, v)
+        out.append(arg)
+    return torch.tensor(out)
+
+
+@pytest.mark.parametrize("coarse,margin,size", [(4, 1, (30, 37)), (2, 1, (28, 28)), (3, 2, (25, 31))])
+def test_batched_matcher_agrees_with_a_plain_search_and_match_pair(coarse, margin, size):
+    from distill.correspondence import match_views_batched
+
+    g = torch.Generator().manual_seed(coarse * 10 + margin)
+    h, w = size
+    desc = torch.nn.functional.normalize(torch.randn(3, 8, h, w, generator=g), dim=1)
+    desc = torch.nn.functional.normalize(torch.nn.functional.avg_pool2d(desc, 3, 1, 1), dim=1)
+    queries = [pixel_grid(h, w, 3) for _ in range(3)]
+    pairs = [(0, 1), (0, 2), (2, 1), (1, 0)]
+    got = match_views_batched(desc, queries, pairs, 0.05, coarse=coarse, margin=margin)
+    for i, j in pairs:
+        xy = queries[i].long()
+        q = desc[i][:, xy[:, 1], xy[:, 0]].T
+        ref = _reference_search(q, desc[j], coarse, margin)
+        m = got[(i, j)]
+        # the sub-pixel match lies within the soft-argmax window of the plain search's best pixel
+        assert float((m.xy_j - ref.float()).abs().amax()) <= 2.0 + 1e-6
+        ref_back = _reference_search(desc[j][:, ref[:, 1], ref[:, 0]].T, desc[i], coarse, margin)
+        assert torch.allclose(m.cycle, (ref_back.float() - xy.float()).norm(dim=-1), atol=1e-5)
+        assert torch.allclose(m.score, (q * desc[j][:, ref[:, 1], ref[:, 0]].T).sum(-1), atol=1e-5)
+    # a known shift comes back to sub-pixel, as match_pair's exhaustive search finds it, where the pooled search
+    # finds the right cell (on random descriptors pooling loses more than on learned ones: most of the queries)
+    d = torch.nn.functional.normalize(torch.randn(16, h, w, generator=g), dim=0)
+    d = torch.nn.functional.normalize(torch.nn.functional.avg_pool2d(d[None], 3, 1, 1)[0], dim=0)
+    shifted = torch.roll(d, shifts=(2, 3), dims=(1, 2))
+    q = pixel_grid(h, w, 4)
+    q = q[(q[:, 0] > 4) & (q[:, 0] < w - 8) & (q[:, 1] > 4) & (q[:, 1] < h - 6)]
+    both = match_views_batched(torch.stack([d, shifted]), [q, q], [(0, 1)], 0.05, coarse=coarse, margin=margin)
+    one = match_pair(d, shifted, q, temperature=0.05)
+    truth = q + torch.tensor([3.0, 2.0])
+    assert float((one.xy_j - truth).norm(dim=-1).max()) < 0.5
+    ok = (both[(0, 1)].xy_j - truth).norm(dim=-1) < 0.5
+    assert float(ok.float().mean()) >= 0.6, float(ok.float().mean())   # 0.77-1.0 at these seeds
+    assert torch.allclose(both[(0, 1)].xy_j[ok], one.xy_j[ok], atol=1e-5)
+
+
+def test_two_level_argmax_is_argmax_with_its_ties_and_padding():
+    from distill.correspondence import _argmax_last
+
+    g = torch.Generator().manual_seed(3)
+    for n in (10, 64, 65, 1000, 1024, 3969):
+        x = torch.randn(5, 3, n, generator=g)
+        x[0, 0] = 1.0                                   # all tied: the first
+        x[1, 1, n // 2:] = 50.0                         # a tie across blocks: the first of them
+        assert torch.equal(_argmax_last(x), x.argmax(-1)), n
