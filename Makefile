@@ -1,18 +1,21 @@
 # The two set-up commands (see README): `make demo` and `make test`.
-.PHONY: setup demo test test-fast bench weights weights-smoke
+.PHONY: setup setup-test demo test test-fast bench weights weights-smoke
 
 setup:
 	@bash scripts/setup.sh
+
+setup-test:
+	@bash scripts/setup.sh --test
 
 demo: setup
 	.venv/bin/distill demo --overwrite
 
 # Every test, on two processes (pytest-xdist; a module's tests stay on one, so module fixtures are built once),
 # then the 15 slowest. test-fast: the inner loop, without the tests of tests/slow_tests.txt.
-test: setup
+test: setup-test
 	.venv/bin/python -m pytest -q -n 2 --dist loadscope --durations=15
 
-test-fast: setup
+test-fast: setup-test
 	.venv/bin/python -m pytest -q -n 2 --dist loadscope --durations=15 -m "not slow"
 
 bench: setup

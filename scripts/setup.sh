@@ -1,10 +1,14 @@
 #!/usr/bin/env bash
 # Install what is missing: Debian packages (headless EGL on Mesa, LLVM 19 for Mitsuba's llvm_ad_rgb),
 # the virtual environment .venv and the pinned Python dependencies. Quick when nothing is missing.
+# `--test` adds what only the tests need: Debian's chromium (the demo page's 3D view checked in a headless browser).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-DEB_PACKAGES="libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 libgl1 libllvm19 chromium"
+DEB_PACKAGES="libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 libgl1 libllvm19"
+if [ "${1:-}" = "--test" ]; then
+  DEB_PACKAGES="$DEB_PACKAGES chromium"
+fi
 PYTHON=${PYTHON:-python3}
 
 missing=()
@@ -31,6 +35,8 @@ if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ]; then
 fi
 [ -x .venv/bin/python ] || { echo "setup: creating .venv"; "$PYTHON" -m venv .venv; }
 echo "setup: installing pinned Python dependencies (constraints.txt)"
-.venv/bin/pip install -q -c constraints.txt torch==2.13.0 2>&1 | { grep -v "^WARNING: Location" || true; }
-.venv/bin/pip install -q -c constraints.txt -e ".[dev]" 2>&1 | { grep -v "^WARNING: Location" || true; }
+# --no-compile: Python compiles what it imports on first use; compiling every installed file up front (torch's
+# thousands) doubled the set-up (1 min 45 s against 53 s here)
+.venv/bin/pip install -q --no-compile -c constraints.txt torch==2.13.0 2>&1 | { grep -v "^WARNING: Location" || true; }
+.venv/bin/pip install -q --no-compile -c constraints.txt -e ".[dev]" 2>&1 | { grep -v "^WARNING: Location" || true; }
 echo "$want" > "$stamp"
