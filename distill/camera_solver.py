@@ -9,10 +9,12 @@ Stages (each timed; `SolvedCameras.stages` holds what each cost and how many vie
 3. **pnp**: each view posed by PnP-RANSAC (COLMAP's P3P LO-RANSAC and refinement, pycolmap) against the 3D points
    that the already posed views' predicted depth lifts (view 0 first, then the view with the most matches to the
    posed ones); a view with too few inliers keeps the head's pose (named in `fallback`).
-4. **ba**: bundle adjustment (COLMAP's, pycolmap; Cauchy loss) of every pose but the first, every track point and,
-   with `refine_focal`, each view's focal length; observations that reproject worse than `max_error_px` after PnP
-   are left out. The result is brought back to the predicted depth's scale (the median ratio of the predicted to
-   the solved depth of the track points in their query views), so that cameras and depth stay in one frame.
+4. **ba**: bundle adjustment in two steps (`bundle`): first anchored in the predicted depth (each pose, focal
+   length and per-view depth scale; LM here), then COLMAP's (pycolmap; Cauchy loss) of every pose but the first
+   and free track points (the focal lengths as the first found: `points_focal`), started from the first; observations that
+   reproject worse than `max_error_px` after PnP are left out. The result is brought back to the predicted
+   depth's scale (the median ratio of the predicted to the solved depth of the track points in their query
+   views), so that cameras and depth stay in one frame.
 
 World = the first camera, at the scale of the predicted depth (VGGT's). Pixels are OpenCV's (first centre at 0);
 COLMAP's are offset by 0.5 where they cross. Not differentiable: the solved cameras are constants for what follows.
@@ -59,9 +61,23 @@ class SolverSettings:
     bundle_adjust: bool = True  # stage 4
     refine_focal: bool = True   # BA refines each view's focal length (principal point fixed at the centre)
     max_error_px: float = 6.0   # observations reprojecting worse after PnP stay out of BA
-    ba_iterations: int = 30
-    bundle: str = "depth"       # "depth": BA anchored in the predicted depth (poses, focals, depth scales);
-    #                             "points": COLMAP's BA of poses, free track points and focals (pycolmap)
+    ba_iterations: int = 30       # the depth-anchored BA's LM iterations
+    # the points BA keeps the focal lengths the depth-anchored BA found: free points, poses and focals together
+    # have a focal-depth direction that the reprojection barely sees, and Ceres follows it (exact depth and
+    # matches: 0.06 deg after the first BA, 0.6 / 1.9 deg after 10 / 30 iterations with free focals, 0.13 deg with
+    # them fixed). With free focals and 10 iterations the validation scenes scored 44.4 against 41.0, an early stop
+    # on a drift; not taken
+    points_focal: bool = False
+    points_iterations: int = 30   # the points BA's Ceres iterations
+    max_ba_points: int = 3000     # the points BA on at most this many tracks (a seeded subsample; 3000 measured
+    #                               as all of them at 8 views of 126-168 px)
+    # "depth": BA anchored in the predicted depth (poses, focals, depth scales); "points": COLMAP's BA of poses
+    # and free track points (pycolmap; focals with points_focal); "depth+points": the first, then the second from
+    # its cameras. The points free the matches from the predicted depth's shape errors: with the learned matches,
+    # true depth takes AUC@30 from 32 to 69 (and to 91 with the true intrinsics). Measured on 36 validation scenes
+    # (data/val_*, data/tune_*; m30 / m90 / varied; the round-3 match head): depth 33.9 / 29.1 / 37.3,
+    # depth+points 39.7 / 38.6 / 44.7
+    bundle: str = "depth+points"
     depth_weight: float = 20.0  # depth-anchored BA: weight of the log depth ratio against one px of reprojection
     max_observations: int = 8000  # depth-anchored BA on at most this many matches (seeded subsample)
     focal_sigma: float = 0.1      # depth-anchored BA: the focal prior's scale (log f: 0.1 = 10 %) ...
@@ -79,8 +95,8 @@ class SolverSettings:
     render_refine: bool = False
 
     def __post_init__(self) -> None:
-        if self.bundle not in ("depth", "points"):
-            raise SolverError(f"bundle={self.bundle!r}: use 'depth' or 'points'")
+        if self.bundle not in ("depth", "points", "depth+points"):
+            raise SolverError(f"bundle={self.bundle!r}: use 'depth', 'points' or 'depth+points'")
         if self.grid_step < 0 or self.queries < 16 or self.min_inliers < 4 or self.ransac_px <= 0 or self.max_error_px <= 0:
             raise SolverError("solver settings: grid_step >= 0, queries >= 16, min_inliers >= 4, ransac_px and "
                               "max_error_px > 0")
@@ -277,9 +293,9 @@ def _bundle_adjust(K: Tensor, E: Tensor, depth: Tensor, tracks, w: int, h: int, 
     Kn, En = K.double().numpy(), E.double().numpy()
     for v in range(S):
         rec.add_camera_with_trivial_rig(_colmap_camera(Kn[v], w, h, v + 1))
-    obs_per_view: list[list[np.ndarray]] = [[] for _ in range(S)]
-    point_rows = []  # (X, [(view, keypoint index)], anchor view, anchor z)
-    counts = [0] * S
+    # every track at once: its point lifted from the query view's depth, and the views whose match reprojects
+    # within max_error_px (the query view always)
+    Xs, member_rows, pix_rows, anchors, zs = [], [], [], [], []
     for i, q, obs in tracks:
         z = depth[i, q[:, 1].long(), q[:, 0].long()].to(F64)
         X = _lift(q.to(F64), z, K[i].to(F64), E[i].to(F64))
@@ -293,33 +309,44 @@ def _bundle_adjust(K: Tensor, E: Tensor, depth: Tensor, tracks, w: int, h: int, 
             ok = torch.isfinite(err) & (err < st.max_error_px) & (zc > 0)
             members[:, j] = ok
             pix[ok, j] = xy.to(F64)[ok]
-        keep = members.sum(1) >= 2
-        for n in keep.nonzero()[:, 0].tolist():
-            ids = []
-            for v in members[n].nonzero()[:, 0].tolist():
-                obs_per_view[v].append(pix[n, v].numpy())
-                ids.append((v, counts[v]))
-                counts[v] += 1
-            point_rows.append((X[n].numpy(), ids, i, float(z[n])))
-    if not point_rows:
+        Xs.append(X), member_rows.append(members), pix_rows.append(pix)
+        anchors.append(torch.full((len(q),), i)), zs.append(z)
+    if not Xs:
         return K, E, float("nan"), 0, 1.0
+    members, pix = torch.cat(member_rows), torch.cat(pix_rows)
+    keep = members.sum(1) >= 2
+    X_all, members, pix = torch.cat(Xs)[keep], members[keep], pix[keep]
+    anchor, z_all = torch.cat(anchors)[keep], torch.cat(zs)[keep]
+    if not len(X_all):
+        return K, E, float("nan"), 0, 1.0
+    if len(X_all) > st.max_ba_points:                                                  # a seeded subsample
+        g = torch.Generator().manual_seed(st.seed)
+        pick = torch.randperm(len(X_all), generator=g)[:st.max_ba_points].sort().values
+        X_all, members, pix, anchor, z_all = X_all[pick], members[pick], pix[pick], anchor[pick], z_all[pick]
+    # each view's keypoints are its observations in point order; a point's keypoint index in view v counts the
+    # points before it that v observes
+    kp_index = members.long().cumsum(0) - 1                                           # [P, S]
     for v in range(S):
-        kp = np.asarray(obs_per_view[v], dtype=np.float64).reshape(-1, 2) + 0.5
+        kp = pix[members[:, v], v].numpy().reshape(-1, 2) + 0.5
         rec.add_image_with_trivial_frame(pycolmap.Image(name=f"{v}", keypoints=kp, camera_id=v + 1, image_id=v + 1),
                                          pycolmap.Rigid3d(En[v]))
-    for X, ids, _, _ in point_rows:
-        track = pycolmap.Track()
-        for v, k in ids:
-            track.add_element(v + 1, k)
-        rec.add_point3D(X, track, np.zeros(3, np.uint8))
+    X_np, mem_np, idx_np = X_all.numpy(), members.numpy(), kp_index.numpy()
+    views = np.arange(1, S + 1)
+    colour = np.zeros(3, np.uint8)
+    point_ids = []
+    for n in range(len(X_np)):
+        m = mem_np[n]
+        track = pycolmap.Track([pycolmap.TrackElement(int(v), int(k)) for v, k in zip(views[m], idx_np[n, m])])
+        point_ids.append(rec.add_point3D(X_np[n], track, colour))
     opt = pycolmap.BundleAdjustmentOptions()
-    opt.refine_focal_length = st.refine_focal
+    focal = st.refine_focal and st.points_focal
+    opt.refine_focal_length = focal
     opt.refine_principal_point = False
     opt.refine_extra_params = False
     opt.print_summary = False
     opt.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
     opt.ceres.loss_function_scale = 1.0
-    opt.ceres.solver_options.max_num_iterations = st.ba_iterations
+    opt.ceres.solver_options.max_num_iterations = st.points_iterations
     opt.ceres.solver_options.num_threads = 1
     cfg = pycolmap.BundleAdjustmentConfig()
     for v in range(S):
@@ -328,7 +355,7 @@ def _bundle_adjust(K: Tensor, E: Tensor, depth: Tensor, tracks, w: int, h: int, 
     # step finite), is set afterwards from the depth. (COLMAP's TWO_CAMS_FROM_WORLD gauge measured worse here:
     # AUC@30 7.6 against 19.6 on 4 arc scenes, and it lost the focal test.)
     cfg.set_constant_rig_from_world_pose(rec.image(1).frame_id)
-    if not st.refine_focal:
+    if not focal:
         for v in range(S):
             cfg.set_constant_cam_intrinsics(v + 1)
     level = pycolmap.logging.minloglevel
@@ -348,20 +375,16 @@ def _bundle_adjust(K: Tensor, E: Tensor, depth: Tensor, tracks, w: int, h: int, 
         p = rec.camera(v + 1).params
         K2[v, 0, 0], K2[v, 1, 1] = float(p[0]), float(p[1])
     # back to the predicted depth's scale: the solved depth of each point in its query view against the predicted
-    ratios, errs = [], []
-    for (X, ids, i, z), pid in zip(point_rows, sorted(rec.points3D.keys())):
-        P = rec.points3D[pid]
-        Pw = E4[0, :3, :3] @ torch.as_tensor(P.xyz, dtype=F64) + E4[0, :3, 3]      # into the first camera's frame
-        zc = float((E2[i, :, :3] @ Pw + E2[i, :, 3])[2])
-        if zc > 0:
-            ratios.append(z / zc)
-        errs.append(P.error)
-    s = float(np.median(ratios)) if ratios else 1.0
+    P = torch.as_tensor(np.stack([rec.points3D[pid].xyz for pid in point_ids]), dtype=F64)    # [P, 3] COLMAP world
+    Pw = P @ E4[0, :3, :3].T + E4[0, :3, 3]                                            # into the first camera's frame
+    zc = ((E2[anchor, :, :3] @ Pw[:, :, None])[..., 0] + E2[anchor, :, 3])[:, 2]
+    ratios = (z_all / zc)[zc > 0]
+    s = float(np.median(ratios.numpy())) if len(ratios) else 1.0
     s = s if math.isfinite(s) and s > 0 else 1.0
     E2[:, :, 3] *= s
     rec.update_point_3d_errors()
     err = float(np.median([p.error for p in rec.points3D.values()])) if rec.num_points3D() else float("nan")
-    return K2.float(), E2.float(), err, len(point_rows), s
+    return K2.float(), E2.float(), err, len(point_ids), s
 
 
 def _skew_exp(w: Tensor) -> Tensor:
@@ -649,14 +672,16 @@ def solve_cameras(descriptors: Tensor, depth: Tensor, K: Tensor, head_cam_from_w
             tracks = _tracks(matches, depth.cpu(), S)
             stages.append(Stage(f"guided {window} px", time.perf_counter() - t, 0))
             t = time.perf_counter()
-        if st.bundle == "depth":
+        found: list = []
+        Kb, Eb = K, E
+        if st.bundle in ("depth", "depth+points"):
             obs = _observations(matches, depth)
             refine = torch.tensor([v in posed for v in range(S)])
-            found: list = []
             Kb, Eb, err, n_tracks = (_depth_bundle_adjust(K, E, obs, st, refine, scales=found) if obs else
                                      (K, E, float("nan"), 0))
-        else:
-            Kb, Eb, err, n_tracks, _ = _bundle_adjust(K, E, depth, tracks, w, h, st)
+        if st.bundle in ("points", "depth+points"):
+            Kb, Eb, err, n_tracks, _ = _bundle_adjust(Kb.to(F64), Eb.to(F64), depth, tracks, w, h, st)
+            found = []
         ok = math.isfinite(err) and torch.isfinite(Eb).all() and torch.isfinite(Kb).all() and (Kb[:, 0, 0] > 0).all()
         if ok:
             K, E, reproj = Kb.to(F64), Eb.to(F64), err
