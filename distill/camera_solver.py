@@ -68,7 +68,7 @@ class SolverSettings:
     # them fixed). With free focals and 10 iterations the validation scenes scored 44.4 against 41.0, an early stop
     # on a drift; not taken
     points_focal: bool = False
-    points_iterations: int = 30   # the points BA's Ceres iterations
+    points_iterations: int = 15   # the points BA's Ceres iterations (30: AUC@30 41.0 against 39.6, for 0.2 s more)
     max_ba_points: int = 3000     # the points BA on at most this many tracks (a seeded subsample; 3000 measured
     #                               as all of them at 8 views of 126-168 px)
     # "depth": BA anchored in the predicted depth (poses, focals, depth scales); "points": COLMAP's BA of poses
@@ -83,7 +83,8 @@ class SolverSettings:
     focal_sigma: float = 0.1      # depth-anchored BA: the focal prior's scale (log f: 0.1 = 10 %) ...
     focal_prior_obs: float = 100.0  # ... weighted as this many observations of one px
     ransac_trials: int = 2000   # PnP-RANSAC's most trials (COLMAP's default 10,000 is minutes over 8 views)
-    max_points: int = 2000      # PnP-RANSAC on at most this many 2D-3D correspondences (a seeded subsample)
+    max_points: int = 1500      # PnP-RANSAC on at most this many 2D-3D correspondences (a seeded subsample;
+    #                             2000: AUC@30 39.6 against 39.8 on the validation scenes, 0.25 s more)
     seed: int = 0
     # guided re-matching rounds after PnP, each a window radius in px followed by BA; off: with the learned matches
     # it locks in the PnP poses' errors (AUC@30 18.9 / 25.8 / 11.7 with (6, 3) against 28.7 / 33.6 / 16.2 without,

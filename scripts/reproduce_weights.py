@@ -58,6 +58,11 @@ MATCH2 = ["--data", "data/train_m30", "data/train_m90", "data/train_mvar", "--ou
           "--lr", "0.0006", "--seed", "1", "--eval-data", "data/val_m30", "--eval-scenes", "2"]
 MATCH2_RUNS = [["--init", "runs/match", "--steps", "4500", "--stop-at", "500"], ["--steps", "1800", "--resume"]]
 SMOKE_MATCH2_RUNS = [["--init", "runs/match", "--steps", "3", "--stop-at", "1"], ["--steps", "2", "--resume"]]
+# rounds 3 and 4, each fine-tuned from the one before with a lower rate, run whole (2026-12-20, third session)
+LATER_ROUNDS = [["--out", "runs/match3", "--init", "runs/match2", "--steps", "3500", "--lr", "0.0004", "--seed", "2"],
+                ["--out", "runs/match4", "--init", "runs/match3", "--steps", "3000", "--lr", "0.0003", "--seed", "3"]]
+MATCH_LATER = ["--data", "data/train_m30", "data/train_m90", "data/train_mvar", "--pairs", "4",
+               "--eval-data", "data/val_m30", "--eval-scenes", "2"]
 SMOKE_TRAIN = ["steps=1", "stop_at=0", "checkpoint_every=1", "log_every=1", "threads=1"]
 SMOKE_MATCH = ["--steps", "1", "--save-every", "1", "--log-every", "1", "--eval-scenes", "1", "--queries", "32"]
 
@@ -158,7 +163,13 @@ def reproduce(work: Path, smoke: bool = False) -> Path:
         for extra in (SMOKE_MATCH2_RUNS if smoke else MATCH2_RUNS):
             extra = [str(work / a) if a.startswith("runs/") else a for a in extra]
             _cli(["train-match", *fine, *extra, "--weights", str(weights), *smoke_args, "--no-progress"])
-        for f in sorted((work / "runs" / "match2").glob("match_head.*")):
+        later = [str(work / a) if a.startswith(("data/", "runs/")) else a for a in MATCH_LATER]
+        for extra in LATER_ROUNDS:
+            extra = [str(work / a) if a.startswith("runs/") else a for a in extra]
+            if smoke:
+                extra = extra[:extra.index("--steps")] + extra[extra.index("--steps") + 2:] + SMOKE_MATCH
+            _cli(["train-match", *later, *extra, "--weights", str(weights), "--no-progress"])
+        for f in sorted((work / "runs" / "match4").glob("match_head.*")):
             shutil.copy2(f, weights / f.name)
     return weights
 
