@@ -38,17 +38,28 @@ KNOWN = {
     ("sphere", "prb_projective", "rotation"):
         "a lit sphere turning in place: Mitsuba's interior derivative is biased (prb, with no silhouette term, gives "
         "the same AD, 2x the FD on one axis, at 64 and 256 spp; 13 % at 64 spp is chance, another seed gives 118 %); "
-        "neither the seams (welded: off alike), the shadow term (sppi=0: alike) nor our vertex normals (constant: alike)",
+        "neither the seams (welded: off alike), the shadow term (sppi=0: alike) nor our vertex normals (constant: alike); "
+        "on Mitsuba alone: scripts/mitsuba_repro_lit_gradient.py --case G",
     ("torus", "prb_projective", "translation"):
         "UV seams are boundaries to Mitsuba's C++ shadow-silhouette sampling (prb_projective's indirect term): with "
-        "vertex colours, the seam torus is 38 % off, a welded copy 9.7 %",
+        "vertex colours, the seam torus is 38 % off, a welded copy 9.7 %; on Mitsuba alone: "
+        "scripts/mitsuba_repro_lit_gradient.py --case H",
     ("torus", "prb_projective", "rotation"):
-        "as the torus translation (seam torus 43 %, welded copy 12 %: the rest is the turning-in-place bias)",
+        "as the torus translation (seam torus 43 %, welded copy 12 %: the rest is the turning-in-place bias); on "
+        "Mitsuba alone: scripts/mitsuba_repro_lit_gradient.py --case H",
 }
 _REAL_KNOWN = ("lit welded real mesh: Mitsuba's AD is biased here (seeds agree, FD steps agree), not a variance "
                "(docs/gradients.md; scripts/mitsuba_repro_lit_gradient.py shows it on Mitsuba alone, 15-25 % per axis); "
                "point lights' shadow edges are one missing term (--shadow-edges adds it) but not the larger part")
+_REAL_ROTATION = ("lit welded real mesh turning in place: biased on Mitsuba alone (scripts/mitsuba_repro_lit_gradient.py "
+                  "cases D and E: the bunny 72 % off with the two point lights and 39 % with one light at the camera, "
+                  "where its translation is within noise; prb, which has no boundary term, gives the same AD as "
+                  "prb_projective, so the projective boundary term adds almost nothing while FD differs by 40 %)")
+_REAL_DISPLACEMENT = ("lit welded real mesh displaced along its normals: biased on Mitsuba alone "
+                      "(scripts/mitsuba_repro_lit_gradient.py case F: the bunny 14 % off with one light at the camera)")
 KNOWN.update({(m, i, "translation"): _REAL_KNOWN for m in REAL for i in INTEGRATORS})
+KNOWN.update({(m, i, "rotation"): _REAL_ROTATION for m in REAL for i in INTEGRATORS})
+KNOWN.update({(m, i, "displacement"): _REAL_DISPLACEMENT for m in REAL for i in INTEGRATORS})
 
 
 @dataclass(frozen=True)
