@@ -260,7 +260,7 @@ TABLE_FRAMES = (8, 32, 64, 128)
 BIG_FRAMES = (8, 16, 32)
 DEFAULT_DATA = ("data/eval_noise_arc30", "data/eval_varied")
 TABLE_COLUMNS = ("model", "option", "frames", "size", "seconds", "speedup", "peak_mib", "absrel", "chamfer_rel",
-                 "auc30", "solved_auc30", "solve_seconds")
+                 "auc30", "solved_auc30", "solved_true_auc30", "solve_seconds")
 
 
 def parse_option(name: str, depth: int) -> dict:
@@ -291,8 +291,8 @@ def apply_option(aggregator, settings: dict) -> None:
         setattr(aggregator, key, value)
 
 
-def scene_frames(data: list[str], frames: int) -> tuple:
-    """(images [frames, 3, H, W], scene of each frame): the scenes of the `data` folders in order (all views of
+def scene_frames(data: list[str], frames: int, cameras: bool = False) -> tuple:
+    """(images [frames, 3, H, W], scene of each frame[, true cam_from_world [frames, 3, 4] with `cameras`]): the scenes of the `data` folders in order (all views of
     one scene, then the next), read until `frames` frames, each resized (bilinear, antialiased) to the first
     scene's size when it differs (the errors compare options on the same inputs, so the aspect change is shared);
     DistillError when they hold fewer frames."""
@@ -303,7 +303,7 @@ def scene_frames(data: list[str], frames: int) -> tuple:
 
     from ..data import load_dataset
 
-    images, scene = [], []
+    images, scene, truth = [], [], []
     folders = [d for root in data for d in sorted(Path(root).iterdir()) if (d / "transforms.json").is_file()]
     for i, folder in enumerate(folders):
         if len(scene) >= frames:
@@ -315,10 +315,12 @@ def scene_frames(data: list[str], frames: int) -> tuple:
             x = F.interpolate(x, size=tuple(images[0].shape[-2:]), mode="bilinear", antialias=True,
                               align_corners=False).clamp(0, 1)
         images.append(x)
+        truth.append(ds.cameras.cam_from_world[:take].float())
         scene += [i] * take
     if len(scene) < frames:
         raise DistillError(f"--data {' '.join(data)}: {len(scene)} frames in its scenes, fewer than --frames {frames}")
-    return torch.cat(images).contiguous().float(), torch.tensor(scene)
+    out = torch.cat(images).contiguous().float(), torch.tensor(scene)
+    return (*out, torch.cat(truth)) if cameras else out
 
 
 def _table_worker(spec: dict) -> dict:
@@ -338,8 +340,9 @@ def _table_worker(spec: dict) -> dict:
     model = _model("tiny" if tiny else spec["model"], dev)
     settings = parse_option(spec["option"], model.config.depth)
     apply_option(model.aggregator, settings)
+    true_E = None
     if tiny:
-        images, scene = scene_frames(spec["data"], spec["frames"])
+        images, scene, true_E = scene_frames(spec["data"], spec["frames"], cameras=True)
     else:
         g = torch.Generator().manual_seed(spec["seed"])
         images = torch.rand(spec["frames"], 3, spec["size"], spec["size"], generator=g)
@@ -359,7 +362,7 @@ def _table_worker(spec: dict) -> dict:
             times.append(time.perf_counter() - t0)
     row = dict(seconds=min(times), peak_mib=max(peak, 0) / 2**20, solve_seconds=float("nan"))
     if spec.get("save"):
-        saved = dict(zip(("E", "depth", "points"), result), scene=scene)
+        saved = dict(zip(("E", "depth", "points"), result), scene=scene, true_E=true_E)
         if tiny and spec.get("solve"):
             saved["solved"], row["solve_seconds"] = _solve_scenes(model, images, scene, result, decode_pose,
                                                                    spec["solve_scenes"])
@@ -431,6 +434,9 @@ def _scene_agreement(pred: dict, exact: dict, seed: int) -> dict:
         if i < len(exact.get("solved", [])) and len(v) > 1:
             rot, trans = relative_pose_errors(pred["solved"][i], exact["solved"][i])
             row["solved_auc30"] = pose_metrics(rot, trans, thresholds=(30,))["auc30"]
+            if pred.get("true_E") is not None:  # the solved cameras against the dataset's: what a user gets
+                rot, trans = relative_pose_errors(pred["solved"][i], pred["true_E"][v].double())
+                row["solved_true_auc30"] = pose_metrics(rot, trans, thresholds=(30,))["auc30"]
         scores.append(row)
     keys = dict.fromkeys(k for r in scores for k in r)
     return {k: sum(r[k] for r in scores if k in r) / sum(k in r for r in scores) for k in keys}
@@ -484,7 +490,7 @@ def _fmt(value, spec: str) -> str:
 
 
 TABLE_HEADER = (f"{'model':>8} {'option':>10} {'frames':>6} {'size':>8} {'seconds':>8} {'speedup':>7} "
-                f"{'peak MiB':>9} {'AbsRel':>8} {'Chamfer':>8} {'AUC@30':>6} {'solved':>6} {'solve s':>7}")
+                f"{'peak MiB':>9} {'AbsRel':>8} {'Chamfer':>8} {'AUC@30':>6} {'solved':>6} {'truth':>6} {'solve s':>7}")
 
 
 def _format(r: dict, rows: list[dict]) -> str:
@@ -492,12 +498,13 @@ def _format(r: dict, rows: list[dict]) -> str:
     return (f"{r['model']:>8} {r['option']:>10} {r['frames']:>6} {r['size']:>8} {r['seconds']:>8.3f} "
             f"{r['speedup']:>7.2f} {r['peak_mib']:>9.1f} {_fmt(r.get('absrel'), '8.4f')} "
             f"{_fmt(r.get('chamfer_rel'), '8.4f')} {_fmt(r.get('auc30'), '6.1f')} {_fmt(r.get('solved_auc30'), '6.1f')} "
-            f"{_fmt(r.get('solve_seconds'), '7.1f')}")
+            f"{_fmt(r.get('solved_true_auc30'), '6.1f')} {_fmt(r.get('solve_seconds'), '7.1f')}")
 
 
 def plot_table(rows: list[dict]):
     """Time against accuracy, one curve per option (its points: the frame counts), for depth AbsRel, head camera
-    AUC@30 and solved camera AUC@30 (tiny rows); a fourth panel: seconds against frames of the big model."""
+    AUC@30, solved camera AUC@30 against the exact model's and against the truth (tiny rows); a last panel:
+    seconds against frames of the big model."""
     import matplotlib
     if matplotlib.get_backend().lower() != "agg":
         matplotlib.use("Agg")
@@ -505,11 +512,11 @@ def plot_table(rows: list[dict]):
 
     tiny = [r for r in rows if r["model"] == "tiny"]
     big = [r for r in rows if r["model"] != "tiny"]
-    fig, axes = plt.subplots(1, 4 if big else 3, figsize=(18 if big else 14, 4.2))
+    fig, axes = plt.subplots(1, 5 if big else 4, figsize=(22 if big else 18, 4.2))
     options = list(dict.fromkeys(r["option"] for r in rows))
-    for ax, key, label in zip(axes, ("absrel", "auc30", "solved_auc30"),
+    for ax, key, label in zip(axes, ("absrel", "auc30", "solved_auc30", "solved_true_auc30"),
                               ("depth AbsRel vs exact (lower is better)", "head camera AUC@30 vs exact",
-                               "solved camera AUC@30 vs exact")):
+                               "solved camera AUC@30 vs exact", "solved camera AUC@30 vs truth")):
         for opt in options:
             pts = [(r["seconds"], r.get(key, float("nan")), r["frames"]) for r in tiny if r["option"] == opt]
             if not pts:
@@ -524,7 +531,7 @@ def plot_table(rows: list[dict]):
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
     if big:
-        ax = axes[3]
+        ax = axes[4]
         for opt in options:
             pts = [(r["frames"], r["seconds"]) for r in big if r["option"] == opt]
             if pts:
@@ -553,15 +560,17 @@ def markdown(rows: list[dict], command: str, machine: str, plot: str | None = No
              "scene after another, in one forward; errors against the exact row of the same N, per scene and "
              "averaged (cameras compared within a scene). `solved`: AUC@30 of the solved cameras "
              "(distill.camera_solver: match-head correspondences, PnP, bundle adjustment) against the exact "
-             "model's solved cameras. Big rows: time and peak memory only (random weights). Peak: growth of the "
+             "model's solved cameras; `solved vs truth`: the same cameras against the datasets' (the accuracy a "
+             "user gets, the exact row included). Big rows: time and peak memory only (random weights). Peak: growth of the "
              "resident set over the loaded model, each row in its own process.", "",
              "| model | option | frames | size | seconds | speed-up | peak MiB | AbsRel | Chamfer/ext | AUC@30 | "
-             "solved AUC@30 | solve s |", "|---" * 12 + "|"]
+             "solved AUC@30 | solved vs truth | solve s |", "|---" * 13 + "|"]
     for r in rows:
         lines.append(f"| {r['model']} | {r['option']} | {r['frames']} | {r['size']} | {r['seconds']:.3f} | "
                      f"{r['speedup']:.2f} | {r['peak_mib']:.1f} | {_fmt(r.get('absrel'), '.4f')} | "
                      f"{_fmt(r.get('chamfer_rel'), '.4f')} | {_fmt(r.get('auc30'), '.1f')} | "
-                     f"{_fmt(r.get('solved_auc30'), '.1f')} | {_fmt(r.get('solve_seconds'), '.1f')} |")
+                     f"{_fmt(r.get('solved_auc30'), '.1f')} | {_fmt(r.get('solved_true_auc30'), '.1f')} | "
+                     f"{_fmt(r.get('solve_seconds'), '.1f')} |")
     lines += ["", f"![time against accuracy]({plot})" if plot else "", ""]
     return "\n".join(lines)
 

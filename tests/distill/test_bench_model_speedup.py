@@ -140,11 +140,12 @@ def test_speedup_table_rows_plot_and_page(capsys, tmp_path):
     for n in ("2", "5"):
         e = by[("exact", n)]
         assert float(e["absrel"]) == 0.0 and float(e["auc30"]) == 100.0 and float(e["solved_auc30"]) == 100.0
+        assert 0.0 <= float(e["solved_true_auc30"]) <= 100.0  # the solved cameras against the scenes' own
         assert float(by[("merge0.9", n)]["absrel"]) > 0.0 and float(by[("merge0.9", n)]["chamfer_rel"]) > 0.0
     assert by[("merge0.9", "5")]["size"] == "84x56"  # the first scene's size (W x H)
     assert rows[-1]["absrel"] == "" and float(rows[-1]["speedup"]) > 0
     page = md.read_text()
-    assert "test CPU" in page and "| tiny | merge0.9 | 5 |" in page and "![time against accuracy](t.png)" in page
+    assert "test CPU" in page and "solved vs truth" in page and "| tiny | merge0.9 | 5 |" in page and "![time against accuracy](t.png)" in page
     import argparse
     import shlex
 
