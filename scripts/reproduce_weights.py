@@ -60,7 +60,8 @@ MATCH2_RUNS = [["--init", "runs/match", "--steps", "4500", "--stop-at", "500"], 
 SMOKE_MATCH2_RUNS = [["--init", "runs/match", "--steps", "3", "--stop-at", "1"], ["--steps", "2", "--resume"]]
 # rounds 3 and 4, each fine-tuned from the one before with a lower rate, run whole (2026-12-20, third session)
 LATER_ROUNDS = [["--out", "runs/match3", "--init", "runs/match2", "--steps", "3500", "--lr", "0.0004", "--seed", "2"],
-                ["--out", "runs/match4", "--init", "runs/match3", "--steps", "3000", "--lr", "0.0003", "--seed", "3"]]
+                ["--out", "runs/match4", "--init", "runs/match3", "--steps", "3000", "--lr", "0.0003", "--seed", "3"],
+                ["--out", "runs/match5", "--init", "runs/match4", "--steps", "3500", "--lr", "0.00025", "--seed", "4"]]
 MATCH_LATER = ["--data", "data/train_m30", "data/train_m90", "data/train_mvar", "--pairs", "4",
                "--eval-data", "data/val_m30", "--eval-scenes", "2"]
 SMOKE_TRAIN = ["steps=1", "stop_at=0", "checkpoint_every=1", "log_every=1", "threads=1"]
@@ -169,7 +170,7 @@ def reproduce(work: Path, smoke: bool = False) -> Path:
             if smoke:
                 extra = extra[:extra.index("--steps")] + extra[extra.index("--steps") + 2:] + SMOKE_MATCH
             _cli(["train-match", *later, *extra, "--weights", str(weights), "--no-progress"])
-        for f in sorted((work / "runs" / "match4").glob("match_head.*")):
+        for f in sorted((work / "runs" / LATER_ROUNDS[-1][1].split("/")[-1]).glob("match_head.*")):
             shutil.copy2(f, weights / f.name)
     return weights
 
