@@ -52,6 +52,11 @@ class MitsubaRenderer:
     variant: Mitsuba variant; None picks cuda_ad_rgb when CUDA is available, else llvm_ad_rgb.
     shadow_edges: under the projective integrators, add the gradient of point lights' moving shadow edges, which
     Mitsuba leaves out (renderers._mi_shadow; experimental, off by default; docs/gradients.md).
+    weld_gradient: under the projective integrators, with vertices that require grad, take the geometry gradient
+    from a welded copy of every mesh with UV seams (copies of a position merged, the texture sampled into vertex
+    colours), while the image, its depth / mask / normal and every colour gradient stay the mesh's own: two
+    renders a call. Mitsuba's shadow silhouettes treat seams as boundaries; the copy has none (off by default;
+    docs/gradients.md has what it measures).
 
     Differentiable (rgb only; depth, mask, normal never carry gradients), through dr.wrap, w.r.t. torch
     tensors that require grad: Mesh.texture and Mesh.vertex_colors (prb, unlit, and any other integrator),
@@ -92,7 +97,8 @@ class MitsubaRenderer:
     """
 
     def __init__(self, spp: int = 64, max_depth: int = 6, integrator: str = "auto", seed: int = 0,
-                 threads: int | None = None, variant: str | None = None, shadow_edges: bool = False):
+                 threads: int | None = None, variant: str | None = None, shadow_edges: bool = False,
+                 weld_gradient: bool = False):
         if spp < 1 or max_depth < 1:
             raise RenderInputError(f"MitsubaRenderer: need spp >= 1 and max_depth >= 1, got {spp}, {max_depth}")
         if integrator not in INTEGRATORS:
@@ -100,7 +106,9 @@ class MitsubaRenderer:
         self.spp, self.max_depth, self.integrator, self.seed = int(spp), int(max_depth), integrator, int(seed)
         self.threads, self.variant = threads, variant
         self.shadow_edges = bool(shadow_edges)
+        self.weld_gradient = bool(weld_gradient)
         self._built = None  # the last scene built, kept for the next call (see _scene)
+        self._parts = None  # weld_gradient: (renderer of the image, renderer of the welded copy)
 
     # ----------------------------------------------------------------- planning
     def integrator_for(self, scene: Scene, camera: Camera | None = None) -> str:
@@ -135,6 +143,10 @@ class MitsubaRenderer:
         camera.require_square_pixels("MitsubaRenderer")
         mi, dr = _mi_env.use_variant(self.variant, self.threads)
         name = self.integrator_for(scene, camera)
+        if self.weld_gradient and name in PROJECTIVE:
+            welded = _welded_copy(scene)
+            if welded is not None:
+                return self._render_weld_gradient(scene, welded, camera)
         built = self._scene(mi, scene, name in PROJECTIVE)
         views = self._views(mi, dr, built, scene, camera)
         meshes = [m for m in scene.meshes if m.num_faces]
@@ -152,6 +164,20 @@ class MitsubaRenderer:
         rgb = linear_to_srgb(lin)
         res = RenderResult(rgb, *(torch.stack([getattr(v, k) for v in views]) for k in ("depth", "mask", "normal")))
         return res if camera.batched else res[0]
+
+    def _render_weld_gradient(self, scene: Scene, welded: Scene, camera: Camera) -> RenderResult:
+        """The image (and its colour gradients) of `scene` with its geometry detached, plus the welded copy's
+        geometry gradient: rgb = image + (copy - copy.detach()), equal in value to the image."""
+        if self._parts is None:
+            settings = dict(spp=self.spp, max_depth=self.max_depth, integrator=self.integrator, seed=self.seed,
+                            threads=self.threads, variant=self.variant, shadow_edges=self.shadow_edges)
+            self._parts = (MitsubaRenderer(**settings), MitsubaRenderer(**settings))
+        image, copy = self._parts
+        detached = Scene([_with(m, vertices=m.vertices.detach()) for m in scene.meshes], scene.lights,
+                         scene.background)
+        res = image.render(detached, camera)
+        geo = copy.render(welded, camera).rgb
+        return RenderResult(res.rgb + (geo - geo.detach()), res.depth, res.mask, res.normal)
 
     def _scene(self, mi, scene: Scene, projective: bool):
         """The built Mitsuba scene: the one kept from the last call, its tensors updated in place, when only
@@ -276,3 +302,44 @@ class MitsubaRenderer:
         d = torch.from_numpy(dirs).double()
         flip = ((geo * d).sum(-1) > 0)[:, None]                                 # face the viewer
         return torch.where(flip, -out, out).float()
+
+
+def _with(mesh, **changes):
+    """A copy of renderers.Mesh `mesh` with some of its fields replaced."""
+    from .scene import Mesh
+    fields = dict(vertices=mesh.vertices, faces=mesh.faces, uv=mesh.uv, texture=mesh.texture,
+                  vertex_colors=mesh.vertex_colors, material=mesh.material, name=mesh.name, closed=mesh.closed)
+    return Mesh(**(fields | changes))
+
+
+def _welded_copy(scene: Scene) -> Scene | None:
+    """For MitsubaRenderer(weld_gradient=True): the scene with each mesh whose vertices require grad and share
+    positions (UV seams, poles) welded (renderers.primitives.weld; positions the mean of their copies, so the
+    gradient reaches every copy), its texture sampled at the vertices' uv into vertex colours (the mean of a
+    position's copies; constants); None when no mesh has a seam."""
+    from .primitives import weld, weld_positions
+    from .reference import bilinear_sample
+
+    meshes, changed = [], False
+    for m in scene.meshes:
+        if not (m.num_faces and m.vertices.requires_grad):
+            meshes.append(m)
+            continue
+        index, faces = weld(m.vertices, m.faces)
+        n = int(index.max()) + 1
+        if n == m.vertices.shape[0]:
+            meshes.append(m)
+            continue
+        changed = True
+        with torch.no_grad():
+            if m.texture is not None and m.uv is not None:
+                colour = bilinear_sample(m.texture.float(), m.uv.float())
+            elif m.vertex_colors is not None:
+                colour = m.vertex_colors.float()
+            else:
+                colour = None
+            if colour is not None:
+                colour = weld_positions(colour, index).clamp(0, 1)
+        meshes.append(_with(m, vertices=weld_positions(m.vertices, index), faces=faces, uv=None, texture=None,
+                            vertex_colors=colour))
+    return Scene(meshes, scene.lights, scene.background) if changed else None

@@ -38,23 +38,26 @@ KNOWN = {
     ("sphere", "prb_projective", "rotation"):
         "a lit sphere turning in place: Mitsuba's interior derivative is biased (prb, with no silhouette term, gives "
         "the same AD, 2x the FD on one axis, at 64 and 256 spp; 13 % at 64 spp is chance, another seed gives 118 %); "
-        "neither the seams (welded: off alike), the shadow term (sppi=0: alike) nor our vertex normals (constant: alike); "
-        "on Mitsuba alone: scripts/mitsuba_repro_lit_gradient.py --case G",
+        "neither the seams (welded: off alike), the shadow term (sppi=0: alike) nor our vertex normals (constant: "
+        "alike); on Mitsuba alone: scripts/mitsuba_repro_lit_gradient.py --case G; --weld-gradient: 5.2 / 3.5 % at "
+        "seeds 0 / 1",
     ("torus", "prb_projective", "translation"):
         "UV seams are boundaries to Mitsuba's C++ shadow-silhouette sampling (prb_projective's indirect term): with "
         "vertex colours, the seam torus is 38 % off, a welded copy 9.7 %; on Mitsuba alone: "
-        "scripts/mitsuba_repro_lit_gradient.py --case H",
+        "scripts/mitsuba_repro_lit_gradient.py --case H; --weld-gradient: 10.8 / 22.7 % at seeds 0 / 1",
     ("torus", "prb_projective", "rotation"):
         "as the torus translation (seam torus 43 %, welded copy 12 %: the rest is the turning-in-place bias); on "
-        "Mitsuba alone: scripts/mitsuba_repro_lit_gradient.py --case H",
+        "Mitsuba alone: scripts/mitsuba_repro_lit_gradient.py --case H; --weld-gradient: 8.6 / 8.1 % at seeds 0 / 1",
 }
 _REAL_KNOWN = ("lit welded real mesh: Mitsuba's AD is biased here (seeds agree, FD steps agree), not a variance "
-               "(docs/gradients.md; scripts/mitsuba_repro_lit_gradient.py shows it on Mitsuba alone, 15-25 % per axis); "
+               "(docs/gradients.md; scripts/mitsuba_repro_lit_gradient.py shows it on Mitsuba alone, 15-25 % per "
+               "axis); "
                "point lights' shadow edges are one missing term (--shadow-edges adds it) but not the larger part")
-_REAL_ROTATION = ("lit welded real mesh turning in place: biased on Mitsuba alone (scripts/mitsuba_repro_lit_gradient.py "
-                  "cases D and E: the bunny 72 % off with the two point lights and 39 % with one light at the camera, "
-                  "where its translation is within noise; prb, which has no boundary term, gives the same AD as "
-                  "prb_projective, so the projective boundary term adds almost nothing while FD differs by 40 %)")
+_REAL_ROTATION = ("lit welded real mesh turning in place: biased on Mitsuba alone "
+                  "(scripts/mitsuba_repro_lit_gradient.py cases D and E: the bunny 72 % off with the two point "
+                  "lights and 39 % with one light at the camera, where its translation is within noise; prb, which "
+                  "has no boundary term, gives the same AD as prb_projective, so the projective boundary term adds "
+                  "almost nothing while FD differs by 40 %)")
 _REAL_DISPLACEMENT = ("lit welded real mesh displaced along its normals: biased on Mitsuba alone "
                       "(scripts/mitsuba_repro_lit_gradient.py case F: the bunny 14 % off with one light at the camera)")
 KNOWN.update({(m, i, "translation"): _REAL_KNOWN for m in REAL for i in INTEGRATORS})
@@ -89,6 +92,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-depth", type=int, default=3, help="path depth of prb_projective (2: direct light only)")
     p.add_argument("--shadow-edges", action="store_true",
                    help="add the shadow-edge term of point lights (MitsubaRenderer(shadow_edges=True), experimental)")
+    p.add_argument("--weld-gradient", action="store_true",
+                   help="the geometry gradient from a welded copy of seamed meshes "
+                        "(MitsubaRenderer(weld_gradient=True))")
 
 
 def mesh_geometry(name: str):
@@ -211,7 +217,7 @@ def loss(renderer, scene, cam, w) -> torch.Tensor:
 
 
 def fd_row(mesh: str, integrator: str, param: str, *, size: int = 32, spp: int = 64, fd_spp: int = 1024,
-           seed: int = 0, max_depth: int = 3, shadow_edges: bool = False) -> Row:
+           seed: int = 0, max_depth: int = 3, shadow_edges: bool = False, weld_gradient: bool = False) -> Row:
     """One row of the table: AD gradient of `loss` against central differences at steps h and 2h."""
     from renderers import MitsubaRenderer
     t0 = time.perf_counter()
@@ -219,7 +225,8 @@ def fd_row(mesh: str, integrator: str, param: str, *, size: int = 32, spp: int =
     cam, w = camera(size), _weights(size, seed + 1)
     p0 = torch.zeros(3)
     x = p0.clone().requires_grad_()
-    ad_r = MitsubaRenderer(spp=spp, max_depth=max_depth, seed=seed, integrator=integrator, shadow_edges=shadow_edges)
+    ad_r = MitsubaRenderer(spp=spp, max_depth=max_depth, seed=seed, integrator=integrator, shadow_edges=shadow_edges,
+                           weld_gradient=weld_gradient)
     loss(ad_r, make(x), cam, w).backward()
     ad = x.grad.double()
     fd_r = MitsubaRenderer(spp=fd_spp, max_depth=max_depth, seed=seed + 7, integrator=integrator)
@@ -258,7 +265,8 @@ def run(args: argparse.Namespace) -> int:
         for integ in args.integrators:
             for param in args.params:
                 r = fd_row(mesh, integ, param, size=args.size, spp=args.spp, fd_spp=args.fd_spp, seed=args.seed,
-                           max_depth=args.max_depth, shadow_edges=args.shadow_edges)
+                           max_depth=args.max_depth, shadow_edges=args.shadow_edges,
+                           weld_gradient=args.weld_gradient)
                 if not r.ok and (mesh, integ, param) in KNOWN:
                     known.append((mesh, integ, param))
                 else:
