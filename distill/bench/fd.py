@@ -256,8 +256,10 @@ def format_row(r: Row) -> str:
 def run(args: argparse.Namespace) -> int:
     from renderers import _mi_env
     mi, dr = _mi_env.use_variant(None, None)
+    options = "".join(f", {k}" for k in ("weld_gradient", "shadow_edges") if getattr(args, k))
     print(f"# {mi.variant()}, Dr.Jit threads {dr.thread_count()}, {args.size}x{args.size}, "
-          f"spp {args.spp} (AD) / {args.fd_spp} (FD); thresholds rel <= {THRESHOLD['geometry']:.0%}, "
+          f"spp {args.spp} (AD, seed {args.seed}) / {args.fd_spp} (FD, seed {args.seed + 7}), "
+          f"max_depth {args.max_depth}{options}; thresholds rel <= {THRESHOLD['geometry']:.0%}, "
           f"cos >= {THRESHOLD['cosine']}, FD steps agree within {THRESHOLD['geometry'] / 2:.0%}")
     print(f"{'mesh':<8} {'integrator':<18} {'parameter':<13} {'rel err':>8} {'cosine':>8} {'fd2':>7} {'s':>6}")
     bad, known = 0, []
