@@ -10,7 +10,8 @@ Stages (each timed; `SolvedCameras.stages` holds what each cost and how many vie
    that the already posed views' predicted depth lifts (view 0 first, then the view with the most matches to the
    posed ones); a view with too few inliers keeps the head's pose (named in `fallback`).
 4. **ba**: bundle adjustment in two steps (`bundle`): first anchored in the predicted depth (each pose, focal
-   length and per-view depth scale; LM here), then COLMAP's (pycolmap; Cauchy loss) of every pose but the first
+   length and per-view depth scale, and each track's depth along its anchor ray under a prior, `ray_sigma`;
+   LM on the Schur complement of the tracks, here), then COLMAP's (pycolmap; Cauchy loss) of every pose but the first
    and free track points (the focal lengths as the first found: `points_focal`), started from the first; observations that
    reproject worse than `max_error_px` after PnP are left out. The result is brought back to the predicted
    depth's scale (the median ratio of the predicted to the solved depth of the track points in their query
@@ -23,7 +24,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -78,9 +79,9 @@ class SolverSettings:
     # (data/val_*, data/tune_*; m30 / m90 / varied; the round-3 match head): depth 33.9 / 29.1 / 37.3,
     # depth+points 39.7 / 38.6 / 44.7
     bundle: str = "depth+points"
-    depth_weight: float = 20.0  # depth-anchored BA: weight of the log depth ratio against one px of reprojection
+    depth_weight: float = 10.0  # depth-anchored BA: weight of the log depth ratio against one px of reprojection
     max_observations: int = 8000  # depth-anchored BA on at most this many matches (seeded subsample)
-    focal_sigma: float = 0.1      # depth-anchored BA: the focal prior's scale (log f: 0.1 = 10 %) ...
+    focal_sigma: float = 0.2      # depth-anchored BA: the focal prior's scale (log f: 0.2 = 20 %) ...
     focal_prior_obs: float = 100.0  # ... weighted as this many observations of one px
     ransac_trials: int = 2000   # PnP-RANSAC's most trials (COLMAP's default 10,000 is minutes over 8 views)
     max_points: int = 1500      # PnP-RANSAC on at most this many 2D-3D correspondences (a seeded subsample;
@@ -94,6 +95,19 @@ class SolverSettings:
     # (distill.pose_refine; needs the images). Off: on the predicted depth it moves the cameras away from the truth
     # (measured on validation scenes, see pose_refine's docstring); with exact depth it recovers a view to 0.05 deg
     render_refine: bool = False
+    # depth-anchored BA: each track's depth free along its anchor ray (one log-depth offset a track, under a prior
+    # of this scale: 0.2 = 20 %), the cameras solved on the Schur complement of the tracks; 0: every track pinned
+    # to the predicted depth (times its view's scale). The predicted depth's shape errors then bend the poses and
+    # the focal lengths no more than the matches allow. Measured on the 36 validation scenes (data/val_*,
+    # data/tune_*; the round-5 match head; AUC@30 m30 / m90 / varied / mean, mean |log f error| %):
+    #   pinned (ray_sigma 0, focal_sigma 0.1, depth_weight 20)   46.3 / 46.6 / 43.2 / 45.3   10.6 / 12.9 / 11.3
+    #   ray_sigma 0.02 / 0.05 / 0.2 / 0.5 / 1 (else as pinned)   mean 46.3 / 47.8 / 49.5 / 49.5 / 49.6
+    #   ray_sigma 0.2, focal_sigma 0.2                           50.5 / 57.3 / 45.7 / 51.2
+    #   ray_sigma 0.2, focal_sigma 0.2, depth_weight 10 (taken)  56.9 / 60.5 / 42.1 / 53.2    8.9 /  8.6 /  8.9
+    #   ... depth_weight 7: 52.7; focal_sigma 0.4: 49.8; focal_prior_obs 30: 50.0; depth_weight 5 or 50 (focal
+    #   0.1): 49.6 / 45.6; focal_sigma 0.2 with pinned tracks: 44.3; the points BA dropped ("depth"): 45.3;
+    #   points_focal: 44.8
+    ray_sigma: float = 0.2
 
     def __post_init__(self) -> None:
         if self.bundle not in ("depth", "points", "depth+points"):
@@ -101,6 +115,9 @@ class SolverSettings:
         if self.grid_step < 0 or self.queries < 16 or self.min_inliers < 4 or self.ransac_px <= 0 or self.max_error_px <= 0:
             raise SolverError("solver settings: grid_step >= 0, queries >= 16, min_inliers >= 4, ransac_px and "
                               "max_error_px > 0")
+        if self.ray_sigma < 0 or self.focal_sigma <= 0:
+            raise SolverError(f"solver settings: ray_sigma >= 0 and focal_sigma > 0 (got {self.ray_sigma}, "
+                              f"{self.focal_sigma})")
         if self.coarse < 1 or self.margin < 0:
             raise SolverError(f"solver settings: coarse >= 1 and margin >= 0 (got {self.coarse}, {self.margin})")
 
@@ -431,8 +448,11 @@ class _DepthBA:
     into b. `jacobian` is analytic, at the current state, for the increments (w, dt, dlog f, dlog s) of each view,
     applied as R <- exp(w) R, t <- t + dt, f <- f e^df, s <- s e^ds (`step`)."""
 
-    def __init__(self, K: Tensor, E: Tensor, obs: dict, depth_weight: float) -> None:
+    def __init__(self, K: Tensor, E: Tensor, obs: dict, depth_weight: float, track: Tensor | None = None) -> None:
         self.a, self.b = obs["a"], obs["b"]
+        # per-track log-depth offsets (free points along their anchor rays): track[k] is observation k's track
+        self.track = track
+        self.delta = torch.zeros(int(track.max()) + 1 if track is not None and len(track) else 0, dtype=F64)
         self.q, self.p, self.za, self.zb = obs["q"], obs["p"], obs["za"], obs["zb"]
         self.c = K[:, :2, 2].to(F64)
         self.f = K[:, 0, 0].to(F64).clone()
@@ -445,6 +465,8 @@ class _DepthBA:
     def _points(self):
         a, b = self.a, self.b
         z = self.za * self.s[a]
+        if self.track is not None:
+            z = z * self.delta[self.track].exp()
         fa = self.f[a]
         Xa = torch.stack([(self.q[:, 0] - self.c[a, 0]) / fa * z,
                           (self.q[:, 1] - self.c[a, 1]) / (fa * self.aspect[a]) * z, z], -1)
@@ -458,8 +480,9 @@ class _DepthBA:
         """[3, n] at the current state (or `state`, a candidate from `step`)."""
         keep = None
         if state is not None:
-            keep = (self.R, self.t, self.f, self.s)
+            keep = (self.R, self.t, self.f, self.s, self.delta)
             self.R, self.t, self.f, self.s = state["R"], state["t"], state["f"], state["s"]
+            self.delta = state.get("delta", self.delta)
         try:
             *_, Xb = self._points()
             b = self.b
@@ -472,7 +495,7 @@ class _DepthBA:
             return torch.where(Xb[:, 2] > 1e-9, out, torch.full_like(out, 1e6))   # behind the camera: an outlier
         finally:
             if keep is not None:
-                self.R, self.t, self.f, self.s = keep
+                self.R, self.t, self.f, self.s, self.delta = keep
 
     def jacobian(self) -> Tensor:
         """[3, n, S * 8]: d residuals / d (w, dt, dlog f, dlog s) of every view, at zero increments."""
@@ -510,17 +533,28 @@ class _DepthBA:
         J = J.reshape(n, 3, S * 8)
         return J.permute(1, 0, 2)
 
-    def step(self, delta: Tensor) -> dict:
-        """The state after increments delta [S, 8] (not applied)."""
-        return {"R": _skew_exp(delta[:, :3]) @ self.R, "t": self.t + delta[:, 3:6], "f": self.f * delta[:, 6].exp(),
-                "s": self.s * delta[:, 7].exp()}
+    def track_columns(self, J: Tensor) -> Tensor:
+        """[3, n]: d residuals / d (each observation's track log-depth offset), from `jacobian`'s J [3, n, S * 8]: the
+        offset moves the point as the anchor view's depth scale does, for that observation alone."""
+        n, S = len(self.a), len(self.f)
+        return J.reshape(3, n, S, 8)[:, torch.arange(n), self.a, 7]
+
+    def step(self, delta: Tensor, d_track: Tensor | None = None) -> dict:
+        """The state after increments delta [S, 8] (and d_track [P] of the track offsets; not applied)."""
+        out = {"R": _skew_exp(delta[:, :3]) @ self.R, "t": self.t + delta[:, 3:6], "f": self.f * delta[:, 6].exp(),
+               "s": self.s * delta[:, 7].exp()}
+        if d_track is not None:
+            out["delta"] = self.delta + d_track
+        return out
 
 
 def _depth_bundle_adjust(K: Tensor, E: Tensor, obs: dict, st: SolverSettings, refine: Tensor,
                          free: Tensor | None = None, scales: list | None = None) -> tuple[Tensor, Tensor, float, int]:
     """Bundle adjustment anchored in the predicted depth: each observation's 3D point is its anchor pixel lifted by
-    the anchor view's depth (times that view's depth scale), so the unknowns are only the views' poses (the first
-    fixed: the world), focal lengths (`refine_focal`) and depth scales (the first fixed at 1: the scale). Residuals:
+    the anchor view's depth (times that view's depth scale, and with `ray_sigma` times its track's free factor
+    e^delta, delta under the prior delta / ray_sigma), so the unknowns are the views' poses (the first fixed: the
+    world), focal lengths (`refine_focal`) and depth scales (the first fixed at 1: the scale), and the tracks'
+    offsets, eliminated per step on the Schur complement (each offset's block is a scalar). Residuals:
     the reprojection in the observing view (px, Huber at `ransac_px`, out beyond `max_error_px`) and, where the
     observing view has depth, `depth_weight` x the log ratio of the point's z there to its predicted depth (the depth
     says how far the point is, which pins the focal length against the distance: a free-point BA can trade one for
@@ -531,7 +565,11 @@ def _depth_bundle_adjust(K: Tensor, E: Tensor, obs: dict, st: SolverSettings, re
     if len(obs["a"]) > st.max_observations:  # a seeded subsample: the cost is linear in it, the accuracy saturates
         pick = torch.randperm(len(obs["a"]), generator=torch.Generator().manual_seed(st.seed))[:st.max_observations]
         obs = {k: v[pick] for k, v in obs.items()}
-    ba = _DepthBA(K, E, obs, st.depth_weight)
+    track = None
+    if st.ray_sigma > 0:  # one track per anchor pixel: its depth free along the anchor ray, under a prior
+        key = (obs["a"] * 1_000_003 + obs["q"][:, 1].round().long()) * 1_000_003 + obs["q"][:, 0].round().long()
+        track = torch.unique(key, return_inverse=True)[1]
+    ba = _DepthBA(K, E, obs, st.depth_weight, track)
     if free is None:
         free = torch.ones(S, 8, dtype=torch.bool)
         free[0, :6] = False          # the world
@@ -554,13 +592,19 @@ def _depth_bundle_adjust(K: Tensor, E: Tensor, obs: dict, st: SolverSettings, re
     # one px (small arcs constrain a focal length weakly; outliers then walk it away)
     per_view = torch.bincount(torch.cat([obs["a"], obs["b"]]), minlength=S).to(F64)
     prior_w = torch.full((S,), float(st.focal_prior_obs), dtype=F64) * (per_view > 0)
+    track, P = ba.track, len(ba.delta)
 
     def prior(f: Tensor) -> Tensor:
         return torch.log(f / f_init) / st.focal_sigma
 
+    def cost(rc: Tensor, fc: Tensor, dc: Tensor, ww: Tensor) -> float:
+        c = float((ww * torch.cat([rc.reshape(-1), prior(fc)]) ** 2).sum())
+        return c + (float(((dc / st.ray_sigma) ** 2).sum()) if P else 0.0)
+
     for _ in range(st.ba_iterations):
         w = weights(r)
-        J = ba.jacobian().reshape(3 * n, S * 8)
+        Jfull = ba.jacobian()                                                 # [3, n, S * 8]
+        J = Jfull.reshape(3 * n, S * 8)
         Jp = torch.zeros(S, S * 8, dtype=F64)
         Jp[torch.arange(S), torch.arange(S) * 8 + 6] = 1.0 / st.focal_sigma
         J = torch.cat([J, Jp])[:, mask]
@@ -568,19 +612,37 @@ def _depth_bundle_adjust(K: Tensor, E: Tensor, obs: dict, st: SolverSettings, re
         rr = torch.cat([r.reshape(-1), prior(ba.f)])
         JW = J * ww[:, None]
         H, g = JW.T @ J, JW.T @ rr
-        base = float((ww * rr * rr).sum())
+        base = cost(r, ba.f, ba.delta, ww)
+        if P:
+            # the track offsets: each one's column is its anchor view's depth-scale column, for its observations;
+            # the camera block is solved on the Schur complement of the (diagonal) track block
+            jt = ba.track_columns(Jfull)                                      # [3, n]
+            wt = w[None] * jt                                                 # [3, n]
+            Htt = torch.zeros(P, dtype=F64).index_add_(0, track, (wt * jt).sum(0)) + 1.0 / st.ray_sigma ** 2
+            gt = torch.zeros(P, dtype=F64).index_add_(0, track, (wt * r).sum(0)) + ba.delta / st.ray_sigma ** 2
+            Jc = J[:3 * n].reshape(3, n, -1)                                  # [3, n, m]
+            Hct = torch.zeros(P, Jc.shape[-1], dtype=F64).index_add_(0, track, (wt[..., None] * Jc).sum(0))  # [P, m]
         improved = False
         if _ and base > 0 and (prev - base) < 1e-6 * base:   # converged
             break
         prev = base
         for _try in range(8):
             delta = torch.zeros(S * 8, dtype=F64)
-            delta[mask] = torch.linalg.solve(H + lam * torch.diag(H.diagonal().clamp_min(1e-9)), -g)
-            cand = ba.step(delta.reshape(S, 8))
+            A = H + lam * torch.diag(H.diagonal().clamp_min(1e-9))
+            d_track = None
+            if P:
+                Dt = Htt * (1 + lam)
+                A = A - Hct.T @ (Hct / Dt[:, None])
+                dc = torch.linalg.solve(A, -(g - Hct.T @ (gt / Dt)))
+                d_track = -(gt + Hct @ dc) / Dt
+            else:
+                dc = torch.linalg.solve(A, -g)
+            delta[mask] = dc
+            cand = ba.step(delta.reshape(S, 8), d_track)
             rc = ba.residuals(cand)
-            rcc = torch.cat([rc.reshape(-1), prior(cand["f"])])
-            if torch.isfinite(rc).all() and float((ww * rcc ** 2).sum()) < base:
+            if torch.isfinite(rc).all() and cost(rc, cand["f"], cand.get("delta", ba.delta), ww) < base:
                 ba.R, ba.t, ba.f, ba.s = cand["R"], cand["t"], cand["f"], cand["s"]
+                ba.delta = cand.get("delta", ba.delta)
                 r = rc
                 lam = max(lam / 3, 1e-7)
                 improved = True
@@ -795,7 +857,9 @@ def fit_depth_to_cameras(descriptors: Tensor, depth: Tensor, cameras, temperatur
     free = torch.zeros(S, 8, dtype=torch.bool)
     free[:, 7] = True
     scales: list = []
-    _depth_bundle_adjust(K, E, obs, st, torch.zeros(S, dtype=torch.bool), free=free, scales=scales)
+    # the views' scales alone: free track depths would take up what the scales are to say
+    _depth_bundle_adjust(K, E, obs, replace(st, ray_sigma=0.0), torch.zeros(S, dtype=torch.bool), free=free,
+                         scales=scales)
     out = torch.tensor(scales, dtype=torch.float32) * k0
     return torch.where(torch.isfinite(out) & (out > 0), out, torch.full_like(out, k0))
 

@@ -128,6 +128,28 @@ def test_bundle_adjustment_brings_a_wrong_focal_back(views):
     assert _auc30(sol.cam_from_world, rel)[1] <= _auc30(no_ba.cam_from_world, rel)[1] + 0.1
 
 
+def test_free_track_depths_undo_a_depth_shape_error(views):
+    """Depth with a smooth shape error (each view's depth times 1 + 0.1 (a x + b y + c x y), x and y in [-1, 1]
+    across the image), as a depth head's errors are: anchoring every track in it bends the poses and the focal
+    lengths; the tracks' depths free along their rays (`ray_sigma`) undo most of it."""
+    cams, depth = views
+    desc = _ideal_descriptors(cams, depth)
+    rel = torch.cat([cams.cam_from_world, torch.tensor([[[0, 0, 0, 1.0]]]).expand(5, 1, 4)], 1)
+    rel = (rel @ torch.linalg.inv(rel[0]))[:, :3]
+    yy, xx = torch.meshgrid(torch.linspace(-1, 1, SIZE), torch.linspace(-1, 1, SIZE), indexing="ij")
+    c = torch.randn(5, 3, generator=torch.Generator().manual_seed(0))
+    bent = depth * (1 + 0.1 * (c[:, 0, None, None] * xx + c[:, 1, None, None] * yy + c[:, 2, None, None] * xx * yy))
+    head = torch.eye(3, 4).repeat(5, 1, 1)
+    got = {}
+    for rs in (0.0, 0.2):
+        sol = solve_cameras(desc, bent, cams.K, head, 0.05,
+                            SolverSettings(ray_sigma=rs, focal_sigma=0.2, depth_weight=10.0))
+        got[rs] = _auc30(sol.cam_from_world, rel)[0], float((sol.K[:, 0, 0] / cams.K[:, 0, 0] - 1).abs().max())
+    # measured: AUC@30 67.3 -> 94.0, worst focal length 15.9 % -> 2.9 % off
+    assert got[0.0][1] > 0.1 and got[0.0][0] < 80, got          # the shape error matters ...
+    assert got[0.2][0] > 90 and got[0.2][1] < 0.06, got         # ... and the free track depths undo it
+
+
 def test_solver_bad_input_is_refused_or_falls_back_by_name(views):
     cams, depth = views
     desc = _ideal_descriptors(cams, depth)
@@ -184,6 +206,20 @@ def test_depth_ba_jacobian_agrees_with_central_differences():
         minus = ba.residuals(ba.step(-d.reshape(S, 8))).reshape(-1)
         num[:, k] = (plus - minus) / (2 * h)
     assert torch.allclose(J, num, rtol=1e-5, atol=1e-6), float((J - num).abs().max())
+    # the tracks' log-depth offsets (free points along their anchor rays): 12 tracks shared by the observations
+    track = torch.randint(0, 12, (n,), generator=g)
+    ba = _DepthBA(K, E, obs, depth_weight=7.0, track=track)
+    ba.s = torch.tensor([1.0, 1.1, 0.9], dtype=torch.float64)
+    ba.delta = 0.1 * torch.randn(12, generator=g, dtype=torch.float64)
+    jt = ba.track_columns(ba.jacobian())                                  # [3, n]: d r_k / d delta[track[k]]
+    zero = torch.zeros(S, 8, dtype=torch.float64)
+    for k in range(12):
+        d = torch.zeros(12, dtype=torch.float64)
+        d[k] = h
+        num = (ba.residuals(ba.step(zero, d)) - ba.residuals(ba.step(zero, -d))) / (2 * h)   # [3, n]
+        mine = track == k
+        assert torch.allclose(jt[:, mine], num[:, mine], rtol=1e-5, atol=1e-6)
+        assert float(num[:, ~mine].abs().sum()) < 1e-9         # an offset moves its own track alone
 
 
 def test_trust_warnings_name_fallbacks_and_a_disagreeing_head():
