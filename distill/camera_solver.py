@@ -31,7 +31,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .correspondence import PairMatches, match_near, match_pair, match_views_batched, pixel_grid
+from .correspondence import (PairMatches, match_near, match_pair, match_views_batched, pixel_grid,
+                             second_best_ratio)
 from .errors import DistillError
 
 F64 = torch.float64
@@ -57,6 +58,16 @@ class SolverSettings:
     #                             16.2 one way, for 1.5x the time)
     cycle_px: float = 2.0       # a match is kept when matching back lands within this many px of the query
     min_score: float = 0.5      # ... and its cosine similarity is at least this
+    # ... and it passes the ratio test (correspondence.second_best_ratio): the best similarity more than
+    # `ratio_cells` cells of `ratio_coarse` px away is under `max_ratio` times the match's (1: no test). The cycle
+    # check misses the rivals of a repeated texture. Measured on the 36 validation scenes (the round-5 head, this
+    # solver otherwise; AUC@30 m30 / m90 / varied): no test 56.9 / 60.5 / 42.1, 0.98: 70.5 / 71.3 / 51.6, 0.95:
+    # 67.4 / 74.1 / 51.2, 0.9: 65.4 / 71.0 / 2.0 (too few matches left: the views fall back to the head). On the
+    # varied split's checkerboards 33 % of the cycle-checked matches are within 4 px of the truth, 47 % of those
+    # under 0.98 (67 % of the right ones kept); on m30 67 % and 80 % (95 % kept)
+    max_ratio: float = 0.98
+    ratio_coarse: int = 4
+    ratio_cells: int = 2
     ransac_px: float = 2.0      # PnP-RANSAC inlier threshold in px (at the images' size)
     min_inliers: int = 30       # a view with fewer PnP inliers keeps the head's pose
     bundle_adjust: bool = True  # stage 4
@@ -115,6 +126,9 @@ class SolverSettings:
         if self.grid_step < 0 or self.queries < 16 or self.min_inliers < 4 or self.ransac_px <= 0 or self.max_error_px <= 0:
             raise SolverError("solver settings: grid_step >= 0, queries >= 16, min_inliers >= 4, ransac_px and "
                               "max_error_px > 0")
+        if not 0 < self.max_ratio <= 1 or self.ratio_coarse < 1 or self.ratio_cells < 0:
+            raise SolverError(f"solver settings: 0 < max_ratio <= 1, ratio_coarse >= 1, ratio_cells >= 0 (got "
+                              f"{self.max_ratio}, {self.ratio_coarse}, {self.ratio_cells})")
         if self.ray_sigma < 0 or self.focal_sigma <= 0:
             raise SolverError(f"solver settings: ray_sigma >= 0 and focal_sigma > 0 (got {self.ray_sigma}, "
                               f"{self.focal_sigma})")
@@ -213,10 +227,16 @@ def match_views(descriptors: Tensor, depth: Tensor, temperature: float, st: Solv
     queries = [grid[depth[i, v, u] > 0] for i in range(S)]
     pairs = [(i, j) for i in range(S) for j in range(S) if i != j and (st.both_ways or i < j)]
     if st.coarse == 1:
-        return {(i, j): match_pair(descriptors[i], descriptors[j], queries[i], temperature, cycle_px=st.cycle_px,
-                                   min_score=st.min_score) for i, j in pairs}
-    return match_views_batched(descriptors, queries, pairs, temperature, cycle_px=st.cycle_px,
-                               min_score=st.min_score, coarse=st.coarse, margin=st.margin)
+        out = {(i, j): match_pair(descriptors[i], descriptors[j], queries[i], temperature, cycle_px=st.cycle_px,
+                                  min_score=st.min_score) for i, j in pairs}
+    else:
+        out = match_views_batched(descriptors, queries, pairs, temperature, cycle_px=st.cycle_px,
+                                  min_score=st.min_score, coarse=st.coarse, margin=st.margin)
+    if st.max_ratio < 1:
+        second_best_ratio(descriptors, out, coarse=st.ratio_coarse, cells=st.ratio_cells)
+        for m in out.values():
+            m.visible &= m.ratio < st.max_ratio
+    return out
 
 
 def guided_matches(descriptors: Tensor, depth: Tensor, K: Tensor, E: Tensor, temperature: float, window: int,

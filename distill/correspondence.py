@@ -134,12 +134,15 @@ def match_loss(desc_i: Tensor, desc_j: Tensor, xy_i: Tensor, xy_j: Tensor, tempe
 class PairMatches:
     """Matches of queries xy_i [N, 2] of view i: xy_j [N, 2] (sub-pixel), score [N] (cosine similarity of the
     best pixel), cycle [N] (distance in px from the query to where matching back from xy_j lands), and
-    `visible` [N] bool: cycle <= cycle_px and score >= min_score (the matcher's visibility decision)."""
+    `visible` [N] bool: cycle <= cycle_px and score >= min_score (the matcher's visibility decision); `ratio` [N]
+    (set by `second_best_ratio`, NaN until then): how close the best similarity elsewhere in view j comes to the
+    match's."""
     xy_i: Tensor
     xy_j: Tensor
     score: Tensor
     cycle: Tensor
     visible: Tensor
+    ratio: Tensor | None = None
 
 
 def _best(q: Tensor, flat: Tensor, chunk: int = 512) -> tuple[Tensor, Tensor]:
@@ -317,6 +320,36 @@ def match_views_batched(descriptors: Tensor, queries: list[Tensor], pairs: list[
             start += n
             out[key] = PairMatches(xy_i.float(), xy_j, score, cycle, (cycle <= cycle_px) & (score >= min_score))
     return out
+
+
+@torch.no_grad()
+def second_best_ratio(descriptors: Tensor, matches: dict[tuple[int, int], PairMatches], *, coarse: int = 4,
+                      cells: int = 2) -> None:
+    """Lowe's ratio test on the descriptors, for every visible match of `matches` ({(i, j): PairMatches}, as
+    match_views_batched returns; set in place as PairMatches.ratio, NaN where not visible): the best cosine
+    similarity of the query's descriptor to view j's descriptors pooled by `coarse`, over the cells more than
+    `cells` cells (in x or y) from the match's own cell, divided by the best over every cell. Near 1 the match has
+    a rival elsewhere, as on a repeated texture (a checkerboard's squares): the cycle check cannot see that, as the
+    rival matches back as well."""
+    S, d, h, w = descriptors.shape
+    pooled = F.normalize(F.avg_pool2d(descriptors.float(), coarse, coarse, ceil_mode=True), dim=1, eps=1e-6)
+    ph, pw = pooled.shape[-2:]
+    pooled = pooled.flatten(2)                                                            # [S, D, P]
+    cy = torch.arange(ph, device=descriptors.device).repeat_interleave(pw)
+    cx = torch.arange(pw, device=descriptors.device).repeat(ph)
+    for (i, j), m in matches.items():
+        ratio = torch.full((len(m.xy_i),), float("nan"))
+        vis = m.visible.nonzero()[:, 0]
+        for s in range(0, len(vis), 1024):
+            k = vis[s:s + 1024]
+            q = m.xy_i[k].long()
+            sim = descriptors[i][:, q[:, 1], q[:, 0]].T.float() @ pooled[j]                  # [n, P]
+            bx = (m.xy_j[k, 0] / coarse).floor().long()
+            by = (m.xy_j[k, 1] / coarse).floor().long()
+            far = ((cx[None] - bx[:, None]).abs() > cells) | ((cy[None] - by[:, None]).abs() > cells)
+            rival = torch.where(far, sim, torch.full_like(sim, -2.0)).amax(-1)
+            ratio[k] = rival / sim.amax(-1).clamp_min(1e-6)
+        m.ratio = ratio
 
 
 @torch.no_grad()

@@ -306,3 +306,29 @@ def test_two_level_argmax_is_argmax_with_its_ties_and_padding():
         x[0, 0] = 1.0                                   # all tied: the first
         x[1, 1, n // 2:] = 50.0                         # a tie across blocks: the first of them
         assert torch.equal(_argmax_last(x), x.argmax(-1)), n
+
+
+def test_ratio_test_flags_the_rivals_of_a_repeated_texture():
+    """A texture that nearly repeats every 16 px (as a checkerboard's squares do) passes the cycle check, which
+    cannot see the rivals one period away; the ratio test sees them: second_best_ratio near 1 there, and well
+    under it on a texture that does not repeat."""
+    from distill.correspondence import match_views_batched, second_best_ratio
+
+    g = torch.Generator().manual_seed(5)
+    h = w = 64
+    yx = torch.stack(torch.meshgrid(torch.arange(h, dtype=torch.float32), torch.arange(w, dtype=torch.float32),
+                                    indexing="ij"), -1)
+    phase = yx @ (0.25 * torch.randn(2, 16, generator=g))                   # smooth, and unique over the image
+    unique = torch.nn.functional.normalize(torch.cat([phase.sin(), phase.cos()], -1), dim=-1).permute(2, 0, 1)
+    # the tile repeated, and a little of the unique texture on it (the true match still wins, by a little)
+    periodic = torch.nn.functional.normalize(unique[:, :16, :16].repeat(1, h // 16, w // 16) + 0.15 * unique, dim=0)
+    q = pixel_grid(h, w, 4)
+    q = q[(q[:, 0] >= 8) & (q[:, 0] < w - 8) & (q[:, 1] >= 8) & (q[:, 1] < h - 8)]
+    for desc, lo, hi in ((unique, 0.0, 0.9), (periodic, 0.97, 1.0 + 1e-5)):
+        shifted = torch.roll(desc, shifts=(1, 2), dims=(1, 2))
+        m = match_views_batched(torch.stack([desc, shifted]), [q, q], [(0, 1)], 0.05)
+        second_best_ratio(torch.stack([desc, shifted]), m)
+        r = m[(0, 1)].ratio[m[(0, 1)].visible]
+        assert len(r) > 0.25 * len(q) and torch.isfinite(r).all()
+        assert lo <= float(r.median()) <= hi, (float(r.median()), lo, hi)
+    assert torch.isnan(m[(0, 1)].ratio[~m[(0, 1)].visible]).all()
