@@ -91,10 +91,14 @@ class SolverSettings:
     # depth+points 39.7 / 38.6 / 44.7
     bundle: str = "depth+points"
     depth_weight: float = 10.0  # depth-anchored BA: weight of the log depth ratio against one px of reprojection
-    max_observations: int = 8000  # depth-anchored BA on at most this many matches (seeded subsample)
+    max_observations: int = 5000  # depth-anchored BA on at most this many matches (seeded subsample; 8000: AUC@30
+    #                               64.5 against 65.0 on the validation scenes, 0.1-0.2 s more)
     focal_sigma: float = 0.2      # depth-anchored BA: the focal prior's scale (log f: 0.2 = 20 %) ...
     focal_prior_obs: float = 100.0  # ... weighted as this many observations of one px
-    ransac_trials: int = 2000   # PnP-RANSAC's most trials (COLMAP's default 10,000 is minutes over 8 views)
+    ransac_trials: int = 1000   # PnP-RANSAC's most trials (COLMAP's default 10,000 is minutes over 8 views). With
+    #                             the ratio test's cleaner matches 1000 scored 64.2 against 65.0 at 2000 on the
+    #                             validation scenes (m30 71.9 / 71.1, m90 71.0 / 73.2, varied 49.7 / 50.6: within
+    #                             the spread between scenes), for a PnP stage of 0.33 s against 0.52 s
     max_points: int = 1500      # PnP-RANSAC on at most this many 2D-3D correspondences (a seeded subsample;
     #                             2000: AUC@30 39.6 against 39.8 on the validation scenes, 0.25 s more)
     seed: int = 0

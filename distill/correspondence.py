@@ -335,8 +335,7 @@ def second_best_ratio(descriptors: Tensor, matches: dict[tuple[int, int], PairMa
     pooled = F.normalize(F.avg_pool2d(descriptors.float(), coarse, coarse, ceil_mode=True), dim=1, eps=1e-6)
     ph, pw = pooled.shape[-2:]
     pooled = pooled.flatten(2)                                                            # [S, D, P]
-    cy = torch.arange(ph, device=descriptors.device).repeat_interleave(pw)
-    cx = torch.arange(pw, device=descriptors.device).repeat(ph)
+    r = torch.arange(-cells, cells + 1, device=descriptors.device)
     for (i, j), m in matches.items():
         ratio = torch.full((len(m.xy_i),), float("nan"))
         vis = m.visible.nonzero()[:, 0]
@@ -344,11 +343,14 @@ def second_best_ratio(descriptors: Tensor, matches: dict[tuple[int, int], PairMa
             k = vis[s:s + 1024]
             q = m.xy_i[k].long()
             sim = descriptors[i][:, q[:, 1], q[:, 0]].T.float() @ pooled[j]                  # [n, P]
+            best = sim.amax(-1)
+            # the match's cell and its neighbours out (clamped at the border: those cells are neighbours too)
             bx = (m.xy_j[k, 0] / coarse).floor().long()
             by = (m.xy_j[k, 1] / coarse).floor().long()
-            far = ((cx[None] - bx[:, None]).abs() > cells) | ((cy[None] - by[:, None]).abs() > cells)
-            rival = torch.where(far, sim, torch.full_like(sim, -2.0)).amax(-1)
-            ratio[k] = rival / sim.amax(-1).clamp_min(1e-6)
+            nx = (bx[:, None, None] + r[None, None, :]).clamp(0, pw - 1)
+            ny = (by[:, None, None] + r[None, :, None]).clamp(0, ph - 1)
+            sim.scatter_(1, (ny * pw + nx).reshape(len(k), -1), -2.0)
+            ratio[k] = sim.amax(-1) / best.clamp_min(1e-6)
         m.ratio = ratio
 
 
