@@ -888,13 +888,22 @@ def fit_depth_to_cameras(descriptors: Tensor, depth: Tensor, cameras, temperatur
     return torch.where(torch.isfinite(out) & (out > 0), out, torch.full_like(out, k0))
 
 
+def given_intrinsics_settings(settings: SolverSettings | None = None) -> SolverSettings:
+    """The solver's settings for intrinsics the user gave (`--intrinsics`, eval-geometry's `--intrinsics true`):
+    the focal lengths held, not refined. Measured on the 36 validation scenes with the true K (AUC@30 m30 / m90 /
+    varied / mean): held 98.9 / 94.5 / 55.7 / 83.0, refined under the 20 % prior 87.8 / 87.0 / 54.4 / 76.4 (the
+    bundle adjustment walks a right focal length off by 2-4 %)."""
+    return replace(settings or SolverSettings(), refine_focal=False)
+
+
 CAMERA_SOURCES = ("solved", "head")  # what the geometry built from VGGT outputs carries: the solver's or the head's
 
 
 def solve_geometry(model, matcher, src, *, K=None, settings: SolverSettings | None = None):
     """A GeometrySource from VGGT outputs (`src`, `GeometrySource.from_vggt`) given the solved cameras: the match
     head's descriptors of src.images, the predicted depth, the intrinsics `K` [S, 3, 3] (pixels of src's images;
-    None: the head's) and the head's poses as initialisation. Returns (source, SolvedCameras). Views the solver
+    None: the head's; given, they are held: given_intrinsics_settings) and the head's poses as initialisation.
+    Returns (source, SolvedCameras). Views the solver
     could not pose keep the head's pose (SolvedCameras.source says which); with fewer than 2 views the head's
     cameras are returned unchanged with a SolvedCameras of the head alone."""
     from renderers import Camera
@@ -904,6 +913,8 @@ def solve_geometry(model, matcher, src, *, K=None, settings: SolverSettings | No
 
     S = len(src)
     Kin = (src.cameras.K if K is None else torch.as_tensor(K)).detach().float().cpu()
+    if K is not None:  # given intrinsics are held
+        settings = given_intrinsics_settings(settings)
     if S < 2:
         sol = SolvedCameras(Kin, src.cameras.cam_from_world.detach().float().cpu(), ["reference"], [0], float("nan"),
                             [Stage("head", 0.0, 1)], ["one view: nothing to solve, the head's camera is used"])

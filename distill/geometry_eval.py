@@ -231,7 +231,8 @@ class GeometrySettings:
     allow_outside: bool = False  # read files a transforms.json names outside its scene folder
     colmap: bool = False        # add COLMAP's cameras as a baseline row (distill.sfm; seconds a scene)
     cameras: str = "solved"     # the model's cameras: "solved" (needs a match head; else the head's) or "head"
-    intrinsics: str = "model"   # what the solver starts from: the head's K ("model") or the dataset's ("true")
+    intrinsics: str = "model"   # what the solver starts from: the head's K ("model") or the dataset's ("true",
+    #                             held: camera_solver.given_intrinsics_settings)
 
 
 @dataclass
@@ -392,7 +393,7 @@ def evaluate_geometry(model, data_path, settings: GeometrySettings | None = None
             if st.intrinsics == "true" and not solving:
                 preds["model"]["K"] = sample["K"].to(F64)
         if solving:
-            from .camera_solver import solve_cameras
+            from .camera_solver import given_intrinsics_settings, solve_cameras
             from .correspondence import describe
 
             head = preds["model"]
@@ -401,7 +402,8 @@ def evaluate_geometry(model, data_path, settings: GeometrySettings | None = None
             desc = describe(model, matcher, sample["images"].to(device)).cpu()
             t_desc = time.perf_counter() - t0
             sol = solve_cameras(desc, head["depth"].float(), K0.float(), head["E"].float(),
-                                float(matcher.temperature.detach()), solver)
+                                float(matcher.temperature.detach()), given_intrinsics_settings(solver)
+                                if st.intrinsics == "true" else solver)
             sec = {x.name: x.seconds for x in sol.stages}
             table.stages.setdefault("head", []).append(0.0)
             table.stages.setdefault("pnp", []).append(t_desc + sec["match"] + sec["pnp"])

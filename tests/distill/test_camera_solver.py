@@ -126,6 +126,11 @@ def test_bundle_adjustment_brings_a_wrong_focal_back(views):
     rel = torch.cat([cams.cam_from_world, torch.tensor([[[0, 0, 0, 1.0]]]).expand(5, 1, 4)], 1)
     rel = (rel @ torch.linalg.inv(rel[0]))[:, :3]
     assert _auc30(sol.cam_from_world, rel)[1] <= _auc30(no_ba.cam_from_world, rel)[1] + 0.1
+    # intrinsics the user gives are held, not refined (the right focal length stays right)
+    from distill.camera_solver import given_intrinsics_settings
+    held = solve_cameras(desc, depth, cams.K, head, temperature=0.05, settings=given_intrinsics_settings())
+    assert torch.equal(held.K, cams.K.float()) and held.solved == 5
+    assert _auc30(held.cam_from_world, rel)[0] > 90
 
 
 def test_free_track_depths_undo_a_depth_shape_error(views):
