@@ -95,6 +95,16 @@ class SolverSettings:
     #                               64.5 against 65.0 on the validation scenes, 0.1-0.2 s more)
     focal_sigma: float = 0.2      # depth-anchored BA: the focal prior's scale (log f: 0.2 = 20 %) ...
     focal_prior_obs: float = 100.0  # ... weighted as this many observations of one px
+    # a rival PnP hypothesis (see _pnp): as strong as `rival_share` of the first, `rival_deg` or more away, found in
+    # `rival_trials` trials; the pose with more inliers off the dominant plane (farther than `rival_plane` x the
+    # points' spread) wins; rival_share 0: off. Measured on the 36 validation scenes (AUC@30 m30 / m90 / varied /
+    # mean): off 71.9 / 71.0 / 49.7 / 64.2, on 71.9 / 72.4 / 53.8 / 66.0 (on the varied split's checkerboards 16 of
+    # 84 views had a rival, 9 switched). Without the angle test (any second hypothesis, mostly the first one
+    # again a few px off) m30 fell to 69.0; the rival and plane on the PnP subsample alone: 51.0 on the varied split
+    rival_share: float = 0.5
+    rival_deg: float = 20.0
+    rival_trials: int = 300
+    rival_plane: float = 0.02
     ransac_trials: int = 1000   # PnP-RANSAC's most trials (COLMAP's default 10,000 is minutes over 8 views). With
     #                             the ratio test's cleaner matches 1000 scored 64.2 against 65.0 at 2000 on the
     #                             validation scenes (m30 71.9 / 71.1, m90 71.0 / 73.2, varied 49.7 / 50.6: within
@@ -265,21 +275,79 @@ def guided_matches(descriptors: Tensor, depth: Tensor, K: Tensor, E: Tensor, tem
     return out
 
 
-def _pnp(xy: np.ndarray, X: np.ndarray, K: np.ndarray, w: int, h: int, st: SolverSettings, seed: int):
+def _pnp_once(xy: np.ndarray, X: np.ndarray, K: np.ndarray, w: int, h: int, st: SolverSettings, seed: int,
+              trials: int):
     import pycolmap
     if len(xy) < 4:
         return None
-    if len(xy) > st.max_points:
-        pick = np.random.default_rng(seed).choice(len(xy), st.max_points, replace=False)
-        xy, X = xy[pick], X[pick]
     opt = pycolmap.AbsolutePoseEstimationOptions()
     opt.ransac.max_error = st.ransac_px
-    opt.ransac.max_num_trials = st.ransac_trials
+    opt.ransac.max_num_trials = trials
     opt.ransac.random_seed = seed
     r = pycolmap.estimate_and_refine_absolute_pose(xy + 0.5, X, _colmap_camera(K, w, h), opt)
     if r is None:
         return None
     return r["cam_from_world"].matrix(), int(np.asarray(r["inlier_mask"]).sum())
+
+
+def _reprojection_px(E: np.ndarray, K: np.ndarray, xy: np.ndarray, X: np.ndarray) -> np.ndarray:
+    c = X @ E[:, :3].T + E[:, 3]
+    p = c[:, :2] / np.clip(c[:, 2:], 1e-12, None) * [K[0, 0], K[1, 1]] + K[:2, 2]
+    return np.where(c[:, 2] > 0, np.linalg.norm(p - xy, axis=1), np.inf)
+
+
+def _off_plane(X: np.ndarray, tol: float, seed: int, iters: int = 200) -> np.ndarray:
+    """[N] bool: the points of X [N, 3] farther than `tol` x their median spread from the dominant plane (the plane
+    through 3 of them with the most points within that distance, RANSAC)."""
+    rng = np.random.default_rng(seed)
+    scale = tol * float(np.median(np.linalg.norm(X - np.median(X, 0), axis=1)))
+    best, count = np.zeros(len(X), bool), -1
+    for _ in range(iters):
+        a, b, c = X[rng.choice(len(X), 3, replace=False)]
+        n = np.cross(b - a, c - a)
+        norm = float(np.linalg.norm(n))
+        if norm < 1e-12:
+            continue
+        off = np.abs((X - a) @ (n / norm)) > scale
+        if int((~off).sum()) > count:
+            count, best = int((~off).sum()), off
+    return best
+
+
+def _pnp(xy: np.ndarray, X: np.ndarray, K: np.ndarray, w: int, h: int, st: SolverSettings, seed: int):
+    """PnP-RANSAC of one view (cam_from_world [3, 4], inliers), or None. With `rival_share`, a second hypothesis
+    from the first one's outliers: where it is at least `rival_share` as strong and at least `rival_deg` away,
+    the two are told apart by their inliers off the points' dominant plane (a repeated ground texture, such as a
+    checkerboard's, is symmetric under a quarter turn: on the ground alone both poses explain the matches; what
+    stands off it does not)."""
+    if len(xy) < 4:
+        return None
+
+    def subsample(n: int, seed: int) -> np.ndarray:
+        return (np.random.default_rng(seed).choice(n, st.max_points, replace=False) if n > st.max_points
+                else np.arange(n))
+
+    pick = subsample(len(xy), seed)
+    r = _pnp_once(xy[pick], X[pick], K, w, h, st, seed, st.ransac_trials)
+    if r is None or st.rival_share <= 0:
+        return r
+    # the rival and the comparison on every correspondence, not only the subsample
+    e1 = _reprojection_px(r[0], K, xy, X)
+    out = np.nonzero(e1 > st.ransac_px)[0]
+    if len(out) < st.min_inliers:
+        return r
+    out = out[subsample(len(out), seed + 7919)]
+    r2 = _pnp_once(xy[out], X[out], K, w, h, st, seed + 7919, st.rival_trials)
+    if r2 is None or not np.isfinite(r2[0]).all():
+        return r
+    e2 = _reprojection_px(r2[0], K, xy, X)
+    in1, in2 = e1 <= st.ransac_px, e2 <= st.ransac_px
+    cos = (np.trace(r[0][:, :3].T @ r2[0][:, :3]) - 1) / 2
+    if in2.sum() < st.rival_share * in1.sum() or math.degrees(math.acos(float(np.clip(cos, -1, 1)))) < st.rival_deg:
+        return r
+    off = _off_plane(X, st.rival_plane, seed)
+    # the winner's inliers counted on the first subsample, as the first hypothesis' are
+    return (r2[0], int(in2[pick].sum())) if (in2 & off).sum() > (in1 & off).sum() else r
 
 
 def _correspondences_2d3d(j: int, posed: dict, matches: dict, depth: Tensor, K: Tensor) -> tuple[Tensor, Tensor]:
