@@ -97,11 +97,13 @@ class SolverSettings:
     focal_prior_obs: float = 100.0  # ... weighted as this many observations of one px
     # a rival PnP hypothesis (see _pnp): as strong as `rival_share` of the first, `rival_deg` or more away, found in
     # `rival_trials` trials; the pose with more inliers off the dominant plane (farther than `rival_plane` x the
-    # points' spread) wins; rival_share 0: off. Measured on the 36 validation scenes (AUC@30 m30 / m90 / varied /
-    # mean): off 71.9 / 71.0 / 49.7 / 64.2, on 71.9 / 72.4 / 53.8 / 66.0 (on the varied split's checkerboards 16 of
-    # 84 views had a rival, 9 switched). Without the angle test (any second hypothesis, mostly the first one
-    # again a few px off) m30 fell to 69.0; the rival and plane on the PnP subsample alone: 51.0 on the varied split
-    rival_share: float = 0.5
+    # points' spread) wins; rival_share 0: off (the default). Measured on the 36 validation scenes (AUC@30 m30 /
+    # m90 / varied / mean): off 71.9 / 71.0 / 49.7 / 64.2, at 0.5 71.9 / 72.4 / 53.8 / 66.0 (on the varied split's
+    # checkerboards 16 of 84 views had a rival, 9 switched); but held out (distill eval-geometry, arc30 / arc90 /
+    # varied / ring) off 68.4 / 61.1 / 27.1 / 59.6, at 0.5 68.4 / 56.3 / 29.4 / 58.1, for 0.15 s more: left off.
+    # Without the angle test (any second hypothesis, mostly the first one again a few px off) m30 fell to 69.0;
+    # the rival and plane on the PnP subsample alone: 51.0 on the varied split
+    rival_share: float = 0.0
     rival_deg: float = 20.0
     rival_trials: int = 300
     rival_plane: float = 0.02

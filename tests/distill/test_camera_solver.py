@@ -337,3 +337,24 @@ def test_ratio_test_flags_the_rivals_of_a_repeated_texture():
         assert len(r) > 0.25 * len(q) and torch.isfinite(r).all()
         assert lo <= float(r.median()) <= hi, (float(r.median()), lo, hi)
     assert torch.isnan(m[(0, 1)].ratio[~m[(0, 1)].visible]).all()
+
+
+def test_off_plane_finds_what_stands_off_the_ground_and_the_rival_pnp_runs(views):
+    """The rival PnP's tie-break (off by default, a setting): the dominant plane's RANSAC marks what stands off it,
+    and with the rival on the solver still recovers the cameras of a scene that has no symmetric twin."""
+    import numpy as np
+
+    from distill.camera_solver import _off_plane
+
+    rng = np.random.default_rng(0)
+    ground = np.c_[rng.uniform(-1, 1, (300, 2)), rng.normal(0, 0.002, 300)]
+    box = np.c_[rng.uniform(-0.2, 0.2, (40, 2)), rng.uniform(0.2, 0.6, 40)]
+    off = _off_plane(np.r_[ground, box], 0.02, seed=1)
+    assert not off[:300].any() and off[300:].all()
+    cams, depth = views
+    desc = _ideal_descriptors(cams, depth)
+    rel = torch.cat([cams.cam_from_world, torch.tensor([[[0, 0, 0, 1.0]]]).expand(5, 1, 4)], 1)
+    rel = (rel @ torch.linalg.inv(rel[0]))[:, :3]
+    sol = solve_cameras(desc, depth, cams.K, torch.eye(3, 4).repeat(5, 1, 1), 0.05,
+                        SolverSettings(rival_share=0.5, refine_focal=False))
+    assert sol.solved == 5 and _auc30(sol.cam_from_world, rel)[0] > 90
