@@ -52,7 +52,7 @@ class EvalSettings:
     source_views: int = 4
     target_views: int = 4
     path_steps: int = 3           # cameras per source pair along the TSED path
-    geometry: str = "predicted"   # the teacher's geometry: 'predicted' (the model's) or 'oracle'
+    geometry: str = "predicted"   # the teacher's geometry, one of GEOMETRIES
     cameras: str = "solved"       # predicted geometry's cameras: 'solved' (distill.camera_solver, with a match
     #                               head) or 'head' (the camera head's)
     seed: int = 0
@@ -79,6 +79,14 @@ class EvalTable:
         if not any("lpips" in r for r in self.rows.values()):
             lines += ["", LPIPS_ABSENT]
         return "\n".join(lines)
+
+
+# the teacher's geometry: the model's depth and cameras ("predicted"), the dataset's ("oracle"), or one of each, to
+# tell apart what each costs the generated views: "depth" = the model's depth in the dataset's cameras (at per-view
+# scales fitted to the match head's correspondences under those cameras, as the demo's default does; one
+# normalisation factor without a match head), "cameras" = the dataset's depth in the model's cameras (solved, or
+# the head's)
+GEOMETRIES = ("predicted", "oracle", "depth", "cameras")
 
 
 def ssim(a: Tensor, b: Tensor) -> float:
@@ -164,8 +172,9 @@ def tsed(images: Tensor, K: Tensor, cam_from_world: Tensor, min_matches: int = 1
 
 
 def _nearest_warp(batch: dict, out: dict, target_K: Tensor, target_E: Tensor, geometry: str,
-                  cameras: tuple[Tensor, Tensor] | None = None) -> Tensor:
-    """The source view nearest each target (camera centres), its depth as a mesh, rendered there: [T, 3, H, W]."""
+                  cameras: tuple[Tensor, Tensor] | None = None, given: tuple | None = None) -> Tensor:
+    """The source view nearest each target (camera centres), its depth as a mesh, rendered there: [T, 3, H, W].
+    `given`: (depth [S, H, W], (K, cam_from_world)) of a mixed geometry ("depth", "cameras")."""
     from renderers import Camera
 
     from .geometry import GeometryError, GeometrySource, mesh_from_depth
@@ -173,7 +182,10 @@ def _nearest_warp(batch: dict, out: dict, target_K: Tensor, target_E: Tensor, ge
 
     images = batch["images"][0].detach().float().cpu()                     # [S, 3, H, W]
     S, _, H, W = images.shape
-    if geometry == "predicted":
+    if given is not None:
+        depth, conf = given[0].float().cpu(), None
+        cams = Camera(given[1][0].float().cpu(), given[1][1].float().cpu(), W, H)
+    elif geometry == "predicted":
         src = GeometrySource.from_vggt({k: out[k] for k in ("pose_enc", "depth", "depth_conf")}, images[None])
         depth, cams, conf = src.depth, src.cameras, src.confidence
         if cameras is not None:  # the solved cameras (K [S, 3, 3], cam_from_world [S, 3, 4])
@@ -223,8 +235,8 @@ def evaluate(model, data_path, settings: EvalSettings | None = None, device: str
     from .data.sampling import collate, load_scenes, make_sample
 
     st = settings or EvalSettings()
-    if st.geometry not in ("predicted", "oracle"):
-        raise DistillError(f"geometry: expected 'predicted' or 'oracle', got {st.geometry!r}")
+    if st.geometry not in GEOMETRIES:
+        raise DistillError(f"geometry: expected one of {', '.join(GEOMETRIES)}, got {st.geometry!r}")
     if st.cameras not in ("solved", "head"):
         raise DistillError(f"cameras: expected 'solved' or 'head', got {st.cameras!r}")
     scenes = load_scenes(Path(data_path), model.config.patch_size, st.max_scenes, st.allow_outside)
@@ -266,7 +278,7 @@ def evaluate(model, data_path, settings: EvalSettings | None = None, device: str
         tK_, tE_ = tK[None].to(device), tE[None].to(device)
         # the geometry: the dataset's (oracle) or the model's own from a pass over the sources alone (with targets
         # the joint attention changes the source outputs); teacher, reprojection input and warp share it
-        solved_cams = None
+        solved_cams, warp_geo = None, None
         if st.geometry == "oracle":
             known, given_depth = (batch["K"], batch["cam_from_world"]), batch["depth"]
             rep = reproject(batch["images"], batch["depth"], batch["K"], batch["cam_from_world"], tK_, tE_)
@@ -275,22 +287,40 @@ def evaluate(model, data_path, settings: EvalSettings | None = None, device: str
             geo = model(batch["images"], heads={"camera", "depth"})
             E_p, K_p = decode_pose(geo["pose_enc"].float(), (H, W))
             known, given_depth = (K_p, E_p), geo["depth"][..., 0].float()
-            if matcher is not None and st.cameras == "solved":
-                from .camera_solver import solve_cameras
+            desc = None
+            if matcher is not None:
                 from .correspondence import describe
-                desc = describe(model, matcher, batch["images"][0])
-                sol = solve_cameras(desc.cpu(), given_depth[0].cpu(), K_p[0].cpu(), E_p[0].cpu(),
+                desc = describe(model, matcher, batch["images"][0]).cpu()
+            if st.geometry == "depth":
+                from renderers import Camera
+
+                from .camera_solver import depth_scale_for, fit_depth_to_cameras
+                true_cams = Camera(batch["K"][0].float().cpu(), batch["cam_from_world"][0].float().cpu(), W, H)
+                d = given_depth[0].cpu()
+                k = (fit_depth_to_cameras(desc, d, true_cams, float(matcher.temperature.detach()))
+                     if desc is not None else torch.full((d.shape[0],), depth_scale_for(d, true_cams)))
+                given_depth = (d * k[:, None, None])[None].to(device)
+                known = (batch["K"], batch["cam_from_world"])
+                warp_geo = (given_depth[0].cpu(), (batch["K"][0], batch["cam_from_world"][0]))
+                rep = reproject(batch["images"], given_depth, known[0], known[1], tK_, tE_)
+            elif desc is not None and st.cameras == "solved":
+                from .camera_solver import solve_cameras
+                sol = solve_cameras(desc, given_depth[0].cpu(), K_p[0].cpu(), E_p[0].cpu(),
                                     float(matcher.temperature.detach()))
                 known = (sol.K[None].to(device), sol.cam_from_world[None].to(device))
                 solved_cams = (sol.K, sol.cam_from_world)
-                rep = reproject(batch["images"], given_depth, known[0], known[1], tK_, tE_)
-            else:
-                rep = reproject_outputs(geo, batch["images"], tK_, tE_)
+            if st.geometry == "cameras":  # the dataset's depth under the model's cameras
+                given_depth = batch["depth"].float()
+                warp_geo = (given_depth[0].cpu(), (known[0][0].cpu(), known[1][0].cpu()))
+            if st.geometry != "depth":
+                rep = (reproject(batch["images"], given_depth, known[0], known[1], tK_, tE_)
+                       if solved_cams is not None or st.geometry == "cameras" else
+                       reproject_outputs(geo, batch["images"], tK_, tE_))
         kwargs = {"target_reprojection": rep.to(device).model_input(), "source_depth": given_depth} \
             if conditioned else {}
         # a rays-only nvs_warp model warps by the data's cameras with oracle geometry and by its own otherwise
         out = model(batch["images"], target_cameras=(tK_, tE_),
-                    source_cameras=known if (conditioned or st.geometry == "oracle") else None, **kwargs)
+                    source_cameras=known if (conditioned or st.geometry != "predicted") else None, **kwargs)
         if geo is None:
             geo = out
         steps.update()
@@ -301,7 +331,7 @@ def evaluate(model, data_path, settings: EvalSettings | None = None, device: str
         if "rgb_generated" in out:
             methods.append(("generator_only", out["rgb_generated"][0].float().cpu()))
         t_rgb, t_valid = rep.rgb[0].float().cpu(), rep.valid[0].cpu()
-        warp = _nearest_warp(batch, geo, tK, tE, st.geometry, solved_cams)
+        warp = _nearest_warp(batch, geo, tK, tE, st.geometry, solved_cams, warp_geo)
         steps.update()
         gt = batch["target_images"][0].float().cpu()
         objects = object_masks(scene, views[st.source_views:]) if _is_procedural(Path(data_path), scene.name) \

@@ -4,6 +4,8 @@ LPIPS (with local weights: --lpips-weights), consistency PSNR and TSED against b
 Examples:
   distill eval --data data/eval --geometry oracle      # the shipped weights, the dataset's depth and cameras
   distill eval --data data/eval --geometry model       # the model's own geometry
+  distill eval --data data/eval --geometry depth       # the model's depth in the dataset's cameras (and `cameras`:
+                                                       # the dataset's depth in the model's cameras)
   distill eval --data data/eval --geometry oracle --source-views 1   # one photo in
   distill eval --weights runs/tiny_nvs/model --data data/eval --geometry oracle --out out/eval.json
 Methods: the model's generated views (and, for a model with nvs_warp, its generated colour before the blend:
@@ -37,10 +39,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", type=Path, required=True, help="held-out scenes (distill render-dataset output)")
     p.add_argument("--source-views", type=int, default=4, help="source views per scene fed to the model")
     p.add_argument("--target-views", type=int, default=4, help="held-out views per scene the model renders")
-    p.add_argument("--geometry", choices=("model", "oracle"), default="model",
-                   type=choice(("model", "oracle"), {"predicted": "model"}, "--geometry"),
+    p.add_argument("--geometry", choices=("model", "depth", "cameras", "oracle"), default="model",
+                   type=choice(("model", "depth", "cameras", "oracle"), {"predicted": "model"}, "--geometry"),
                    help="the teacher's geometry (and the cameras of an nvs_warp model's warp): model, the model's "
-                        "prediction, or oracle, the dataset's depth and cameras")
+                        "prediction; oracle, the dataset's depth and cameras; or one of each, to see what each "
+                        "costs: depth, the model's depth in the dataset's cameras (per-view scales fitted as the "
+                        "demo's default does); cameras, the dataset's depth in the model's cameras")
     p.add_argument("--cameras", choices=("solved", "head"), default="solved",
                    help="with --geometry model: cameras solved from the match head's correspondences and the "
                         "depth (default; the camera head's when the weights have no match head) or the head's")
@@ -87,13 +91,17 @@ def _run(args: argparse.Namespace) -> int:
                       max_scenes=args.max_scenes, lpips_weights=lpips,
                       allow_outside=args.allow_outside, cameras=args.cameras)
     matcher = None
-    if args.geometry == "model" and args.cameras == "solved":
+    if args.geometry in ("model", "depth", "cameras") and args.cameras == "solved":
         from ..correspondence import find_matcher
         matcher = find_matcher(model, weights, args.match_weights)
     table = evaluate(model, args.data, st, device=str(resolve_device(args.device)), matcher=matcher)
     print(table.markdown())
-    if args.geometry == "model":
-        print("\ncameras: " + ("solved from the match head's correspondences and the predicted depth "
+    if args.geometry == "depth":
+        print("\ngeometry: the model's depth in the dataset's cameras (" + (
+            "per-view scales fitted to the match head's correspondences under them)" if matcher is not None else
+            "scaled to VGGT's normalisation)"))
+    if args.geometry in ("model", "cameras"):
+        print("\n" + ("depth: the dataset's; " if args.geometry == "cameras" else "") + "cameras: " + ("solved from the match head's correspondences and the predicted depth "
                                "(distill.camera_solver)" if matcher is not None else
                                "the camera head's" + (" (no match head for these weights)" if args.cameras == "solved"
                                                       else "")))

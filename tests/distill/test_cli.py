@@ -104,7 +104,7 @@ def test_issue24_commands_parse_as_written(argv, sizes, capsys):
 
 def test_geometry_and_camera_words_and_aliases(capsys):
     sub = build_parser()._subparsers._group_actions[0].choices
-    assert set(_options(sub["eval"])["--geometry"].choices) == {"model", "oracle"}
+    assert set(_options(sub["eval"])["--geometry"].choices) == {"model", "depth", "cameras", "oracle"}
     assert {"model", "oracle"} <= set(_options(sub["demo"])["--geometry"].choices)
     assert set(_options(sub["eval-geometry"])["--intrinsics"].choices) == {"model", "oracle"}
     for cmd in ("eval", "eval-geometry"):

@@ -171,3 +171,22 @@ def test_eval_of_a_reprojection_model_with_one_source_view(tmp_path):
             if s == 1:
                 assert "tsed" not in r  # one source: no path between sources to judge
     assert "disoccluded" in table.markdown() and "objects" in table.markdown()
+
+
+def test_eval_mixed_geometries_use_one_of_each(tmp_path):
+    """`depth` (the model's depth in the dataset's cameras) and `cameras` (the dataset's depth in the model's
+    cameras) run every method; a name outside GEOMETRIES is refused."""
+    from distill.errors import DistillError
+
+    model = _one_scene_model(tmp_path, seed=5, views=6, nvs_warp=True, nvs_condition="reprojection")
+    teacher = {}
+    for geometry in ("oracle", "predicted", "depth", "cameras"):
+        table = evaluate(model, tmp_path, EvalSettings(source_views=2, target_views=2, path_steps=2,
+                                                       geometry=geometry), progress=False)
+        assert all(math.isfinite(table.rows[m]["psnr"]) for m in ("model", "teacher", "nearest_warp"))
+        teacher[geometry] = table.rows["teacher"]["psnr"]
+    # the model's depth in the dataset's cameras: a teacher of its own (this untrained model's cameras put both the
+    # predicted and the `cameras` teacher outside the targets' views, so those two cannot be told apart here)
+    assert len({round(teacher[g], 4) for g in ("oracle", "predicted", "depth")}) == 3, teacher
+    with pytest.raises(DistillError, match="geometry"):
+        evaluate(model, tmp_path, EvalSettings(geometry="truth"), progress=False)
