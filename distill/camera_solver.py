@@ -181,7 +181,9 @@ class SolvedCameras:
     head_disagreement_deg: float = float("nan")   # median rotation angle between the head's and the solved poses
     head_translation_disagreement_deg: float = float("nan")  # median pair translation-direction angle between them
     pnp_cam_from_world: Tensor | None = None      # the poses after the PnP stage (before BA), for the stage table
-    depth_scales: Tensor | None = None            # [S]: the depth-anchored BA's scale of each view's depth (1: none)
+    # [S]: each view's predicted depth times this lies on the solved points (the reference view's is 1); the views
+    # of VGGT's depth are consistent only up to a scale each (the tiny model's 22 % apart, median)
+    depth_scales: Tensor | None = None
     #   not applied to the geometry's depth: measured with `distill eval --geometry model`, scaling it moves the
     #   generated views +0.4 dB on data/eval and -0.3 dB on data/eval_varied (consistency -0.7 / +1.3 dB)
 
@@ -394,10 +396,13 @@ def _tracks(matches: dict, depth: Tensor, S: int) -> list[tuple[int, Tensor, lis
     return out
 
 
-def _bundle_adjust(K: Tensor, E: Tensor, depth: Tensor, tracks, w: int, h: int, st: SolverSettings
-                   ) -> tuple[Tensor, Tensor, float, int, float]:
-    """COLMAP's bundle adjustment of E (all but view 0), the track points and (refine_focal) each focal length.
-    Returns (K, E, median reprojection px after, tracks used, depth-scale ratio applied)."""
+def _bundle_adjust(K: Tensor, E: Tensor, depth: Tensor, tracks, w: int, h: int, st: SolverSettings,
+                   scales: Tensor | None = None, min_anchors: int = 20) -> tuple[Tensor, Tensor, float, int, Tensor]:
+    """COLMAP's bundle adjustment of E (all but view 0), the track points and (refine_focal) each focal length,
+    the points lifted from the depth times `scales` [S] (the depth-anchored BA's; None: 1).
+    Returns (K, E, median reprojection px after, tracks used, per-view depth scales [S]): the factor that puts each
+    view's predicted depth onto the solved points (the median over the tracks anchored in it of solved / predicted
+    depth; 1 where fewer than `min_anchors` are), the points' overall scale set from the depth."""
     import pycolmap
 
     S = E.shape[0]
@@ -408,9 +413,10 @@ def _bundle_adjust(K: Tensor, E: Tensor, depth: Tensor, tracks, w: int, h: int, 
     # every track at once: its point lifted from the query view's depth, and the views whose match reprojects
     # within max_error_px (the query view always)
     Xs, member_rows, pix_rows, anchors, zs = [], [], [], [], []
+    k_in = torch.ones(S, dtype=F64) if scales is None else scales.to(F64)
     for i, q, obs in tracks:
         z = depth[i, q[:, 1].long(), q[:, 0].long()].to(F64)
-        X = _lift(q.to(F64), z, K[i].to(F64), E[i].to(F64))
+        X = _lift(q.to(F64), z * k_in[i], K[i].to(F64), E[i].to(F64))
         members = torch.zeros(len(q), S, dtype=torch.bool)
         pix = torch.full((len(q), S, 2), float("nan"), dtype=F64)
         pix[:, i] = q.to(F64)
@@ -424,13 +430,13 @@ def _bundle_adjust(K: Tensor, E: Tensor, depth: Tensor, tracks, w: int, h: int, 
         Xs.append(X), member_rows.append(members), pix_rows.append(pix)
         anchors.append(torch.full((len(q),), i)), zs.append(z)
     if not Xs:
-        return K, E, float("nan"), 0, 1.0
+        return K, E, float("nan"), 0, torch.ones(S, dtype=F64)
     members, pix = torch.cat(member_rows), torch.cat(pix_rows)
     keep = members.sum(1) >= 2
     X_all, members, pix = torch.cat(Xs)[keep], members[keep], pix[keep]
     anchor, z_all = torch.cat(anchors)[keep], torch.cat(zs)[keep]
     if not len(X_all):
-        return K, E, float("nan"), 0, 1.0
+        return K, E, float("nan"), 0, torch.ones(S, dtype=F64)
     if len(X_all) > st.max_ba_points:                                                  # a seeded subsample
         g = torch.Generator().manual_seed(st.seed)
         pick = torch.randperm(len(X_all), generator=g)[:st.max_ba_points].sort().values
@@ -490,13 +496,28 @@ def _bundle_adjust(K: Tensor, E: Tensor, depth: Tensor, tracks, w: int, h: int, 
     P = torch.as_tensor(np.stack([rec.points3D[pid].xyz for pid in point_ids]), dtype=F64)    # [P, 3] COLMAP world
     Pw = P @ E4[0, :3, :3].T + E4[0, :3, 3]                                            # into the first camera's frame
     zc = ((E2[anchor, :, :3] @ Pw[:, :, None])[..., 0] + E2[anchor, :, 3])[:, 2]
-    ratios = (z_all / zc)[zc > 0]
+    good = zc > 0
+    # the reference view's depth sets the scale, as in the depth-anchored BA (all the tracks where it has too few)
+    ref = good & (anchor == 0)
+    ratios = (z_all / zc)[ref if int(ref.sum()) >= min_anchors else good]
     s = float(np.median(ratios.numpy())) if len(ratios) else 1.0
     s = s if math.isfinite(s) and s > 0 else 1.0
     E2[:, :, 3] *= s
+    # each view's depth onto the solved points: the predicted depth's scale differs between views (VGGT's depth is
+    # one frame's only up to each view's scale: on the 36 validation scenes the tiny model's views are off one
+    # another by 22 % (median |log|); the reprojection of a view's depth through the solved cameras needs it)
+    k = torch.ones(S, dtype=F64)
+    for v in range(S):
+        sel = good & (anchor == v)
+        if int(sel.sum()) >= min_anchors:
+            kv = float(torch.median(zc[sel] * s / z_all[sel]))
+            if math.isfinite(kv) and kv > 0:
+                k[v] = kv
+    if int(ref.sum()) >= min_anchors:
+        k[0] = 1.0  # by the scale's definition (the median of the reciprocals is 1 only to rounding)
     rec.update_point_3d_errors()
     err = float(np.median([p.error for p in rec.points3D.values()])) if rec.num_points3D() else float("nan")
-    return K2.float(), E2.float(), err, len(point_ids), s
+    return K2.float(), E2.float(), err, len(point_ids), k
 
 
 def _skew_exp(w: Tensor) -> Tensor:
@@ -837,12 +858,13 @@ def solve_cameras(descriptors: Tensor, depth: Tensor, K: Tensor, head_cam_from_w
             Kb, Eb, err, n_tracks = (_depth_bundle_adjust(K, E, obs, st, refine, scales=found) if obs else
                                      (K, E, float("nan"), 0))
         if st.bundle in ("points", "depth+points"):
-            Kb, Eb, err, n_tracks, _ = _bundle_adjust(Kb.to(F64), Eb.to(F64), depth, tracks, w, h, st)
-            found = []
+            lift = torch.tensor(found, dtype=F64) if found else None
+            Kb, Eb, err, n_tracks, k_points = _bundle_adjust(Kb.to(F64), Eb.to(F64), depth, tracks, w, h, st, lift)
+            found = k_points.tolist()
         ok = math.isfinite(err) and torch.isfinite(Eb).all() and torch.isfinite(Kb).all() and (Kb[:, 0, 0] > 0).all()
         if ok:
             K, E, reproj = Kb.to(F64), Eb.to(F64), err
-            if st.bundle == "depth" and found:
+            if found:
                 scales = torch.tensor(found, dtype=F64)
             for v in posed:
                 if v:
@@ -1001,8 +1023,9 @@ def solve_geometry(model, matcher, src, *, K=None, settings: SolverSettings | No
         sol.warnings.append(f"frame(s) {', '.join(map(str, flat))} carry no texture (pixel spread under 1 %): the "
                             "matches and so the solved cameras there mean nothing")
     cams = Camera(sol.K, sol.cam_from_world, src.cameras.width, src.cameras.height)
-    out = GeometrySource(src.images, cams, src.depth, src.confidence, unproject(src.depth, cams),
-                         torch.eye(4), src.kind)
+    # each view's depth at the solved scale (SolvedCameras.depth_scales; the reference view's stays as predicted)
+    depth = src.depth * sol.depth_scales.to(src.depth)[:, None, None]
+    out = GeometrySource(src.images, cams, depth, src.confidence, unproject(depth, cams), torch.eye(4), src.kind)
     # the head against the solver: a large disagreement means one of them is wrong (the trust warning says so)
     from .geometry import rotation_angle_deg
     solved = [v for v in range(S) if sol.source[v] not in ("head", "reference")]

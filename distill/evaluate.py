@@ -172,7 +172,7 @@ def tsed(images: Tensor, K: Tensor, cam_from_world: Tensor, min_matches: int = 1
 
 
 def _nearest_warp(batch: dict, out: dict, target_K: Tensor, target_E: Tensor, geometry: str,
-                  cameras: tuple[Tensor, Tensor] | None = None, given: tuple | None = None) -> Tensor:
+                  cameras: tuple[Tensor, Tensor, Tensor] | None = None, given: tuple | None = None) -> Tensor:
     """The source view nearest each target (camera centres), its depth as a mesh, rendered there: [T, 3, H, W].
     `given`: (depth [S, H, W], (K, cam_from_world)) of a mixed geometry ("depth", "cameras")."""
     from renderers import Camera
@@ -188,8 +188,9 @@ def _nearest_warp(batch: dict, out: dict, target_K: Tensor, target_E: Tensor, ge
     elif geometry == "predicted":
         src = GeometrySource.from_vggt({k: out[k] for k in ("pose_enc", "depth", "depth_conf")}, images[None])
         depth, cams, conf = src.depth, src.cameras, src.confidence
-        if cameras is not None:  # the solved cameras (K [S, 3, 3], cam_from_world [S, 3, 4])
+        if cameras is not None:  # the solved cameras (K [S, 3, 3], cam_from_world [S, 3, 4], depth scales [S])
             cams = Camera(cameras[0].float().cpu(), cameras[1].float().cpu(), W, H)
+            depth = depth * cameras[2].float().cpu()[:, None, None]
     else:
         depth, conf = batch["depth"][0].float().cpu(), None
         cams = Camera(batch["K"][0].float().cpu(), batch["cam_from_world"][0].float().cpu(), W, H)
@@ -308,7 +309,9 @@ def evaluate(model, data_path, settings: EvalSettings | None = None, device: str
                 sol = solve_cameras(desc, given_depth[0].cpu(), K_p[0].cpu(), E_p[0].cpu(),
                                     float(matcher.temperature.detach()))
                 known = (sol.K[None].to(device), sol.cam_from_world[None].to(device))
-                solved_cams = (sol.K, sol.cam_from_world)
+                solved_cams = (sol.K, sol.cam_from_world, sol.depth_scales)
+                # each view's depth at the solved scale, as solve_geometry gives it
+                given_depth = given_depth * sol.depth_scales.to(given_depth)[None, :, None, None]
             if st.geometry == "cameras":  # the dataset's depth under the model's cameras
                 given_depth = batch["depth"].float()
                 warp_geo = (given_depth[0].cpu(), (known[0][0].cpu(), known[1][0].cpu()))

@@ -410,7 +410,10 @@ def evaluate_geometry(model, data_path, settings: GeometrySettings | None = None
             table.stages.setdefault("ba", []).append(t_desc + sum(x.seconds for x in sol.stages))
             preds["model · head"] = head
             preds["model · pnp"] = head | {"E": sol.pnp_cam_from_world.to(F64), "K": K0}
-            preds["model"] = head | {"E": sol.cam_from_world.to(F64), "K": sol.K.to(F64)}
+            # the solved geometry: the solved cameras and each view's depth at its solved scale (the per-frame depth
+            # metrics do not change; the per-scene ones say how well the views' depths now agree in scale)
+            preds["model"] = head | {"E": sol.cam_from_world.to(F64), "K": sol.K.to(F64),
+                                     "depth": head["depth"] * sol.depth_scales.to(head["depth"])[:, None, None]}
         if st.colmap:
             from .sfm import colmap_cameras
 

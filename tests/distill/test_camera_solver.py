@@ -155,6 +155,24 @@ def test_free_track_depths_undo_a_depth_shape_error(views):
     assert got[0.2][0] > 90 and got[0.2][1] < 0.06, got         # ... and the free track depths undo it
 
 
+def test_solved_depth_scales_undo_a_scale_error_between_the_views(views):
+    """VGGT's depth of each view is right only up to a scale of its own (the tiny model's views are 22 % apart,
+    median): the solver gives the factor that puts each view's depth onto the solved points, the reference view's
+    1, and the cameras at the reference view's scale."""
+    cams, depth = views
+    desc = _ideal_descriptors(cams, depth)
+    rel = torch.cat([cams.cam_from_world, torch.tensor([[[0, 0, 0, 1.0]]]).expand(5, 1, 4)], 1)
+    rel = (rel @ torch.linalg.inv(rel[0]))[:, :3]
+    off = torch.tensor([1.0, 1.3, 0.75, 1.2, 0.85])
+    sol = solve_cameras(desc, depth * off[:, None, None], cams.K, torch.eye(3, 4).repeat(5, 1, 1), 0.05)
+    assert _auc30(sol.cam_from_world, rel)[0] > 90
+    assert sol.depth_scales[0] == 1.0
+    assert float((sol.depth_scales * off - 1).abs().max()) < 0.03, sol.depth_scales * off
+    # the translations at the reference view's (true) scale
+    t, t_true = sol.cam_from_world[1:, :, 3].norm(dim=-1), rel[1:, :, 3].norm(dim=-1)
+    assert float((t / t_true - 1).abs().max()) < 0.03, t / t_true
+
+
 def test_solver_bad_input_is_refused_or_falls_back_by_name(views):
     cams, depth = views
     desc = _ideal_descriptors(cams, depth)
