@@ -17,6 +17,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
+from torch import Tensor
 
 from .correspondence import evaluate_matches, exact_matches, match_loss, save_matcher
 from .errors import DistillError
@@ -48,6 +49,38 @@ class MatchTrainSettings:
     init: str = ""                                  # start from the match head in this folder ("" = random)
     stop_at: int = 0                                # end after this step, the schedule still over `steps` (how a
     #                                                 run stopped by hand and resumed with other steps is redone)
+    augment: float = 0.0                            # photometric augmentation's strength (photometric_augment);
+    #                                                 0 = none, as rounds 1-5 were trained; round 6 used 1
+
+
+def photometric_augment(images: Tensor, strength: float, generator: torch.Generator) -> Tensor:
+    """Each view of images [S, 3, H, W] (in [0, 1]) under its own blur, exposure, contrast, gamma, colour balance
+    and pixel noise, drawn from `generator`. strength 1: a Gaussian blur of up to 1 px, gain exp(±0.35), contrast
+    exp(±0.25), gamma exp(±0.3), channel gains exp(±0.06), noise of standard deviation up to 0.05. What it stands
+    for: a path tracer's filtered textures and sampling noise (data/eval_varied and the ring splits are Mitsuba's,
+    the match head's first training sets GL's) and a camera's exposure. The correspondences do not change:
+    geometry moves pixels, this never does. strength 0 returns `images` itself."""
+    if strength <= 0:
+        return images
+    S = images.shape[0]
+
+    def u(*shape):  # uniform in [-strength, strength]
+        return (torch.rand(*shape, generator=generator) * 2 - 1) * strength
+
+    sigma_blur = strength * torch.rand(S, generator=generator)                   # px
+    t = torch.arange(-2, 3, dtype=images.dtype)
+    kern = torch.exp(-0.5 * (t[None] / sigma_blur.clamp_min(1e-3)[:, None]) ** 2)
+    kern = kern / kern.sum(-1, keepdim=True)                                      # [S, 5]
+    x = torch.nn.functional.pad(images.clamp(0, 1), (2, 2, 2, 2), mode="replicate")
+    x = sum(kern[:, k, None, None, None] * x[..., k:k + x.shape[-1] - 4] for k in range(5))
+    x = sum(kern[:, k, None, None, None] * x[..., k:k + x.shape[-2] - 4, :] for k in range(5))
+    x = x ** torch.exp(0.3 * u(S, 1, 1, 1))
+    mean = x.mean(dim=(1, 2, 3), keepdim=True)
+    x = (x - mean) * torch.exp(0.25 * u(S, 1, 1, 1)) + mean
+    x = x * torch.exp(0.35 * u(S, 1, 1, 1)) * torch.exp(0.06 * u(S, 3, 1, 1))
+    sigma = 0.05 * strength * torch.rand(S, 1, 1, 1, generator=generator)
+    x = x + sigma * torch.randn(x.shape, generator=generator)
+    return x.clamp(0, 1)
 
 
 def train_matcher(st: MatchTrainSettings, resume: bool = False, progress: bool = True) -> Path:
@@ -62,6 +95,8 @@ def train_matcher(st: MatchTrainSettings, resume: bool = False, progress: bool =
         raise DistillError("--data: pass at least one dataset folder (distill render-dataset output)")
     if st.views < 2 or st.pairs < 1 or st.queries < 1:
         raise DistillError("--views must be >= 2, --pairs and --queries >= 1")
+    if not 0 <= st.augment <= 2:
+        raise DistillError(f"--augment: expected a strength from 0 (none) to 2, got {st.augment}")
     out = Path(st.out)
     ck = out / "checkpoint.pt"
     if resume and not ck.is_file():
@@ -116,7 +151,10 @@ def _loop(st, model, head, opt, rng, step, scenes, out: Path, ck: Path, progress
         scene = scenes[rng.randrange(len(scenes))]
         views = rng.sample(range(scene.images.shape[0]), st.views)
         s = make_sample(scene, views, st.views)
-        x = s["images"][None]
+        x = s["images"]
+        if st.augment > 0:  # its own stream, so that augment 0 replays rounds 1-5 exactly
+            x = photometric_augment(x, st.augment, torch.Generator().manual_seed(rng.randrange(1 << 30)))
+        x = x[None]
         with torch.no_grad():
             layers = model.aggregator(x, keep=set(model.config.dpt_layers))
         desc = head(layers, x, model.aggregator.patch_start_idx)[0]                  # [S, D, H, W]

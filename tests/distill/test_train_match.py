@@ -124,3 +124,39 @@ def test_train_match_init_fine_tunes_a_saved_head_and_refuses_another_shape(data
     assert main(args + ["--out", str(tmp_path / "other"), "--dim", "16", "--init", str(first)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--dim 32" in err[0] and not (tmp_path / "other").exists()
+
+
+def test_photometric_augment_is_seeded_bounded_per_view_and_a_no_op_at_zero():
+    from distill.train_match import photometric_augment
+
+    g = torch.Generator().manual_seed(0)
+    images = torch.rand(4, 3, 20, 24, generator=g)
+    assert photometric_augment(images, 0.0, torch.Generator().manual_seed(1)) is images
+    a = photometric_augment(images, 1.0, torch.Generator().manual_seed(1))
+    b = photometric_augment(images, 1.0, torch.Generator().manual_seed(1))
+    c = photometric_augment(images, 1.0, torch.Generator().manual_seed(2))
+    assert a.shape == images.shape and torch.equal(a, b) and not torch.equal(a, c)
+    assert a.min() >= 0 and a.max() <= 1
+    # a flat grey view: no blur or contrast can change it, so its mean is the gamma and gains' alone, within their
+    # bounds (0.5 ** exp(±0.3) * exp(±0.35) * exp(±0.06)), and each view draws its own
+    flat = torch.full((6, 3, 16, 16), 0.5)
+    m = photometric_augment(flat, 1.0, torch.Generator().manual_seed(3)).mean(dim=(1, 2, 3))
+    import math
+    lo, hi = 0.5 ** math.exp(0.3) * math.exp(-0.41), 0.5 ** math.exp(-0.3) * math.exp(0.41)
+    assert ((m > lo - 0.01) & (m < hi + 0.01)).all() and m.std() > 0.02
+    # the blur keeps a step edge's sides and spreads it over at most 2 px either way
+    step = torch.zeros(1, 3, 8, 16)
+    step[..., 8:] = 1.0
+    quiet = photometric_augment(step, 1.0, torch.Generator().manual_seed(5))
+    assert (quiet[..., :5] < 0.25).all() and (quiet[..., 11:] > 0.5).all()
+
+
+def test_train_match_with_augment_trains_and_refuses_a_strength_out_of_range(dataset, tmp_path, capsys):
+    args = ["train-match", "--data", str(dataset), "--views", "2", "--pairs", "1", "--queries", "32",
+            "--log-every", "1", "--no-progress", "--steps", "1"]
+    assert main(args + ["--out", str(tmp_path / "aug"), "--augment", "1"]) == 0
+    assert json.loads((tmp_path / "aug" / "settings.json").read_text())["augment"] == 1.0
+    capsys.readouterr()
+    assert main(args + ["--out", str(tmp_path / "bad"), "--augment", "3"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--augment" in err[0] and not (tmp_path / "bad").exists()
