@@ -50,15 +50,24 @@ class MatchTrainSettings:
     stop_at: int = 0                                # end after this step, the schedule still over `steps` (how a
     #                                                 run stopped by hand and resumed with other steps is redone)
     augment: float = 0.0                            # photometric augmentation's strength (photometric_augment);
-    #                                                 0 = none, as rounds 1-5 were trained; round 6 used 1
+    #                                                 0 = none, as every shipped round was trained. Fine-tuned
+    #                                                 from round 5 at 1 (2026-12-21), δ2 on data/val_var_mi fell
+    #                                                 from 30.9 to 27.8 and on data/val_var from 28.6 to 24.0
+    #                                                 by step 1,000 of 2,500; stopped there
 
 
 def photometric_augment(images: Tensor, strength: float, generator: torch.Generator) -> Tensor:
-    """Each view of images [S, 3, H, W] (in [0, 1]) under its own blur, exposure, contrast, gamma, colour balance
-    and pixel noise, drawn from `generator`. strength 1: a Gaussian blur of up to 1 px, gain exp(±0.35), contrast
-    exp(±0.25), gamma exp(±0.3), channel gains exp(±0.06), noise of standard deviation up to 0.05. What it stands
-    for: a path tracer's filtered textures and sampling noise (data/eval_varied and the ring splits are Mitsuba's,
-    the match head's first training sets GL's) and a camera's exposure. The correspondences do not change:
+    """The views of one sample, images [S, 3, H, W] in [0, 1], under one tone (exposure, contrast, gamma, colour
+    balance) shared by all of them and a blur and pixel noise of each view's own, drawn from `generator`.
+    strength 1: gain exp(±0.35), contrast exp(±0.25), gamma exp(±0.3), channel gains exp(±0.06), a Gaussian blur
+    of up to 1 px, noise of standard deviation up to 0.05.
+
+    What it stands for: a path tracer's tone, filtered textures and sampling noise (data/eval_varied and the ring
+    splits are Mitsuba's, the match head's first training sets GL's). Measured on data/eval_varied against the same
+    scenes rendered by GL (δ2 of the round-5 head, 34.8 on GL's): Mitsuba's 21.1; GL's under one darker tone for
+    all views (gamma 1.2, gain 0.9) 21.4; under a 0.7 px blur and noise of 0.02, 29.1. The tone is shared: drawn
+    for each view apart (at strength 0.3 it took the round-5 head from 32.9 to 10.3 on data/val_var_mi, at 1 to
+    2.8), a run fine-tuned with it fell from 32.9 to 15.9 in 500 steps. The correspondences do not change:
     geometry moves pixels, this never does. strength 0 returns `images` itself."""
     if strength <= 0:
         return images
@@ -74,10 +83,10 @@ def photometric_augment(images: Tensor, strength: float, generator: torch.Genera
     x = torch.nn.functional.pad(images.clamp(0, 1), (2, 2, 2, 2), mode="replicate")
     x = sum(kern[:, k, None, None, None] * x[..., k:k + x.shape[-1] - 4] for k in range(5))
     x = sum(kern[:, k, None, None, None] * x[..., k:k + x.shape[-2] - 4, :] for k in range(5))
-    x = x ** torch.exp(0.3 * u(S, 1, 1, 1))
-    mean = x.mean(dim=(1, 2, 3), keepdim=True)
-    x = (x - mean) * torch.exp(0.25 * u(S, 1, 1, 1)) + mean
-    x = x * torch.exp(0.35 * u(S, 1, 1, 1)) * torch.exp(0.06 * u(S, 3, 1, 1))
+    x = x ** torch.exp(0.3 * u(1, 1, 1, 1))
+    mean = x.mean()
+    x = (x - mean) * torch.exp(0.25 * u(1, 1, 1, 1)) + mean
+    x = x * torch.exp(0.35 * u(1, 1, 1, 1)) * torch.exp(0.06 * u(1, 3, 1, 1))
     sigma = 0.05 * strength * torch.rand(S, 1, 1, 1, generator=generator)
     x = x + sigma * torch.randn(x.shape, generator=generator)
     return x.clamp(0, 1)

@@ -137,13 +137,18 @@ def test_photometric_augment_is_seeded_bounded_per_view_and_a_no_op_at_zero():
     c = photometric_augment(images, 1.0, torch.Generator().manual_seed(2))
     assert a.shape == images.shape and torch.equal(a, b) and not torch.equal(a, c)
     assert a.min() >= 0 and a.max() <= 1
-    # a flat grey view: no blur or contrast can change it, so its mean is the gamma and gains' alone, within their
-    # bounds (0.5 ** exp(±0.3) * exp(±0.35) * exp(±0.06)), and each view draws its own
-    flat = torch.full((6, 3, 16, 16), 0.5)
-    m = photometric_augment(flat, 1.0, torch.Generator().manual_seed(3)).mean(dim=(1, 2, 3))
+    # flat grey views: no blur or contrast can change them, so their mean is the gamma and gains' alone, within
+    # their bounds (0.5 ** exp(±0.3) * exp(±0.35) * exp(±0.06)); the tone is one for all the views of a sample,
+    # and another sample draws another
     import math
+    flat = torch.full((6, 3, 16, 16), 0.5)
     lo, hi = 0.5 ** math.exp(0.3) * math.exp(-0.41), 0.5 ** math.exp(-0.3) * math.exp(0.41)
-    assert ((m > lo - 0.01) & (m < hi + 0.01)).all() and m.std() > 0.02
+    means = []
+    for seed in range(4):
+        m = photometric_augment(flat, 1.0, torch.Generator().manual_seed(seed)).mean(dim=(1, 2, 3))
+        assert ((m > lo - 0.01) & (m < hi + 0.01)).all() and float(m.max() - m.min()) < 0.01
+        means.append(float(m.mean()))
+    assert max(means) - min(means) > 0.05
     # the blur keeps a step edge's sides and spreads it over at most 2 px either way
     step = torch.zeros(1, 3, 8, 16)
     step[..., 8:] = 1.0
