@@ -1,6 +1,6 @@
 """Reproduce the shipped weights (distill/assets/weights/tiny_nvs) from nothing: render the training data, train the
 stages of configs/ in order (1-5, 7a-7c, 9), each from the previous stage's run output, write the float16 copy, and
-train the match head on it (`distill train-match`). configs/README.md lists the stages.
+train the match head on it (`distill train-match`, rounds 1-6). configs/README.md lists the stages.
 
   python scripts/reproduce_weights.py                 # hours of CPU (about 7 h on 2 cores); data/ and runs/ here
   python scripts/reproduce_weights.py --work DIR      # the same in DIR/data, DIR/runs, DIR/weights
@@ -43,6 +43,10 @@ DATASETS = [
     ("train_mvar", 300, ["--rig", "varied", "--views", "8", *VIEWS, "--seed", "40000", "--renderer", "gl"]),
     ("val_m30", 4, ["--rig", "varied", "--ground-texture", "noise", "--azimuth-span", "30", "--views", "8", *VIEWS,
                     "--seed", "60000", "--renderer", "gl"]),
+    # Mitsuba's renders (the default renderer) for the match head's round 6 (2026-12-21)
+    ("train_mvar_mi", 120, ["--rig", "varied", "--views", "8", *VIEWS, "--seed", "46000"]),
+    ("train_ring_mi", 48, ["--views", "8", *RING, "--seed", "47000"]),
+    ("val_var_mi", 4, ["--rig", "varied", "--views", "8", *VIEWS, "--seed", "66000"]),
 ]
 # folders of links: the union of other datasets' scenes
 UNIONS = [("train_geometry2", ["train", "train_varied", "train_varied2", "train_varied3"]),
@@ -64,6 +68,10 @@ LATER_ROUNDS = [["--out", "runs/match3", "--init", "runs/match2", "--steps", "35
                 ["--out", "runs/match5", "--init", "runs/match4", "--steps", "3500", "--lr", "0.00025", "--seed", "4"]]
 MATCH_LATER = ["--data", "data/train_m30", "data/train_m90", "data/train_mvar", "--pairs", "4",
                "--eval-data", "data/val_m30", "--eval-scenes", "2"]
+# round 6 (2026-12-21, second session), from round 5: + Mitsuba's varied and ring renders, at most 160 scenes a set
+ROUND6 = ["--data", "data/train_m30", "data/train_m90", "data/train_mvar", "data/train_mvar_mi", "data/train_ring_mi",
+          "--max-scenes", "160", "--pairs", "4", "--eval-data", "data/val_var_mi", "--eval-scenes", "2",
+          "--out", "runs/match6", "--init", "runs/match5", "--steps", "2500", "--lr", "0.00015", "--seed", "6"]
 SMOKE_TRAIN = ["steps=1", "stop_at=0", "checkpoint_every=1", "log_every=1", "threads=1"]
 SMOKE_MATCH = ["--steps", "1", "--save-every", "1", "--log-every", "1", "--eval-scenes", "1", "--queries", "32"]
 
@@ -170,7 +178,11 @@ def reproduce(work: Path, smoke: bool = False) -> Path:
             if smoke:
                 extra = extra[:extra.index("--steps")] + extra[extra.index("--steps") + 2:] + SMOKE_MATCH
             _cli(["train-match", *later, *extra, "--weights", str(weights), "--no-progress"])
-        for f in sorted((work / "runs" / LATER_ROUNDS[-1][1].split("/")[-1]).glob("match_head.*")):
+        last = [str(work / a) if a.startswith(("data/", "runs/")) else a for a in ROUND6]
+        if smoke:
+            last = last[:last.index("--steps")] + last[last.index("--steps") + 2:] + SMOKE_MATCH
+        _cli(["train-match", *last, "--weights", str(weights), "--no-progress"])
+        for f in sorted((work / "runs" / "match6").glob("match_head.*")):
             shutil.copy2(f, weights / f.name)
     return weights
 
