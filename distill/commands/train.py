@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 from pathlib import Path
 
 
@@ -44,4 +45,12 @@ def run(args: argparse.Namespace) -> int:
         if cfg.eval.data and (table := curve_markdown(Path(cfg.out) / CURVE)):
             print(f"train: held-out geometry on {cfg.eval.data} against training time ({CURVE}):\n{table}")
         print(f"train: step {record['step']} loss {record['loss']:.5f}; checkpoint and model in {cfg.out}")
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        # a torchrun worker, its process group already destroyed and every output written (atomically): end here.
+        # gloo's threads torn down in interpreter finalisation can abort a finished worker ("terminate called
+        # without an active exception", SIGABRT: seen once in CI on a 2-process FSDP resume), which torchrun would
+        # report as a failed run
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(0)
     return 0
