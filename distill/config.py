@@ -78,10 +78,17 @@ class ReprojectionConfig:
     depth noise (sigma depth_noise), every source camera but the first turned about its own centre by up to
     rotation_deg (random axis) and its centre moved by up to `translation` (the sample's units: VGGT's scale),
     and each source but the first left out of the reprojection with probability drop_view. The consistency loss always compares with the clean data
-    geometry's reprojection (oracle teacher), never with the perturbed input."""
+    geometry's reprojection (oracle teacher), never with the perturbed input.
+
+    geometry "solved": per sample with probability predicted_share, the geometry inference gives (distill eval
+    --geometry predicted, solve_geometry): the model's depth at the solved per-view scales under the cameras that
+    distill.camera_solver solves from the match head's correspondences (`match_head`), the targets' cameras as the
+    data gives them; otherwise the data's, perturbed as above. The match head reads the aggregator's tokens, so
+    train the generator alone with it (model.train_only=nvs): a changed aggregator would leave the head stale."""
 
     geometry: str = "data"
     predicted_share: float = 0.25
+    match_head: str = ""          # geometry=solved: the folder of the match head ("" = model.init's folder)
     augment: float = 0.5
     scale_error: float = 0.1
     depth_noise: float = 0.01
@@ -212,8 +219,18 @@ class TrainConfig:
         if self.model.condition == "reprojection" and self.model.kind != "nvs":
             problems.append("model.condition=reprojection needs model.kind=nvs")
         r = self.reprojection
-        if r.geometry not in ("data", "predicted", "mixed"):
-            problems.append(f"reprojection.geometry={r.geometry!r}: use data, predicted or mixed")
+        if r.geometry not in ("data", "predicted", "mixed", "solved"):
+            problems.append(f"reprojection.geometry={r.geometry!r}: use data, predicted, mixed or solved")
+        if r.geometry == "solved":
+            trains_aggregator = not self.model.freeze_aggregator and (
+                not self.model.train_only or any(x.strip().startswith("aggregator")
+                                                 for x in self.model.train_only.split(",")))
+            if trains_aggregator:
+                problems.append("reprojection.geometry=solved: the match head reads the aggregator's tokens; train "
+                                "the generator alone (model.train_only=nvs) or set model.freeze_aggregator=true")
+            if not (r.match_head or self.model.init):
+                problems.append("reprojection.geometry=solved: set reprojection.match_head (a folder with "
+                                "match_head.safetensors) or model.init")
         if not (0 <= r.predicted_share <= 1 and 0 <= r.augment <= 1 and 0 <= r.drop_view < 1):
             problems.append("reprojection: predicted_share and augment in [0, 1], drop_view in [0, 1)")
         if min(r.scale_error, r.depth_noise, r.rotation_deg, r.translation) < 0:

@@ -138,6 +138,7 @@ def make_objective(cfg: TrainConfig, teacher: Teacher | None = None) -> Objectiv
     conditioned = generative and cfg.model.condition == "reprojection"
     if conditioned and cfg.reprojection.geometry != "predicted" and not needs_depth:
         needs_depth = True  # the data's geometry is the reprojection's
+    matcher: dict = {}  # geometry=solved: the match head, loaded at the first step (it needs the model's config)
 
     def objective(model: nn.Module, batch: dict, amp) -> tuple[Tensor, dict]:
         if needs_depth and not bool(batch["has_depth"].all()):
@@ -148,7 +149,7 @@ def make_objective(cfg: TrainConfig, teacher: Teacher | None = None) -> Objectiv
         clean, info = None, {}  # the clean data reprojection when this step built one; reprojection metrics
         with amp():
             if conditioned:
-                known, given_depth, rep_in, clean, info = _reprojection_input(model, batch, cfg)
+                known, given_depth, rep_in, clean, info = _reprojection_input(model, batch, cfg, matcher)
                 out = model(batch["images"], target_cameras=(batch["target_K"], batch["target_cam_from_world"]),
                             source_cameras=known, heads=heads, target_reprojection=rep_in, source_depth=given_depth)
             elif cfg.model.kind == "nvs" and not generative:  # VGGT alone: no target frames
@@ -193,7 +194,48 @@ def make_objective(cfg: TrainConfig, teacher: Teacher | None = None) -> Objectiv
     return objective
 
 
-def _reprojection_input(model: nn.Module, batch: dict, cfg: TrainConfig):
+def _solved_geometry(model: nn.Module, images: Tensor, cfg: TrainConfig, matcher: dict, solve: Tensor):
+    """reprojection.geometry=solved: for each sample b with solve[b], the model's depth at the solved per-view
+    scales and the cameras distill.camera_solver solves from the match head's correspondences (as distill eval
+    --geometry predicted builds them); None for the others. Returns [(K [S, 3, 3], cam_from_world [S, 3, 4],
+    depth [S, H, W]) or None] and the share of source views the solver posed."""
+    from model import decode_pose
+
+    from .camera_solver import SolverError, solve_cameras
+    from .correspondence import describe, load_matcher
+
+    core = getattr(model, "module", model)
+    if "head" not in matcher:
+        folder = cfg.reprojection.match_head or str(Path(cfg.model.init) if Path(cfg.model.init).is_dir()
+                                                    else Path(cfg.model.init).parent)
+        try:
+            matcher["head"] = load_matcher(folder, core.config, device=images.device)
+        except DistillError as exc:
+            raise ConfigError(f"reprojection.match_head: {exc}") from None
+    head = matcher["head"]
+    out, posed, total = [], 0, 0
+    for b in range(images.shape[0]):
+        if not bool(solve[b]):
+            out.append(None)
+            continue
+        with torch.no_grad():
+            g = core(images[b:b + 1], heads={"camera", "depth"})
+            E_p, K_p = decode_pose(g["pose_enc"].float(), tuple(images.shape[-2:]))
+            depth = g["depth"][0, ..., 0].float()
+            desc = describe(core, head, images[b]).cpu()
+        try:
+            sol = solve_cameras(desc, depth.cpu(), K_p[0].cpu(), E_p[0].cpu(), float(head.temperature.detach()))
+            K, E, d = sol.K, sol.cam_from_world, depth.cpu() * sol.depth_scales[:, None, None]
+            posed += sum(s != "head" for s in sol.source)
+        except SolverError:  # e.g. one source view: the camera head's pose, as solve_geometry falls back
+            K, E, d = K_p[0].cpu(), E_p[0].cpu(), depth.cpu()
+            posed += 1
+        total += images.shape[1]
+        out.append((K.float(), E.float(), d.float()))
+    return out, posed / max(total, 1)
+
+
+def _reprojection_input(model: nn.Module, batch: dict, cfg: TrainConfig, matcher: dict | None = None):
     """The geometry a reprojection-conditioned step is given, as inference will give it: (source cameras and
     source depth for the warp, target_reprojection dict, the clean data reprojection or None, metrics). See
     ReprojectionConfig."""
@@ -206,6 +248,13 @@ def _reprojection_input(model: nn.Module, batch: dict, cfg: TrainConfig):
     size = tuple(batch["target_images"].shape[-2:])
     predicted = rc.geometry == "predicted" or (rc.geometry == "mixed" and bool(torch.rand(()) < rc.predicted_share))
     dev = images.device
+    solved = [None] * images.shape[0]
+    solved_info = {}
+    if rc.geometry == "solved":
+        solve = torch.rand(images.shape[0]) < rc.predicted_share
+        if bool(solve.any()):
+            solved, share = _solved_geometry(model, images, cfg, {} if matcher is None else matcher, solve)
+            solved_info = {"reprojection_solved_posed": torch.tensor(share)}
     if predicted:
         core = getattr(model, "module", model)  # no DDP bookkeeping for a forward without gradients
         with torch.no_grad():
@@ -217,15 +266,21 @@ def _reprojection_input(model: nn.Module, batch: dict, cfg: TrainConfig):
         return (K, E), d, r.to(dev).model_input(), None, {**info, "reprojection_valid": r.valid.float().mean()}
     depth, K, E = batch["depth"].float(), batch["K"].float(), batch["cam_from_world"].float()
     perturbed = torch.rand(images.shape[0]) < rc.augment
-    d2, E2 = depth.clone(), E.clone()
+    d2, E2, K2 = depth.clone(), E.clone(), K.clone()
     for b in torch.nonzero(perturbed)[:, 0].tolist():
-        d2[b], E2[b] = perturb_geometry(depth[b].cpu(), E[b].cpu(), scale_error=rc.scale_error,
-                                        depth_noise=rc.depth_noise, rotation_deg=rc.rotation_deg,
-                                        translation=rc.translation, drop_view=rc.drop_view)
-    r = reproject(images, d2, K, E2, tK, tE, size=size)
-    clean = r if not bool(perturbed.any()) else reproject(images, depth, K, E, tK, tE, size=size)
-    info = {"reprojection_predicted": torch.tensor(0.0), "reprojection_valid": r.valid.float().mean()}
-    return (K, E2.to(dev)), d2.to(dev), r.to(dev).model_input(), clean, info
+        if solved[b] is None:
+            d2[b], E2[b] = perturb_geometry(depth[b].cpu(), E[b].cpu(), scale_error=rc.scale_error,
+                                            depth_noise=rc.depth_noise, rotation_deg=rc.rotation_deg,
+                                            translation=rc.translation, drop_view=rc.drop_view)
+    for b, geo in enumerate(solved):
+        if geo is not None:
+            K2[b], E2[b], d2[b] = (x.to(K2) for x in geo)
+    r = reproject(images, d2, K2, E2, tK, tE, size=size)
+    changed = bool(perturbed.any()) or any(geo is not None for geo in solved)
+    clean = r if not changed else reproject(images, depth, K, E, tK, tE, size=size)
+    info = {"reprojection_predicted": torch.tensor(float(sum(geo is not None for geo in solved)) / len(solved)),
+            "reprojection_valid": r.valid.float().mean(), **solved_info}
+    return (K2.to(dev), E2.to(dev)), d2.to(dev), r.to(dev).model_input(), clean, info
 
 
 # ------------------------------------------------------------------------------------------ optimisation
@@ -572,7 +627,7 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False, progr
                 step += 1
                 names = ["loss", "grad_norm", *metrics]
                 values = ddp.mean(torch.stack([loss.detach().float(), grad_norm.float(),
-                                               *(v.float() for v in metrics.values())])).cpu()
+                                               *(v.detach().float() for v in metrics.values())])).cpu()
                 if not torch.isfinite(values[0]):  # the mean over processes: every process stops here
                     raise DistillError(f"step {step}: the loss is {float(values[0])}; lower optim.lr or check the "
                                        f"data (the last checkpoint, step {step - step % cfg.checkpoint_every}, is intact)")

@@ -462,6 +462,34 @@ def test_reprojection_training_gives_the_geometry_inference_will_have(rendered, 
         _cfg(data, tmp_path / "x", **{"reprojection.geometry": "truth"})
 
 
+def test_solved_geometry_trains_the_generator_on_the_cameras_inference_solves(rendered, tmp_path):
+    """reprojection.geometry=solved: the shipped weights' generator trains on its own depth under the cameras the
+    camera solver solves from the shipped match head; only nvs.* moves (the match head reads the aggregator), and
+    a config that would train the aggregator, or that names no match head, is refused."""
+    from model.nvs import VGGTNVS
+
+    shipped = ROOT / "distill" / "assets" / "weights" / "tiny_nvs"
+    over = {"model.init": shipped, "model.warp": True, "model.condition": "reprojection",
+            "model.patch_pos_embed": "sincos", "model.train_only": "nvs", "reprojection.geometry": "solved",
+            "reprojection.predicted_share": 0.5, "data.min_source_views": 3, "data.source_views": 3,
+            "data.target_views": 2, "loss.camera": 0, "loss.depth": 0, "steps": 3, "log_every": 1,
+            "checkpoint_every": 3, "seed": 2, "optim.lr": 1e-3}
+    train(_cfg(rendered, tmp_path / "r", **over), progress=False)
+    rows = _records(tmp_path / "r")
+    solved = [r for r in rows if r["reprojection_predicted"] > 0]
+    assert solved and all(0.0 < r["reprojection_solved_posed"] <= 1.0 for r in solved)
+    before = VGGTNVS.from_pretrained(shipped).state_dict()
+    after = VGGTNVS.from_pretrained(tmp_path / "r" / "model").state_dict()
+    moved = {k.split(".")[0] for k in before if not torch.equal(before[k].half(), after[k].half())}
+    assert moved == {"nvs"}
+    with pytest.raises(ConfigError, match="train the generator alone"):
+        _cfg(rendered, tmp_path / "x", **{**over, "model.train_only": ""})
+    (tmp_path / "bare").mkdir()
+    with pytest.raises(ConfigError, match="reprojection.match_head"):
+        train(_cfg(rendered, tmp_path / "y", **{**over, "reprojection.match_head": tmp_path / "bare",
+                                                 "reprojection.predicted_share": 1.0}), progress=False)
+
+
 def test_source_views_per_step_are_drawn_in_range(data, tmp_path):
     from distill import train as train_module
 
