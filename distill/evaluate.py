@@ -57,6 +57,11 @@ class EvalSettings:
     #                               head) or 'head' (the camera head's)
     seed: int = 0
     max_scenes: int = 0
+    # the frame the held-out target cameras are given in: "data" (as the dataset has them: the first source's frame
+    # at the data's scale) or "scaled" (moved into the frame of the cameras the geometry carries: their translations
+    # over the least-squares scale of those cameras' centres onto the true source centres, the first source being
+    # the origin of both; the evaluation alignment that pose-free view synthesis applies, scale only)
+    target_frame: str = "data"
     tsed_min_matches: int = 10
     tsed_max_sed_px: float = 2.0
     lpips_weights: str | None = None   # "A,B" files or folders (distill.lpips.find_weights); None: env or installed
@@ -67,6 +72,7 @@ class EvalSettings:
 class EvalTable:
     rows: dict = field(default_factory=dict)   # method -> metric -> mean
     per_scene: list = field(default_factory=list)
+    frame_scales: list = field(default_factory=list)   # target_frame "scaled": each scene's frame_scale
 
     def markdown(self) -> str:
         cols = COLUMNS
@@ -171,6 +177,20 @@ def tsed(images: Tensor, K: Tensor, cam_from_world: Tensor, min_matches: int = 1
     return ok / (len(feats) - 1)
 
 
+def frame_scale(cam_from_world: Tensor, true_cam_from_world: Tensor) -> float:
+    """The scale k that puts the camera centres of cam_from_world [S, 3, 4] onto the true ones (least squares,
+    about the first camera, the origin of both frames): true centre ~ k x centre. 1 where the centres do not
+    determine it (all at the first camera's)."""
+    def centres(E: Tensor) -> Tensor:
+        R, t = E[:, :, :3].double(), E[:, :, 3:].double()
+        c = -(R.transpose(1, 2) @ t)[..., 0]
+        return c - c[0]
+    c, ct = centres(cam_from_world), centres(true_cam_from_world)
+    den = float((c * c).sum())
+    k = float((c * ct).sum()) / den if den > 1e-12 else 1.0
+    return k if math.isfinite(k) and k > 1e-6 else 1.0
+
+
 def _nearest_warp(batch: dict, out: dict, target_K: Tensor, target_E: Tensor, geometry: str,
                   cameras: tuple[Tensor, Tensor, Tensor] | None = None, given: tuple | None = None) -> Tensor:
     """The source view nearest each target (camera centres), its depth as a mesh, rendered there: [T, 3, H, W].
@@ -240,6 +260,8 @@ def evaluate(model, data_path, settings: EvalSettings | None = None, device: str
         raise DistillError(f"geometry: expected one of {', '.join(GEOMETRIES)}, got {st.geometry!r}")
     if st.cameras not in ("solved", "head"):
         raise DistillError(f"cameras: expected 'solved' or 'head', got {st.cameras!r}")
+    if st.target_frame not in ("data", "scaled"):
+        raise DistillError(f"target_frame: expected 'data' or 'scaled', got {st.target_frame!r}")
     scenes = load_scenes(Path(data_path), model.config.patch_size, st.max_scenes, st.allow_outside)
     need = st.source_views + st.target_views
     short = [s.name for s in scenes if s.images.shape[0] < need]
@@ -315,10 +337,18 @@ def evaluate(model, data_path, settings: EvalSettings | None = None, device: str
             if st.geometry == "cameras":  # the dataset's depth under the model's cameras
                 given_depth = batch["depth"].float()
                 warp_geo = (given_depth[0].cpu(), (known[0][0].cpu(), known[1][0].cpu()))
+            if st.target_frame == "scaled":
+                k = frame_scale(known[1][0].cpu(), batch["cam_from_world"][0].cpu())
+                table.frame_scales.append(k)
+                tE = tE.clone()
+                tE[:, :, 3] /= k
+                tE_ = tE[None].to(device)
             if st.geometry != "depth":
                 rep = (reproject(batch["images"], given_depth, known[0], known[1], tK_, tE_)
                        if solved_cams is not None or st.geometry == "cameras" else
                        reproject_outputs(geo, batch["images"], tK_, tE_))
+            elif st.target_frame == "scaled":
+                rep = reproject(batch["images"], given_depth, known[0], known[1], tK_, tE_)
         kwargs = {"target_reprojection": rep.to(device).model_input(), "source_depth": given_depth} \
             if conditioned else {}
         # a rays-only nvs_warp model warps by the data's cameras with oracle geometry and by its own otherwise

@@ -50,6 +50,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "depth (default; the camera head's when the weights have no match head) or the head's")
     p.add_argument("--match-weights", type=Path, default=None,
                    help="folder with match_head.safetensors (default: the weights' folder, else the shipped head)")
+    p.add_argument("--target-frame", choices=("data", "scaled"), default="data",
+                   help="the held-out targets' cameras as the dataset gives them (data: the first source's frame at "
+                        "the data's scale), or scaled into the frame of the cameras the geometry carries by the "
+                        "least-squares scale of their centres onto the true source centres (scaled: the alignment "
+                        "pose-free view synthesis evaluates with; it uses the true source cameras)")
     p.add_argument("--max-scenes", type=int, default=0, help="0: every scene")
     p.add_argument("--seed", type=int, default=0, help="seed of the views' choice")
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto")
@@ -89,7 +94,7 @@ def _run(args: argparse.Namespace) -> int:
     geometry = "predicted" if args.geometry == "model" else args.geometry  # distill.evaluate's word
     st = EvalSettings(args.source_views, args.target_views, geometry=geometry, seed=args.seed,
                       max_scenes=args.max_scenes, lpips_weights=lpips,
-                      allow_outside=args.allow_outside, cameras=args.cameras)
+                      allow_outside=args.allow_outside, cameras=args.cameras, target_frame=args.target_frame)
     matcher = None
     if args.geometry in ("model", "depth", "cameras") and args.cameras == "solved":
         from ..correspondence import find_matcher
@@ -105,7 +110,12 @@ def _run(args: argparse.Namespace) -> int:
                                "(distill.camera_solver)" if matcher is not None else
                                "the camera head's" + (" (no match head for these weights)" if args.cameras == "solved"
                                                       else "")))
+    if table.frame_scales:
+        ks = sorted(table.frame_scales)
+        print(f"\ntargets: scaled into the geometry's frame (--target-frame scaled; the scale of its cameras' centres "
+              f"onto the true source centres: median {ks[len(ks) // 2]:.3f}, range {ks[0]:.3f}-{ks[-1]:.3f})")
     if args.out is not None:
         atomic_text(args.out, json.dumps({"settings": asdict(st), "weights": str(weights), "table": table.rows,
-                                          "per_scene": table.per_scene}, indent=1))
+                                          "per_scene": table.per_scene, "frame_scales": table.frame_scales},
+                                         indent=1))
     return 0

@@ -190,3 +190,32 @@ def test_eval_mixed_geometries_use_one_of_each(tmp_path):
     assert len({round(teacher[g], 4) for g in ("oracle", "predicted", "depth")}) == 3, teacher
     with pytest.raises(DistillError, match="geometry"):
         evaluate(model, tmp_path, EvalSettings(geometry="truth"), progress=False)
+
+
+def test_target_frame_scaled_puts_the_targets_at_the_scale_of_the_geometry_cameras(tmp_path):
+    """frame_scale recovers a known scale between two camera sets; with the dataset's own cameras (geometry
+    "depth") the scaled frame is the data's (scale 1, the same table); with the model's cameras every scene
+    records its scale; an unknown frame is refused."""
+    from distill.errors import DistillError
+    from distill.evaluate import frame_scale
+
+    cams = Camera.orbit(5, 3.0, elevation_deg=25, width=32, height=32)
+    E = cams.cam_from_world.double()
+    E4 = torch.eye(4, dtype=torch.float64).repeat(5, 1, 1)
+    E4[:, :3] = E
+    E = (E4 @ torch.linalg.inv(E4[0]))[:, :3]                     # the first camera is the world
+    small = E.clone()
+    small[:, :, 3] /= 1.37                                          # the same cameras in a frame 1.37 x smaller
+    assert frame_scale(small, E) == pytest.approx(1.37, rel=1e-9)
+    assert frame_scale(E[:1].repeat(5, 1, 1), E) == 1.0            # every centre at the first: undetermined
+    model = _one_scene_model(tmp_path, seed=5, views=6, nvs_warp=True, nvs_condition="reprojection")
+    base = dict(source_views=2, target_views=2, path_steps=2)
+    data = evaluate(model, tmp_path, EvalSettings(geometry="depth", **base), progress=False)
+    scaled = evaluate(model, tmp_path, EvalSettings(geometry="depth", target_frame="scaled", **base), progress=False)
+    assert scaled.frame_scales == [pytest.approx(1.0, abs=1e-6)]
+    assert scaled.rows["model"]["psnr"] == pytest.approx(data.rows["model"]["psnr"], abs=1e-3)
+    own = evaluate(model, tmp_path, EvalSettings(geometry="predicted", target_frame="scaled", **base), progress=False)
+    assert len(own.frame_scales) == 1 and own.frame_scales[0] > 0
+    assert math.isfinite(own.rows["model"]["psnr"])
+    with pytest.raises(DistillError, match="target_frame"):
+        evaluate(model, tmp_path, EvalSettings(target_frame="world"), progress=False)
