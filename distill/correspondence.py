@@ -27,6 +27,13 @@ from .errors import DistillError
 F64 = torch.float64
 MATCH_WEIGHTS = "match_head.safetensors"
 MATCH_CONFIG = "match_head.json"
+# the sub-pixel step of matching (match_pair, match_views_batched, match_near): the soft-argmax over a
+# (2 REFINE_RADIUS + 1)^2 window of similarity / temperature x REFINE_SHARPEN around the best pixel. Training's
+# sub-pixel term (match_loss) keeps radius 2 at the head's temperature. Chosen on validation scenes
+# (data/val_m30, 4 scenes, 120,922 queries; share within 2 px): radius 2 at the temperature 70.51, radius 2 at
+# half of it 70.61, radius 3 at half 70.87, radius 1 at half 69.93.
+REFINE_RADIUS = 3
+REFINE_SHARPEN = 2.0
 
 
 class MatchError(DistillError):
@@ -189,12 +196,14 @@ def _search(q: Tensor, desc: Tensor, coarse: int, radius: int, pooled: Tensor | 
 @torch.no_grad()
 def match_pair(desc_i: Tensor, desc_j: Tensor, xy_i: Tensor, temperature: float, *, radius: int = 2,
                cycle_px: float = 2.0, min_score: float = 0.5, coarse: int = 1,
-               pooled: tuple[Tensor, Tensor] | None = None) -> PairMatches:
+               pooled: tuple[Tensor, Tensor] | None = None, refine_radius: int = REFINE_RADIUS,
+               sharpen: float = REFINE_SHARPEN) -> PairMatches:
     """Match integer query pixels xy_i [N, 2] of view i into view j (descriptors [D, H, W] each, unit length): the
-    most similar pixel of j, refined by the soft-argmax of similarity / temperature in a (2 radius + 1)^2 window,
-    then matched back to i for the cycle check. `coarse` > 1 searches the map averaged over coarse x coarse cells
-    first, then the full-resolution pixels around the best cell (coarse^2 times less work for the exhaustive
-    part; `pooled`: the two maps already pooled, (i's, j's)). float32."""
+    most similar pixel of j, refined by the soft-argmax of similarity / temperature x sharpen in a
+    (2 refine_radius + 1)^2 window, then matched back to i for the cycle check. `coarse` > 1 searches the map
+    averaged over coarse x coarse cells first, then the full-resolution pixels within `radius` (at least coarse) of
+    the best cell (coarse^2 times less work for the exhaustive part; `pooled`: the two maps already pooled, (i's,
+    j's)). float32."""
     d, h, w = desc_j.shape
     if desc_i.shape[0] != d:
         raise MatchError(f"descriptors: {desc_i.shape[0]} and {d} channels; pass descriptors of one head")
@@ -203,7 +212,8 @@ def match_pair(desc_i: Tensor, desc_j: Tensor, xy_i: Tensor, temperature: float,
     flat_j = desc_j.reshape(d, -1)
     pi, pj = pooled if pooled is not None else (None, None)
     centre, score = _search(q, desc_j, coarse, max(radius, coarse), pj)
-    xy_j = _soft_refine(lambda idx: (q[:, None, :] * flat_j.T[idx]).sum(-1) / temperature, centre, h, w, radius)
+    xy_j = _soft_refine(lambda idx: (q[:, None, :] * flat_j.T[idx]).sum(-1) * (sharpen / temperature), centre, h, w,
+                        refine_radius)
     back_q = desc_j[:, centre[:, 1], centre[:, 0]].T.contiguous()
     back_xy, _ = _search(back_q, desc_i, coarse, max(radius, coarse), pi)
     cycle = (back_xy.float() - xy_i.float()).norm(dim=-1)
@@ -278,8 +288,9 @@ def _search_maps(q: Tensor, pooled: Tensor, blocks: Tensor, maps: Tensor, h: int
 
 @torch.no_grad()
 def match_views_batched(descriptors: Tensor, queries: list[Tensor], pairs: list[tuple[int, int]],
-                        temperature: float, *, radius: int = 2, cycle_px: float = 2.0, min_score: float = 0.5,
-                        coarse: int = 4, margin: int = 1) -> dict[tuple[int, int], PairMatches]:
+                        temperature: float, *, refine_radius: int = REFINE_RADIUS, sharpen: float = REFINE_SHARPEN,
+                        cycle_px: float = 2.0, min_score: float = 0.5, coarse: int = 4,
+                        margin: int = 1) -> dict[tuple[int, int], PairMatches]:
     """match_pair's matching for many pairs of S views at once: descriptors [S, D, H, W] (unit length), `queries`
     [N_i, 2] integer pixels of each view, `pairs` the ordered pairs (i, j) to match i's queries into. The search is
     coarse to fine: every query against the `coarse`-pooled maps of all its target views in one product, then the
@@ -304,7 +315,8 @@ def match_views_batched(descriptors: Tensor, queries: list[Tensor], pairs: list[
         for k, j in enumerate(js):
             c = centre[:, k]
             fl = flat[j * h * w:(j + 1) * h * w]
-            xy_j = _soft_refine(lambda idx: (fl[idx] * q[:, None, :]).sum(-1) / temperature, c, h, w, radius)
+            xy_j = _soft_refine(lambda idx: (fl[idx] * q[:, None, :]).sum(-1) * (sharpen / temperature), c, h, w,
+                                refine_radius)
             fwd[(i, j)] = (xy_i, c, score[:, k], xy_j)
     # the cycle check: every match's pixel in j searched back in i, one product per view i
     out = {}
@@ -356,7 +368,8 @@ def second_best_ratio(descriptors: Tensor, matches: dict[tuple[int, int], PairMa
 
 @torch.no_grad()
 def match_near(desc_i: Tensor, desc_j: Tensor, xy_i: Tensor, predicted: Tensor, temperature: float, *,
-               window: int = 6, radius: int = 2, min_score: float = 0.5) -> PairMatches:
+               window: int = 6, refine_radius: int = REFINE_RADIUS, sharpen: float = REFINE_SHARPEN,
+               min_score: float = 0.5) -> PairMatches:
     """Guided matching: each query pixel xy_i [N, 2] of view i searched in view j only within `window` px of
     `predicted` [N, 2] (where the current cameras and depth say it lands; NaN: no prediction), refined by the
     soft-argmax as match_pair does. `visible`: a prediction inside the image, a best similarity >= min_score and a
@@ -389,7 +402,8 @@ def match_near(desc_i: Tensor, desc_j: Tensor, xy_i: Tensor, predicted: Tensor, 
         best, score, _ = search(best, _window_offsets(stride - 1, q.device))
     else:
         _, score, _ = search(best, _window_offsets(0, q.device))
-    xy_j = _soft_refine(lambda idx: (q[:, None, :] * flat_t[idx]).sum(-1) / temperature, best, h, w, radius)
+    xy_j = _soft_refine(lambda idx: (q[:, None, :] * flat_t[idx]).sum(-1) * (sharpen / temperature), best, h, w,
+                        refine_radius)
     visible = ok & ~border & (score >= min_score)
     return PairMatches(xy_i.float(), xy_j, score, (xy_j - pr).norm(dim=-1), visible)
 

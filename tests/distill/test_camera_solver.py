@@ -285,7 +285,7 @@ def _reference_search(q, desc, coarse, margin):
 
 @pytest.mark.parametrize("coarse,margin,size", [(4, 1, (30, 37)), (2, 1, (28, 28)), (3, 2, (25, 31))])
 def test_batched_matcher_agrees_with_a_plain_search_and_match_pair(coarse, margin, size):
-    from distill.correspondence import match_views_batched
+    from distill.correspondence import REFINE_RADIUS, match_views_batched
 
     g = torch.Generator().manual_seed(coarse * 10 + margin)
     h, w = size
@@ -300,7 +300,7 @@ def test_batched_matcher_agrees_with_a_plain_search_and_match_pair(coarse, margi
         ref = _reference_search(q, desc[j], coarse, margin)
         m = got[(i, j)]
         # the sub-pixel match lies within the soft-argmax window of the plain search's best pixel
-        assert float((m.xy_j - ref.float()).abs().amax()) <= 2.0 + 1e-6
+        assert float((m.xy_j - ref.float()).abs().amax()) <= REFINE_RADIUS + 1e-6
         ref_back = _reference_search(desc[j][:, ref[:, 1], ref[:, 0]].T, desc[i], coarse, margin)
         assert torch.allclose(m.cycle, (ref_back.float() - xy.float()).norm(dim=-1), atol=1e-5)
         assert torch.allclose(m.score, (q * desc[j][:, ref[:, 1], ref[:, 0]].T).sum(-1), atol=1e-5)
