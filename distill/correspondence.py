@@ -90,6 +90,13 @@ def _window_offsets(radius: int, device) -> Tensor:
     return torch.stack([ox, oy], -1).reshape(-1, 2)  # [(2r+1)^2, 2]
 
 
+def _dots(rows: Tensor, idx: Tensor, q: Tensor) -> Tensor:
+    """rows[idx] . q for each of the K indices of each query: rows [HW, D], idx [N, K], q [N, D] -> [N, K]. The
+    gather is index_select on the flattened indices, which on the CPU runs about 4x faster than rows[idx] for the
+    same numbers."""
+    return (rows.index_select(0, idx.reshape(-1)).view(*idx.shape, rows.shape[1]) * q[:, None, :]).sum(-1)
+
+
 def _soft_refine(logits_fn, centre: Tensor, h: int, w: int, radius: int) -> Tensor:
     """Soft-argmax of logits over a (2r+1)^2 window around integer `centre` [N, 2]: xy [N, 2] float.
     `logits_fn(idx [N, K]) -> [N, K]` gives the logits at flat pixel indices (windows clamped to the image)."""
@@ -187,8 +194,8 @@ def _search(q: Tensor, desc: Tensor, coarse: int, radius: int, pooled: Tensor | 
     off = _window_offsets(radius, q.device)
     pos = centre[:, None, :] + off[None]
     pos = torch.stack([pos[..., 0].clamp(0, w - 1), pos[..., 1].clamp(0, h - 1)], -1)   # [N, K, 2]
-    flat_t = desc.reshape(d, -1).T
-    sim = (flat_t[pos[..., 1] * w + pos[..., 0]] * q[:, None, :]).sum(-1)               # [N, K]
+    flat_t = desc.reshape(d, -1).T.contiguous()
+    sim = _dots(flat_t, pos[..., 1] * w + pos[..., 0], q)                                # [N, K]
     v, k = sim.max(-1)
     return pos[torch.arange(len(q)), k], v
 
@@ -209,11 +216,10 @@ def match_pair(desc_i: Tensor, desc_j: Tensor, xy_i: Tensor, temperature: float,
         raise MatchError(f"descriptors: {desc_i.shape[0]} and {d} channels; pass descriptors of one head")
     xy_i = xy_i.long()
     q = desc_i[:, xy_i[:, 1], xy_i[:, 0]].T.contiguous()
-    flat_j = desc_j.reshape(d, -1)
+    flat_j = desc_j.reshape(d, -1).T.contiguous()                          # [HW, D]
     pi, pj = pooled if pooled is not None else (None, None)
     centre, score = _search(q, desc_j, coarse, max(radius, coarse), pj)
-    xy_j = _soft_refine(lambda idx: (q[:, None, :] * flat_j.T[idx]).sum(-1) * (sharpen / temperature), centre, h, w,
-                        refine_radius)
+    xy_j = _soft_refine(lambda idx: _dots(flat_j, idx, q) * (sharpen / temperature), centre, h, w, refine_radius)
     back_q = desc_j[:, centre[:, 1], centre[:, 0]].T.contiguous()
     back_xy, _ = _search(back_q, desc_i, coarse, max(radius, coarse), pi)
     cycle = (back_xy.float() - xy_i.float()).norm(dim=-1)
@@ -315,8 +321,7 @@ def match_views_batched(descriptors: Tensor, queries: list[Tensor], pairs: list[
         for k, j in enumerate(js):
             c = centre[:, k]
             fl = flat[j * h * w:(j + 1) * h * w]
-            xy_j = _soft_refine(lambda idx: (fl[idx] * q[:, None, :]).sum(-1) * (sharpen / temperature), c, h, w,
-                                refine_radius)
+            xy_j = _soft_refine(lambda idx: _dots(fl, idx, q) * (sharpen / temperature), c, h, w, refine_radius)
             fwd[(i, j)] = (xy_i, c, score[:, k], xy_j)
     # the cycle check: every match's pixel in j searched back in i, one product per view i
     out = {}
@@ -382,13 +387,13 @@ def match_near(desc_i: Tensor, desc_j: Tensor, xy_i: Tensor, predicted: Tensor, 
     pr = torch.where(ok[:, None], predicted, torch.zeros_like(predicted))
     ok &= (pr[:, 0] >= 0) & (pr[:, 0] <= w - 1) & (pr[:, 1] >= 0) & (pr[:, 1] <= h - 1)
     centre = pr.round().long()
-    flat_t = desc_j.reshape(d, -1).T
+    flat_t = desc_j.reshape(d, -1).T.contiguous()
 
     def search(centre: Tensor, off: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         pos = centre[:, None, :] + off[None]
         inside = (pos[..., 0] >= 0) & (pos[..., 0] < w) & (pos[..., 1] >= 0) & (pos[..., 1] < h)
         pos = torch.stack([pos[..., 0].clamp(0, w - 1), pos[..., 1].clamp(0, h - 1)], -1)
-        sim = (flat_t[pos[..., 1] * w + pos[..., 0]] * q[:, None, :]).sum(-1)
+        sim = _dots(flat_t, pos[..., 1] * w + pos[..., 0], q)
         sim = torch.where(inside, sim, torch.full_like(sim, -2.0))
         score, k = sim.max(-1)
         return pos[torch.arange(len(q)), k], score, k
@@ -402,8 +407,7 @@ def match_near(desc_i: Tensor, desc_j: Tensor, xy_i: Tensor, predicted: Tensor, 
         best, score, _ = search(best, _window_offsets(stride - 1, q.device))
     else:
         _, score, _ = search(best, _window_offsets(0, q.device))
-    xy_j = _soft_refine(lambda idx: (q[:, None, :] * flat_t[idx]).sum(-1) * (sharpen / temperature), best, h, w,
-                        refine_radius)
+    xy_j = _soft_refine(lambda idx: _dots(flat_t, idx, q) * (sharpen / temperature), best, h, w, refine_radius)
     visible = ok & ~border & (score >= min_score)
     return PairMatches(xy_i.float(), xy_j, score, (xy_j - pr).norm(dim=-1), visible)
 
