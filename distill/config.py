@@ -84,7 +84,10 @@ class ReprojectionConfig:
     --geometry predicted, solve_geometry): the model's depth at the solved per-view scales under the cameras that
     distill.camera_solver solves from the match head's correspondences (`match_head`), the targets' cameras as the
     data gives them; otherwise the data's, perturbed as above. The match head reads the aggregator's tokens, so
-    train the generator alone with it (model.train_only=nvs): a changed aggregator would leave the head stale."""
+    train the generator alone with it (model.train_only=nvs): a changed aggregator would leave the head stale.
+    With loss.teacher_geometry=predicted the consistency term then compares a sample given the solved geometry
+    with that geometry's reprojection (what the mission asks: the generated views agree with the model's own
+    geometry), and the others with the data's."""
 
     geometry: str = "data"
     predicted_share: float = 0.25

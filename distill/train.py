@@ -125,7 +125,8 @@ def make_objective(cfg: TrainConfig, teacher: Teacher | None = None) -> Objectiv
     # the heads the terms read (VGGTNVS computes only these; VGGT computes all); a teacher may read any
     heads = {"rgb"} | {name for name, w in (("camera", lc.camera), ("point", lc.points),
                                             ("depth", lc.depth or lc.target_depth or lc.teacher_depth)) if w}
-    if teacher is not None and getattr(teacher, "geometry", None) != "oracle":  # an oracle teacher reads no output
+    # an oracle teacher reads no output, nor does the solved geometry's (its reprojection is the reference)
+    if teacher is not None and getattr(teacher, "geometry", None) != "oracle" and cfg.reprojection.geometry != "solved":
         heads |= {"camera", "depth", "point"}
     if cfg.model.kind == "vggt" and not (lc.camera or lc.depth or lc.points):
         raise ConfigError("model.kind=vggt: loss.camera, loss.depth and loss.points are all 0; set one above 0")
@@ -175,7 +176,8 @@ def make_objective(cfg: TrainConfig, teacher: Teacher | None = None) -> Objectiv
             metrics["psnr"] = losses.psnr(rgb, gt)
             if teacher is not None:
                 with torch.no_grad():
-                    if clean is not None and getattr(teacher, "geometry", None) == "oracle":
+                    if clean is not None and (getattr(teacher, "geometry", None) == "oracle"
+                                              or cfg.reprojection.geometry == "solved"):
                         ref = {"rgb": clean.rgb.to(rgb.device), "valid": clean.valid.to(rgb.device),
                                "depth": clean.depth.to(rgb.device)}
                     else:
@@ -278,6 +280,14 @@ def _reprojection_input(model: nn.Module, batch: dict, cfg: TrainConfig, matcher
     r = reproject(images, d2, K2, E2, tK, tE, size=size)
     changed = bool(perturbed.any()) or any(geo is not None for geo in solved)
     clean = r if not changed else reproject(images, depth, K, E, tK, tE, size=size)
+    if rc.geometry == "solved" and cfg.loss.teacher_geometry == "predicted" and changed:
+        # the consistency term's reference: the model's own geometry where the sample was given it (the
+        # reprojection it was conditioned on), the data's elsewhere
+        own = torch.tensor([geo is not None for geo in solved])
+        pick = lambda a, b: torch.where(own.view(-1, *([1] * (a.dim() - 1))).to(a.device), a, b)  # noqa: E731
+        clean = type(r)(*(pick(a, b) for a, b in zip((r.rgb, r.depth, r.hit, r.valid, r.confidence),
+                                                     (clean.rgb, clean.depth, clean.hit, clean.valid,
+                                                      clean.confidence))))
     info = {"reprojection_predicted": torch.tensor(float(sum(geo is not None for geo in solved)) / len(solved)),
             "reprojection_valid": r.valid.float().mean(), **solved_info}
     return (K2.to(dev), E2.to(dev)), d2.to(dev), r.to(dev).model_input(), clean, info

@@ -484,6 +484,23 @@ def test_solved_geometry_trains_the_generator_on_the_cameras_inference_solves(re
     assert moved == {"nvs"}
     with pytest.raises(ConfigError, match="train the generator alone"):
         _cfg(rendered, tmp_path / "x", **{**over, "model.train_only": ""})
+    # with the predicted teacher, a sample given the solved geometry is compared with that geometry's
+    # reprojection (the input it was given); one given the data's, with the data's
+    from distill.data.sampling import collate, load_scenes, make_sample
+    from distill.train import _reprojection_input, build_model
+    cfg = _cfg(rendered, tmp_path / "t", **{**over, "loss.teacher_geometry": "predicted", "loss.consistency": 1.0,
+                                            "reprojection.predicted_share": 1.0})
+    model = build_model(cfg)
+    scene = load_scenes(rendered, 14)[0]
+    batch = collate([make_sample(scene, [0, 1, 2, 3, 4], 3)], torch.device("cpu"))
+    torch.manual_seed(0)
+    _, _, rep_in, ref, info = _reprojection_input(model, batch, cfg, {})
+    assert float(info["reprojection_predicted"]) == 1.0
+    assert torch.equal(ref.rgb, rep_in["rgb"]) and torch.equal(ref.valid, rep_in["valid"])
+    cfg.reprojection.predicted_share = 0.0
+    cfg.reprojection.augment = 0.0
+    _, _, rep_in, ref, info = _reprojection_input(model, batch, cfg, {})
+    assert float(info["reprojection_predicted"]) == 0.0 and torch.equal(ref.rgb, rep_in["rgb"])  # the data's
     (tmp_path / "bare").mkdir()
     with pytest.raises(ConfigError, match="reprojection.match_head"):
         train(_cfg(rendered, tmp_path / "y", **{**over, "reprojection.match_head": tmp_path / "bare",
