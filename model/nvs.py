@@ -17,7 +17,7 @@ from .errors import ShapeError
 from .vggt import VGGT
 from .warp import FEATURES as WARP_FEATURES
 from .warp import consensus, fit_depth_scale, warp_sources
-from .weights import WeightsError, compare_state_dict, find_weights, read_state_dict
+from .weights import NO_CONFIG_HINT, WeightsError, compare_state_dict, find_weights, read_state_dict
 
 NEW_PREFIX = "nvs."  # every parameter VGGT lacks lives under this prefix
 BLEND_PREFIXES = ("nvs.blend.", "nvs.blend_generated.")  # the nvs_warp blend network
@@ -126,15 +126,24 @@ class VGGTNVS(VGGT):
                         device: str | torch.device = "cpu") -> "VGGTNVS":
         """Load a local VGGT or VGGTNVS checkpoint (formats as `VGGT.from_pretrained`); eval mode, fp32."""
         weights_file, file_config = find_weights(path)
+        hint = "" if config is not None or file_config else NO_CONFIG_HINT
         if config is None:
             known = set(VGGTConfig.__dataclass_fields__)
             config = VGGTConfig().replace(**{k: v for k, v in file_config.items() if k in known})
         state_dict = {k: v.float() if v.is_floating_point() else v for k, v in read_state_dict(weights_file).items()}
+        if hint:  # the assumed 1B config: check the shared part's shapes on the meta device before building it
+            with torch.device("meta"):
+                shapes = VGGT(config)._expected_shapes()
+            bad = [k for k, v in state_dict.items() if k in shapes and tuple(v.shape) != tuple(shapes[k])]
+            if bad or not any(k in shapes for k in state_dict):
+                first = f"first mis-shaped {bad[0]!r}" if bad else "no key in common"
+                raise WeightsError(f"{weights_file}: not a checkpoint of the official VGGT-1B config ({len(bad)} "
+                                   f"mis-shaped keys; {first}){hint}")
         model = cls(config)
         try:
             model.load_state_dict(state_dict)
         except WeightsError as exc:
-            raise WeightsError(f"{weights_file}: {exc}") from None
+            raise WeightsError(f"{weights_file}: {exc}{hint}") from None
         return model.to(device).eval()
 
     def shared_keys(self) -> list[str]:

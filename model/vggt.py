@@ -15,7 +15,7 @@ from .config import VGGTConfig, get_config
 from .dpt_head import DPTHead
 from .errors import ShapeError
 from .track_head import TrackHead
-from .weights import WeightsError, compare_state_dict, find_weights, new_file_mode, read_state_dict
+from .weights import NO_CONFIG_HINT, WeightsError, compare_state_dict, find_weights, new_file_mode, read_state_dict
 
 
 POSITION_PREFIX = "aggregator.patch_embed.position."
@@ -86,11 +86,13 @@ class VGGT(nn.Module):
         """Load a local checkpoint: a .pt/.pth state dict (or a dict holding it under "model" or
         "state_dict"), a .safetensors file, or a folder with config.json and model.safetensors / model.pt.
 
-        The config comes from `config`, else the folder's config.json, else the official VGGT-1B.
+        The config comes from `config`, else the config.json beside the file (or in the folder), else the official
+        VGGT-1B.
         Raises WeightsError (a ValueError) naming the file and the first missing, unexpected and mis-shaped
         keys. Never downloads. Returns the model in eval mode, fp32, on `device`.
         """
         weights_file, file_config = find_weights(path)
+        hint = "" if config is not None or file_config else NO_CONFIG_HINT
         if config is None:
             known = set(VGGTConfig.__dataclass_fields__)
             config = VGGTConfig().replace(**{k: v for k, v in file_config.items() if k in known})
@@ -100,7 +102,7 @@ class VGGT(nn.Module):
             model = cls(config)
         problem = compare_state_dict(state_dict, model._expected_shapes())
         if problem:
-            raise WeightsError(f"{weights_file}: not a checkpoint of this VGGT config: {problem}")
+            raise WeightsError(f"{weights_file}: not a checkpoint of this VGGT config: {problem}{hint}")
         model.load_state_dict(state_dict, strict=True, assign=True)
         return model.to(device).eval()
 

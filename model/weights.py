@@ -24,32 +24,38 @@ def new_file_mode() -> int:
     return 0o666 & ~mask
 
 
+# appended to a load's key mismatch when neither a config nor a config.json beside the weights was given
+NO_CONFIG_HINT = ("; no config.json beside the weights, so the official VGGT-1B config was assumed: give the folder "
+                  "that holds config.json, or the config (config= in Python, --config NAME on the command line)")
+
+
 def find_weights(path: str | os.PathLike) -> tuple[Path, dict]:
     """A weights file and the config.json fields next to it (empty when there is none).
 
-    `path` is a weights file or a folder holding config.json and one of WEIGHT_FILES. Never downloads.
+    `path` is a weights file (the config.json in its folder, where there is one, is its config) or a folder holding
+    config.json and one of WEIGHT_FILES. Never downloads.
     """
     p = Path(path)
     if not p.exists():
         raise WeightsError(f"{p}: no such file or folder (give a local .pt/.pth/.safetensors file or a folder "
                            f"with config.json and {WEIGHT_FILES[0]}; nothing is downloaded)")
+    folder = p if p.is_dir() else p.parent
     config: dict = {}
-    folder = p if p.is_dir() else None
-    if folder is not None:
-        config_file = folder / "config.json"
-        if config_file.is_file():
-            try:
-                config = json.loads(config_file.read_text())
-            except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-                raise WeightsError(f"{config_file}: not readable JSON ({exc})") from None
-            if not isinstance(config, dict):
-                raise WeightsError(f"{config_file}: expected a JSON object of VGGTConfig fields, "
-                                   f"got {type(config).__name__}")
-        for name in WEIGHT_FILES:
-            if (folder / name).is_file():
-                return folder / name, config
-        raise WeightsError(f"{folder}: folder holds none of {', '.join(WEIGHT_FILES)}")
-    return p, config
+    config_file = folder / "config.json"
+    if config_file.is_file():
+        try:
+            config = json.loads(config_file.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise WeightsError(f"{config_file}: not readable JSON ({exc})") from None
+        if not isinstance(config, dict):
+            raise WeightsError(f"{config_file}: expected a JSON object of VGGTConfig fields, "
+                               f"got {type(config).__name__}")
+    if not p.is_dir():
+        return p, config
+    for name in WEIGHT_FILES:
+        if (folder / name).is_file():
+            return folder / name, config
+    raise WeightsError(f"{folder}: folder holds none of {', '.join(WEIGHT_FILES)}")
 
 
 def _looks_like_safetensors(head: bytes) -> bool:

@@ -42,6 +42,25 @@ def test_pt_safetensors_wrapped_and_folder(tmp_path, small, sd):
     assert torch.equal(loaded(x)["depth"], small(x)["depth"])
 
 
+def test_a_weights_file_takes_the_config_json_beside_it(tmp_path, small):
+    from model.nvs import VGGTNVS
+    folder = small.save_pretrained(tmp_path / "folder")
+    for cls in (VGGT, VGGTNVS):
+        loaded = cls.from_pretrained(folder / "model.safetensors")  # the file alone: config.json beside it
+        assert loaded.config == small.config
+    assert same_weights(VGGT.from_pretrained(folder / "model.safetensors"), small)
+    # the same file without its config.json: the official 1B config is assumed, and the error says how to fix it
+    lone = tmp_path / "lone"
+    lone.mkdir()
+    (lone / "model.safetensors").write_bytes((folder / "model.safetensors").read_bytes())
+    for cls in (VGGT, VGGTNVS):
+        with pytest.raises(WeightsError, match="no config.json beside the weights.*--config NAME"):
+            cls.from_pretrained(lone / "model.safetensors")
+    with pytest.raises(WeightsError) as err:  # a config given explicitly: no hint about a missing config.json
+        VGGT.from_pretrained(lone / "model.safetensors", config="small")
+    assert "config.json" not in str(err.value)
+
+
 def test_half_precision_checkpoint_loads_as_fp32(tmp_path, sd, small):
     torch.save({k: v.half() for k, v in sd.items()}, tmp_path / "half.pt")
     m = VGGT.from_pretrained(tmp_path / "half.pt", config="tiny")
