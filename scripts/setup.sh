@@ -30,13 +30,21 @@ fi
 
 stamp=.venv/.installed
 want=$(cat pyproject.toml constraints.txt | sha256sum | cut -d' ' -f1)
-if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ]; then
-  exit 0
+if ! { [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ]; }; then
+  [ -x .venv/bin/python ] || { echo "setup: creating .venv"; "$PYTHON" -m venv .venv; }
+  echo "setup: installing pinned Python dependencies (constraints.txt)"
+  # --no-compile here, compileall below: pip compiles file by file (torch's thousands: 1 min 45 s against 53 s)
+  .venv/bin/pip install -q --no-compile -c constraints.txt torch==2.13.0 2>&1 | { grep -v "^WARNING: Location" || true; }
+  .venv/bin/pip install -q --no-compile -c constraints.txt -e ".[dev]" 2>&1 | { grep -v "^WARNING: Location" || true; }
+  echo "$want" > "$stamp"
+  rm -f .venv/.compiled
 fi
-[ -x .venv/bin/python ] || { echo "setup: creating .venv"; "$PYTHON" -m venv .venv; }
-echo "setup: installing pinned Python dependencies (constraints.txt)"
-# --no-compile: Python compiles what it imports on first use; compiling every installed file up front (torch's
-# thousands) doubled the set-up (1 min 45 s against 53 s here)
-.venv/bin/pip install -q --no-compile -c constraints.txt torch==2.13.0 2>&1 | { grep -v "^WARNING: Location" || true; }
-.venv/bin/pip install -q --no-compile -c constraints.txt -e ".[dev]" 2>&1 | { grep -v "^WARNING: Location" || true; }
-echo "$want" > "$stamp"
+# The installed packages' bytecode, compiled once on every core. Python would write it on first import, but not
+# where PYTHONDONTWRITEBYTECODE is set (as on CI machines and in many containers): there every process compiled
+# torch again, 2 s of each `import torch` (4.0 s against 2.0 s here), in every CLI call, worker and test
+# subprocess. About 20 s on 2 cores.
+if [ ! -f .venv/.compiled ]; then
+  echo "setup: compiling the installed packages' bytecode"
+  .venv/bin/python -m compileall -q -j 0 .venv/lib/python*/site-packages > /dev/null 2>&1 || true
+  touch .venv/.compiled
+fi
